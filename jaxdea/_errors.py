@@ -1,0 +1,25 @@
+"""Errors jaxdea raises. Each names the offending value and what is allowed."""
+
+
+class JaxdeaError(Exception):
+    """Base class of jaxdea's errors."""
+
+
+class ParameterError(JaxdeaError, ValueError):
+    """A physical parameter outside its allowed range (e.g. a negative mass)."""
+
+
+class SimulationError(JaxdeaError, RuntimeError):
+    """The ODE solver failed (ran out of steps, diverged, produced NaN)."""
+
+
+class StaticsError(JaxdeaError, ValueError):
+    """An equilibrium that does not exist or could not be found."""
+
+
+class RecordError(JaxdeaError, ValueError):
+    """A malformed experiment record or parameter file."""
+
+
+class OverwriteError(JaxdeaError, FileExistsError):
+    """Refusing to overwrite an existing file without being asked to."""

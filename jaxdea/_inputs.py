@@ -1,0 +1,138 @@
+"""Input signals $P(t)$ and $u(t)$ that work inside jit, vmap and grad.
+
+Each input is an `equinox.Module` with `__call__(t)` and `breakpoints()`, the times
+where its derivative jumps; the simulator makes the integrator stop there instead of
+stepping across a kink. Inputs add: `Constant(1.0) + Ramp(...)` is a `Sum`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._errors import ParameterError
+
+
+def _concrete(x):
+    """`x` as a NumPy array, or None when it is traced."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    return np.asarray(x)
+
+
+class AbstractInput(eqx.Module):
+    """A scalar signal of time."""
+
+    def __call__(self, t) -> Float[Array, ""]:
+        raise NotImplementedError
+
+    def breakpoints(self) -> Float[Array, " k"]:
+        return jnp.zeros((0,))
+
+    def __add__(self, other: AbstractInput) -> Sum:
+        return Sum((self, other))
+
+
+class Constant(AbstractInput):
+    """$v(t) = $ `value`."""
+
+    value: Float[Array, ""]
+
+    def __init__(self, value):
+        self.value = jnp.asarray(value, jnp.float64)
+
+    def __call__(self, t):
+        return self.value + 0.0 * t
+
+
+class Ramp(AbstractInput):
+    """Linear from `start` at `t_start` to `end` at `t_end`, constant outside."""
+
+    t_start: Float[Array, ""]
+    t_end: Float[Array, ""]
+    start: Float[Array, ""]
+    end: Float[Array, ""]
+
+    def __init__(self, t_start, t_end, start, end):
+        self.t_start = jnp.asarray(t_start, jnp.float64)
+        self.t_end = jnp.asarray(t_end, jnp.float64)
+        self.start = jnp.asarray(start, jnp.float64)
+        self.end = jnp.asarray(end, jnp.float64)
+
+    def __check_init__(self):
+        t0, t1 = _concrete(self.t_start), _concrete(self.t_end)
+        if t0 is not None and t1 is not None and not t1 > t0:
+            raise ParameterError(f"a ramp must end after it starts: t_start={t0} s, t_end={t1} s")
+
+    def __call__(self, t):
+        frac = jnp.clip((t - self.t_start) / (self.t_end - self.t_start), 0.0, 1.0)
+        return self.start + (self.end - self.start) * frac
+
+    def breakpoints(self):
+        return jnp.stack([self.t_start, self.t_end])
+
+
+def RateLimitedStep(amplitude, t_on=0.0, rise=20e-3, base=0.0) -> Ramp:
+    """A step from `base` to `amplitude` at `t_on`, rate-limited to rise in `rise` seconds
+    (the paper's 20 ms voltage "step")."""
+    if isinstance(rise, (int, float)) and rise <= 0:
+        raise ParameterError(f"rise time {rise} s must be > 0")
+    return Ramp(t_on, jnp.asarray(t_on) + rise, base, amplitude)
+
+
+class PiecewiseLinear(AbstractInput):
+    """Linear interpolation of samples `(times, values)`, held constant outside.
+    Replays a record's measured pressure or voltage."""
+
+    times: Float[Array, " k"]
+    values: Float[Array, " k"]
+
+    def __init__(self, times, values):
+        times = jnp.asarray(times, jnp.float64)
+        values = jnp.asarray(values, jnp.float64)
+        self.times, self.values = times, values
+
+    def __check_init__(self):
+        if self.times.shape != self.values.shape or self.times.ndim != 1 or self.times.shape[0] < 1:
+            raise ParameterError(
+                f"PiecewiseLinear needs 1-d times and values of one length, got shapes "
+                f"{self.times.shape} and {self.values.shape}"
+            )
+        t, v = _concrete(self.times), _concrete(self.values)
+        if t is None or v is None:
+            return
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(v))):
+            bad = int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(v)))[0])
+            raise ParameterError(f"PiecewiseLinear sample {bad} is not finite (t={t[bad]}, value={v[bad]})")
+        if np.any(np.diff(t) <= 0):
+            bad = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+            raise ParameterError(f"PiecewiseLinear times must increase strictly; sample {bad} "
+                                 f"(t={t[bad]}) does not follow {t[bad - 1]}")
+
+    def __call__(self, t):
+        return jnp.interp(t, self.times, self.values)
+
+    def breakpoints(self):
+        return self.times
+
+
+class Sum(AbstractInput):
+    """The sum of several inputs."""
+
+    terms: tuple[AbstractInput, ...]
+
+    def __call__(self, t):
+        return sum(term(t) for term in self.terms)
+
+    def breakpoints(self):
+        return jnp.concatenate([term.breakpoints() for term in self.terms])
+
+
+def as_input(value) -> AbstractInput:
+    """A number becomes a `Constant`; inputs pass through."""
+    if isinstance(value, AbstractInput):
+        return value
+    return Constant(value)

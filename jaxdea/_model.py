@@ -1,0 +1,212 @@
+"""The port-Hamiltonian model of the DEA tube (SPEC §2–3, paper eqs. (1)–(20)).
+
+State $x = [r, p, d_1, \\dots, d_n, Q]$: radial deformation [m], momentum [kg·m/s],
+creep-branch deformations [m] and charge [C]. The Hamiltonian `Tube.hamiltonian` is
+the single source of truth; its gradient comes from autodiff.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._params import Geometry, TubeParams
+
+Scalar = Float[Array, ""]
+State = Float[Array, " state"]
+
+
+class Kinematics(NamedTuple):
+    R: Scalar  # radius at the middle point
+    L: Scalar  # length of one longitudinal half
+    sin_theta: Scalar
+    l: Scalar  # elongation of each longitudinal spring
+    lam1: Scalar
+    lam2: Scalar
+    lam3: Scalar
+    ha: Scalar  # thickness of one active layer
+    he: Scalar  # thickness of one electrode
+    I: Scalar  # first invariant minus 3
+
+
+class Tube(eqx.Module):
+    """A DEA tube: identifiable `params` and known `geometry`.
+
+    All methods are pure functions of the state and jit/vmap/grad-friendly.
+    """
+
+    params: TubeParams = eqx.field(default_factory=TubeParams)
+    geometry: Geometry = eqx.field(default_factory=Geometry)
+
+    # --- layout -------------------------------------------------------------
+    @property
+    def n_branches(self) -> int:
+        return self.params.n_branches
+
+    @property
+    def n_state(self) -> int:
+        return self.n_branches + 3
+
+    def state(self, r, p=0.0, d=None, Q=0.0) -> State:
+        """Assemble a state vector from its parts."""
+        d = jnp.zeros(self.n_branches) if d is None else jnp.asarray(d, dtype=jnp.float64)
+        return jnp.concatenate([jnp.stack([jnp.asarray(r, jnp.float64), jnp.asarray(p, jnp.float64)]),
+                                d, jnp.asarray(Q, jnp.float64)[None]])
+
+    @staticmethod
+    def split(x: State):
+        """`x -> (r, p, d, Q)`."""
+        return x[0], x[1], x[2:-1], x[-1]
+
+    def state_scale(self) -> State:
+        """Typical magnitudes of the states, used to scale the ODE to O(1)."""
+        return jnp.concatenate(
+            [jnp.array([1e-3, 1e-4]), jnp.full((self.n_branches,), 1e-4), jnp.array([1e-4])]
+        )
+
+    # --- kinematics and electrical elements -----------------------------------
+    def kinematics(self, r: Scalar) -> Kinematics:
+        g = self.geometry
+        R = r + g.r0
+        L = jnp.sqrt(r**2 + g.l0**2)
+        lam1 = L / g.l0
+        lam2 = R / g.r0
+        lam3 = 1.0 / (lam1 * lam2)
+        I = lam1**2 + lam2**2 + lam3**2 - 3.0
+        return Kinematics(R, L, r / L, L - g.l0, lam1, lam2, lam3, g.ha0 * lam3, g.he0 * lam3, I)
+
+    def capacitance(self, r: Scalar) -> Scalar:
+        """$C(r) = 4\\pi N_c \\varepsilon_0 \\varepsilon_r R L / h_a$, eq. (11)."""
+        g, kin = self.geometry, self.kinematics(r)
+        return 4 * jnp.pi * g.n_layers * g.eps0 * self.params.eps_r * kin.R * kin.L / kin.ha
+
+    def series_resistance(self, r: Scalar) -> Scalar:
+        """$R_s(r) = N_c \\rho_s/(2\\pi) \\cdot L/(R h_e)$, eq. (12) with SPEC's labels."""
+        g, kin = self.geometry, self.kinematics(r)
+        return g.n_layers * self.params.rho_s / (2 * jnp.pi) * kin.L / (kin.R * kin.he)
+
+    def parallel_resistance(self, r: Scalar) -> Scalar:
+        """$R_p(r) = N_c \\rho_p/(4\\pi) \\cdot h_a/(R L)$, eq. (13) with SPEC's labels."""
+        g, kin = self.geometry, self.kinematics(r)
+        return g.n_layers * self.params.rho_p / (4 * jnp.pi) * kin.ha / (kin.R * kin.L)
+
+    def equivalent_resistance(self, r: Scalar) -> Scalar:
+        """$R_e = R_s R_p / (R_s + R_p)$."""
+        Rs, Rp = self.series_resistance(r), self.parallel_resistance(r)
+        return Rs * Rp / (Rs + Rp)
+
+    def surface(self, r: Scalar) -> Scalar:
+        """Pressure area $S(r) = 4\\pi (R + r_0) L$."""
+        kin = self.kinematics(r)
+        return 4 * jnp.pi * (kin.R + self.geometry.r0) * kin.L
+
+    # --- energy -----------------------------------------------------------------
+    def strain_energy_density(self, r: Scalar) -> Scalar:
+        """Yeoh $W = C_1 I + C_2 I^2 + C_3 I^3$, eq. (2)."""
+        I = self.kinematics(r).I
+        p = self.params
+        return p.C1 * I + p.C2 * I**2 + p.C3 * I**3
+
+    def elastic_energy(self, r: Scalar) -> Scalar:
+        """$H_{mr}(r) = K_1 l^2 + V_{ol} W(r)$."""
+        return self.params.K1 * self.kinematics(r).l ** 2 + self.geometry.volume * self.strain_energy_density(r)
+
+    def hamiltonian(self, x: State) -> Scalar:
+        """$H = K_1 l^2 + V_{ol} W + \\tfrac12\\sum k_j d_j^2 + p^2/(2m) + Q^2/(2C(r))$, eq. (16)."""
+        r, p, d, Q = self.split(x)
+        return (
+            self.elastic_energy(r)
+            + 0.5 * jnp.sum(self.params.k * d**2)
+            + p**2 / (2 * self.geometry.m)
+            + Q**2 / (2 * self.capacitance(r))
+        )
+
+    def grad_hamiltonian(self, x: State) -> State:
+        """$\\nabla H$ by autodiff."""
+        return jax.grad(self.hamiltonian)(x)
+
+    # --- port-Hamiltonian structure, eq. (20) ---------------------------------
+    def interconnection(self) -> Float[Array, "state state"]:
+        """$J$ (constant, skew-symmetric)."""
+        n, N = self.n_branches, self.n_state
+        J = jnp.zeros((N, N))
+        J = J.at[0, 1].set(1.0).at[1, 0].set(-1.0)
+        J = J.at[1, 2 : 2 + n].set(-1.0).at[2 : 2 + n, 1].set(1.0)
+        return J
+
+    def dissipation_matrix(self, x: State) -> Float[Array, "state state"]:
+        """$R(x) = \\mathrm{diag}(0, \\eta_0, 1/\\eta_j, 1/R_e(r)) \\succeq 0$."""
+        r = x[0]
+        diag = jnp.concatenate(
+            [jnp.zeros(1), self.params.eta0[None], 1.0 / self.params.eta,
+             (1.0 / self.equivalent_resistance(r))[None]]
+        )
+        return jnp.diag(diag)
+
+    def input_pressure(self, x: State) -> State:
+        """$g_P(x) = [0, S(r), 0, 0]^T$."""
+        return jnp.zeros(self.n_state).at[1].set(self.surface(x[0]))
+
+    def input_voltage(self, x: State) -> State:
+        """$g_u(x) = [0, 0, 0, 1/R_s(r)]^T$."""
+        return jnp.zeros(self.n_state).at[-1].set(1.0 / self.series_resistance(x[0]))
+
+    def vector_field(self, x: State, pressure: Scalar, voltage: Scalar) -> State:
+        """$\dot x = (J - R(x))\nabla H + g_P(x) P + g_u(x) u$, eq. (20).
+
+        $\nabla H$ comes from autodiff; the products with the sparse $J$, $R$, $g$ are
+        written out (`structure_vector_field` forms the matrices, and the tests check
+        that both agree).
+        """
+        dH = self.grad_hamiltonian(x)
+        r = x[0]
+        pr, n = self.params, self.n_branches
+        d_p, d_d = dH[1], dH[2 : 2 + n]
+        r_dot = d_p
+        p_dot = -dH[0] - pr.eta0 * d_p - jnp.sum(d_d) + self.surface(r) * pressure
+        d_dot = d_p - d_d / pr.eta
+        Q_dot = -dH[-1] / self.equivalent_resistance(r) + voltage / self.series_resistance(r)
+        return jnp.concatenate([jnp.stack([r_dot, p_dot]), d_dot, Q_dot[None]])
+
+    def structure_vector_field(self, x: State, pressure: Scalar, voltage: Scalar) -> State:
+        """The same vector field from the matrices: $(J - R)\nabla H + g_P P + g_u u$."""
+        dH = self.grad_hamiltonian(x)
+        return (
+            (self.interconnection() - self.dissipation_matrix(x)) @ dH
+            + self.input_pressure(x) * pressure
+            + self.input_voltage(x) * voltage
+        )
+
+    # --- outputs ----------------------------------------------------------------
+    def radius(self, x: State) -> Scalar:
+        """Measured radius $R = r + r_0$ (laser)."""
+        return x[0] + self.geometry.r0
+
+    def electrode_voltage(self, x: State) -> Scalar:
+        """Voltage across the capacitance, $Q/C(r)$."""
+        return x[-1] / self.capacitance(x[0])
+
+    def current(self, x: State, voltage: Scalar) -> Scalar:
+        """Amplifier current $i = (u - Q/C)/R_s$."""
+        return (voltage - self.electrode_voltage(x)) / self.series_resistance(x[0])
+
+    def passive_outputs(self, x: State):
+        """$(y_P, y_u) = (g_P^T \\nabla H, g_u^T \\nabla H)$."""
+        dH = self.grad_hamiltonian(x)
+        return self.input_pressure(x) @ dH, self.input_voltage(x) @ dH
+
+    def dissipated_power(self, x: State) -> Scalar:
+        """$\\nabla H^T R(x) \\nabla H \\ge 0$."""
+        dH = self.grad_hamiltonian(x)
+        return dH @ self.dissipation_matrix(x) @ dH
+
+    def electric_field(self, x: State) -> Scalar:
+        """Field across one active layer, $(Q/C)/h_a$ [V/m]."""
+        return self.electrode_voltage(x) / self.kinematics(x[0]).ha
+
+
+DEFAULT_TUBE = Tube()

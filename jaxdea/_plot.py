@@ -1,0 +1,48 @@
+"""Figures (PNG) for records and runs. matplotlib is imported lazily, with the Agg backend."""
+
+from __future__ import annotations
+
+import os
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_record(record, path: str, title: str | None = None, *, overwrite: bool = False) -> None:
+    """Radius, voltage (and current, when present) against time."""
+    from ._params import write_text  # noqa: F401  (same refusal rule as every writer)
+
+    if os.path.exists(path) and not overwrite:
+        from ._errors import OverwriteError
+
+        raise OverwriteError(f"{path} exists; refusing to overwrite it (use --force)")
+    plt = _plt()
+    has_current = record.has("current_A")
+    rows = 3 if has_current else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.3 * rows), sharex=True)
+    t = record.time
+    ax = axes[0]
+    ax.plot(t, record.radius * 100, label="radius")
+    if record.has("reference_m"):
+        ax.plot(t, record["reference_m"] * 100, "k--", lw=1, label="reference")
+        ax.legend(loc="best")
+    ax.set_ylabel("radius R [cm]")
+    axes[1].plot(t, record.voltage / 1e3, color="C1")
+    axes[1].set_ylabel("voltage u [kV]")
+    if has_current:
+        axes[2].plot(t, record.current * 1e6, color="C2")
+        axes[2].set_ylabel("current i [µA]")
+    axes[-1].set_xlabel("time t [s]")
+    for a in axes:
+        a.grid(alpha=0.3)
+    if title:
+        axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

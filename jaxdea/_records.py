@@ -1,0 +1,213 @@
+"""Experiment records (SPEC §7): a CSV file that any rig can export and any tool read.
+
+```
+# jaxdea-record: 1
+# campaign: theta2-step
+# sample_rate_hz: 1000
+time_s,pressure_Pa,voltage_V,radius_m,current_A
+0.000,14323.1,0.0,0.0185000,0.0
+```
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+from ._errors import RecordError
+from ._params import write_text
+
+REQUIRED = ("time_s", "pressure_Pa", "voltage_V", "radius_m")
+OPTIONAL = ("current_A", "reference_m", "command_V")
+
+
+@dataclasses.dataclass
+class Record:
+    """One experiment: `metadata` (str -> str) and `columns` (name -> 1-d float array),
+    in file order. Required columns: time_s, pressure_Pa, voltage_V, radius_m."""
+
+    columns: dict[str, np.ndarray]
+    metadata: dict[str, str] = dataclasses.field(default_factory=dict)
+    path: str | None = None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.columns[name]
+        except KeyError:
+            raise RecordError(f"{self.path or 'record'}: has no column {name!r} "
+                              f"(columns: {', '.join(self.columns)})") from None
+
+    @property
+    def time(self) -> np.ndarray:
+        return self["time_s"]
+
+    @property
+    def pressure(self) -> np.ndarray:
+        return self["pressure_Pa"]
+
+    @property
+    def voltage(self) -> np.ndarray:
+        return self["voltage_V"]
+
+    @property
+    def radius(self) -> np.ndarray:
+        return self["radius_m"]
+
+    @property
+    def current(self) -> np.ndarray:
+        return self["current_A"]
+
+    def has(self, name: str) -> bool:
+        return name in self.columns
+
+
+def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: int = 1) -> None:
+    missing = [c for c in REQUIRED if c not in columns]
+    if missing:
+        raise RecordError(f"{where}: line {max(first_data_line - 1, 1)}: missing required column(s) "
+                          f"{', '.join(missing)} (required: {', '.join(REQUIRED)})")
+    n = len(columns["time_s"])
+    if n < 2:
+        raise RecordError(f"{where}: needs at least two samples, has {n}")
+    for name, values in columns.items():
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            i = int(bad[0])
+            raise RecordError(f"{where}: line {first_data_line + i}: {name} = {values[i]} is not finite")
+    t = columns["time_s"]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise RecordError(f"{where}: line {first_data_line + i}: time_s = {t[i]!r} does not increase "
+                          f"(previous {t[i - 1]!r}); time must be strictly increasing")
+    R = columns["radius_m"]
+    i = int(np.argmax(np.abs(R - 0.0145)))
+    if not (1e-3 < R[i] < 0.1):
+        hint = " (a radius of 1.85 means someone wrote cm)" if 0.1 <= abs(R[i]) < 100 else ""
+        raise RecordError(f"{where}: line {first_data_line + i}: radius_m = {R[i]!r} is not a plausible "
+                          f"radius in metres (expected 0.001–0.1 m){hint}; convert, or read with "
+                          "units={'radius_m': 'cm'}")
+    u = columns["voltage_V"]
+    vmax = float(np.max(np.abs(u)))
+    if 0 < vmax <= 20:
+        i = int(np.argmax(np.abs(u)))
+        raise RecordError(f"{where}: line {first_data_line + i}: voltage_V peaks at {u[i]!r} V, which looks "
+                          "like kV (a DEA runs at kilovolts); read with units={'voltage_V': 'kV'}")
+    P = columns["pressure_Pa"]
+    pmax = float(np.max(np.abs(P)))
+    if 0 < pmax <= 500:
+        i = int(np.argmax(np.abs(P)))
+        raise RecordError(f"{where}: line {first_data_line + i}: pressure_Pa peaks at {P[i]!r} Pa, which "
+                          "looks like mmHg or kPa; read with units={'pressure_Pa': 'mmHg'}")
+
+
+def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
+                units: Mapping[str, str] | None = None) -> Record:
+    """Read and validate a record.
+
+    **Arguments:**
+
+    - `path`: the CSV file.
+    - `sep`, `decimal`: for lab exports with `;` separators and decimal commas.
+    - `units`: explicit units of columns whose values are not SI, e.g.
+      `{"radius_m": "mm", "voltage_V": "kV"}` (values are converted to SI).
+
+    Raises `RecordError` naming the file, the line and the problem.
+    """
+    from . import units as _units
+
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        raise RecordError(f"{path}: no such record") from None
+    except UnicodeDecodeError as e:
+        raise RecordError(f"{path}: not a text file ({e.reason})") from None
+    metadata: dict[str, str] = {}
+    header_line = None
+    for i, line in enumerate(lines, start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            body = stripped[1:].strip()
+            if ":" not in body:
+                raise RecordError(f"{path}: line {i}: metadata must be '# key: value', got {line!r}")
+            key, value = body.split(":", 1)
+            metadata[key.strip()] = value.strip()
+            continue
+        header_line = i
+        break
+    if header_line is None:
+        raise RecordError(f"{path}: no header line (expected e.g. {','.join(REQUIRED)})")
+    names = [c.strip() for c in lines[header_line - 1].split(sep)]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")
+    rows = []
+    for i in range(header_line, len(lines)):
+        line = lines[i]
+        if not line.strip():
+            continue
+        cells = line.split(sep)
+        if len(cells) != len(names):
+            raise RecordError(f"{path}: line {i + 1}: {len(cells)} values for {len(names)} columns")
+        row = []
+        for name, cell in zip(names, cells):
+            text = cell.strip()
+            if decimal != ".":
+                text = text.replace(decimal, ".")
+            try:
+                row.append(float(text))
+            except ValueError:
+                raise RecordError(f"{path}: line {i + 1}: {name} = {cell.strip()!r} is not a number") from None
+        rows.append((i + 1, row))
+    data = np.array([r for _, r in rows], dtype=float).reshape(len(rows), len(names))
+    columns = {name: data[:, j].copy() for j, name in enumerate(names)}
+    for name, unit in (units or {}).items():
+        if name not in columns:
+            raise RecordError(f"{path}: units given for {name!r}, which is not a column")
+        dim = {"time_s": "time", "pressure_Pa": "pressure", "voltage_V": "voltage", "command_V": "voltage",
+               "radius_m": "length", "reference_m": "length", "current_A": "current"}.get(name)
+        factor = _units.parse(f"1{unit}", dim)
+        columns[name] = columns[name] * factor
+    first = rows[0][0] if rows else header_line + 1
+    _validate(columns, path, first)
+    return Record(columns=columns, metadata=metadata, path=path)
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x)) if math.isfinite(x) else str(x)
+
+
+def write_record(path: str | os.PathLike, record: Record, *, overwrite: bool = False) -> None:
+    """Write a record in the SPEC §7 format (full float precision: reading it back
+    gives the same numbers). Refuses to replace an existing file unless `overwrite`."""
+    path = os.fspath(path)
+    _validate(record.columns, path)
+    meta = {"jaxdea-record": "1", **record.metadata}
+    out = [f"# {k}: {v}" for k, v in meta.items()]
+    names = list(record.columns)
+    out.append(",".join(names))
+    cols = [np.asarray(record.columns[n], dtype=float) for n in names]
+    for j in range(len(cols[0])):
+        out.append(",".join(_fmt(c[j]) for c in cols))
+    write_text(path, "\n".join(out) + "\n", overwrite=overwrite)
+
+
+def record_from_trajectory(traj, metadata: Mapping[str, str] | None = None, **extra) -> Record:
+    """A record (time, pressure, voltage, radius, current) from a `Trajectory`."""
+    columns = {
+        "time_s": np.asarray(traj.ts),
+        "pressure_Pa": np.asarray(traj.pressure),
+        "voltage_V": np.asarray(traj.voltage),
+        "radius_m": np.asarray(traj.radius),
+        "current_A": np.asarray(traj.current),
+    }
+    columns.update({k: np.asarray(v) for k, v in extra.items()})
+    return Record(columns=columns, metadata=dict(metadata or {}))

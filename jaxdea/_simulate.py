@@ -1,0 +1,265 @@
+"""Simulation of the open-loop tube with diffrax.
+
+Numerics (measured, see `tests/test_accuracy.py` and `benchmarks/bench_simulate.py`):
+
+- States are scaled to O(1) (`Tube.state_scale`): $r$ in mm, $p$ in 1e-4 kg·m/s,
+  $d_j$ in 0.1 mm, $Q$ in 0.1 mC; tolerances apply to the scaled states.
+- The system is stiff (0.67 ms creep branch, $\\eta_0/m \\approx$ 4000 1/s, 9 ms RC,
+  4 s creep): an L-stable ESDIRK. The default is `Kvaerno3` with a PID step-size
+  controller at rtol = atol = 1e-7 (scaled); SPEC §8 found Kvaerno5 rejecting half of
+  its steps on this problem, a higher order is not faster here.
+- The integrator is made to stop at every kink of the inputs (`breakpoints`), e.g. the
+  start and end of the 20 ms voltage ramp.
+- For batches (vmap over many tubes) adaptive steps run in lock-step until the
+  slowest member finishes; `SolverOptions(dt=...)` gives fixed steps instead, whose
+  cost does not depend on the members.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+from ._errors import SimulationError
+from ._inputs import AbstractInput, as_input
+from ._model import Tube
+from ._statics import equilibrium
+
+_SOLVERS = {
+    "kvaerno3": diffrax.Kvaerno3,
+    "kvaerno4": diffrax.Kvaerno4,
+    "kvaerno5": diffrax.Kvaerno5,
+    "implicit_euler": diffrax.ImplicitEuler,
+}
+_ENERGY_SCALE = 1e-2  # J
+
+
+class SolverOptions(eqx.Module):
+    """How to integrate.
+
+    **Arguments:**
+
+    - `method`: one of `"kvaerno3"` (default), `"kvaerno4"`, `"kvaerno5"`, `"implicit_euler"`.
+    - `rtol`, `atol`: tolerances of the PID step-size controller on the scaled states.
+    - `dt`: if given, fixed steps of this size [s] instead of adaptive ones.
+    - `max_steps`: the most steps before the solve fails with `SimulationError`.
+    - `adjoint`: `"recursive"` (reverse mode, `jax.grad`) or `"forward"`
+      (forward mode, `jax.jacfwd`, e.g. for Levenberg–Marquardt).
+    """
+
+    method: str = eqx.field(static=True, default="kvaerno3")
+    rtol: float = eqx.field(static=True, default=1e-7)
+    atol: float = eqx.field(static=True, default=1e-7)
+    dt: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=100_000)
+    adjoint: str = eqx.field(static=True, default="recursive")
+
+    def __check_init__(self):
+        if self.method not in _SOLVERS:
+            raise ValueError(f"unknown solver method {self.method!r}; choose from {sorted(_SOLVERS)}")
+        if self.adjoint not in ("recursive", "forward"):
+            raise ValueError(f"adjoint must be 'recursive' or 'forward', got {self.adjoint!r}")
+        if self.dt is not None and not self.dt > 0:
+            raise ValueError(f"fixed step dt = {self.dt} s must be > 0")
+        if not (self.rtol > 0 and self.atol > 0):
+            raise ValueError(f"tolerances must be > 0, got rtol={self.rtol}, atol={self.atol}")
+
+    def controller(self, t0, t1, n_fixed, breakpoints):
+        if self.dt is not None:
+            # fixed steps on the grid t0 + k dt (choose dt so that it divides the
+            # inputs' breakpoints, e.g. 1 ms for a 20 ms ramp or a 1 kHz record)
+            return diffrax.StepTo(ts=jnp.linspace(t0, t1, n_fixed + 1))
+        base = diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+        if breakpoints.shape[0] == 0:
+            return base
+        return diffrax.ClipStepSizeController(base, step_ts=breakpoints)
+
+    def solver(self):
+        cls = _SOLVERS[self.method]
+        if self.dt is None:
+            return cls()
+        # fixed steps: the Newton iteration needs its own tolerances
+        root = optx.Newton(rtol=self.rtol, atol=self.atol, norm=optx.rms_norm)
+        return cls(root_finder=root, root_find_max_steps=20)
+
+    def diffrax_adjoint(self):
+        if self.adjoint == "forward":
+            return diffrax.ForwardMode()
+        return diffrax.RecursiveCheckpointAdjoint()
+
+
+class Trajectory(eqx.Module):
+    """A simulated run, sampled at `ts`.
+
+    `states[i]` is $x(t_i)$; `radius` is $R = r + r_0$, `current` the amplifier
+    current, `pressure`/`voltage` the inputs, `hamiltonian` $H(x(t_i))$. With
+    `energy=True` the run also carries the energy supplied through the pressure port
+    (`work_pressure`) and the voltage port (`work_voltage`) and the energy dissipated
+    (`dissipated`), integrated from `ts[0]`.
+    """
+
+    ts: Float[Array, " times"]
+    states: Float[Array, "times state"]
+    radius: Float[Array, " times"]
+    current: Float[Array, " times"]
+    pressure: Float[Array, " times"]
+    voltage: Float[Array, " times"]
+    hamiltonian: Float[Array, " times"]
+    num_steps: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    work_pressure: Float[Array, " times"] | None = None
+    work_voltage: Float[Array, " times"] | None = None
+    dissipated: Float[Array, " times"] | None = None
+
+
+def _energy_rates(tube: Tube, x, P, u):
+    yP, yu = tube.passive_outputs(x)
+    return jnp.stack([yP * P, yu * u, tube.dissipated_power(x)])
+
+
+def simulate(
+    tube: Tube,
+    pressure: AbstractInput | float,
+    voltage: AbstractInput | float,
+    ts,
+    x0=None,
+    *,
+    options: SolverOptions = SolverOptions(),
+    energy: bool = False,
+) -> Trajectory:
+    """Integrate the tube from `ts[0]` to `ts[-1]` and save at `ts`.
+
+    **Arguments:**
+
+    - `tube`: the `Tube` (parameters and geometry).
+    - `pressure`, `voltage`: inputs (`AbstractInput`s or numbers) in Pa and V.
+    - `ts`: increasing save times [s].
+    - `x0`: initial state; default the equilibrium at the inputs' values at `ts[0]`.
+    - `options`: `SolverOptions`.
+    - `energy`: also integrate the port works and the dissipation (energy balance).
+
+    **Returns:** a `Trajectory`. Raises `SimulationError` if the solver fails (out of
+    steps, non-finite states); under `jax.jit`/`vmap` the same check is an
+    `eqx.error_if`.
+    """
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("jaxdea needs float64: jax_enable_x64 was switched off after importing "
+                           "jaxdea; call jax.config.update('jax_enable_x64', True)")
+    pressure, voltage = as_input(pressure), as_input(voltage)
+    ts = jnp.asarray(ts, jnp.float64)
+    _check_ts(ts)
+    if x0 is not None:
+        x0 = jnp.asarray(x0, jnp.float64)
+        if x0.shape != (tube.n_state,):
+            raise ValueError(f"x0 has shape {x0.shape}, but this tube has {tube.n_state} states "
+                             f"[r, p, d_1..d_{tube.n_branches}, Q]")
+    n_fixed = None
+    if options.dt is not None:
+        if isinstance(ts, jax.core.Tracer):
+            raise ValueError("fixed-step simulation needs concrete save times ts (close over them "
+                             "instead of passing them through jit)")
+        span = float(ts[-1] - ts[0])
+        n_fixed = max(1, int(np.ceil(span / options.dt - 1e-9)))
+        if n_fixed + 1 > options.max_steps:
+            raise SimulationError(f"fixed step dt={options.dt} s over {span} s needs {n_fixed} steps, "
+                                  f"more than max_steps={options.max_steps}")
+    traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
+    return _check_result(traj, result, options)
+
+
+def _check_ts(ts):
+    if ts.ndim != 1 or ts.shape[0] < 2:
+        raise ValueError(f"ts must be a 1-d array of at least two save times, got shape {ts.shape}")
+    if not isinstance(ts, jax.core.Tracer):
+        t = np.asarray(ts)
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError("ts must be finite and strictly increasing")
+
+
+@eqx.filter_jit
+def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+    if x0 is None:
+        x0 = equilibrium(tube, pressure(ts[0]), voltage(ts[0]))
+    scale = tube.state_scale()
+    n = tube.n_state
+
+    def rhs(t, z, args):
+        x = z[:n] * scale
+        P, u = pressure(t), voltage(t)
+        dz = tube.vector_field(x, P, u) / scale
+        if energy:
+            dz = jnp.concatenate([dz, _energy_rates(tube, x, P, u) / _ENERGY_SCALE])
+        return dz
+
+    z0 = x0 / scale
+    if energy:
+        z0 = jnp.concatenate([z0, jnp.zeros(3)])
+    breakpoints = jnp.concatenate([pressure.breakpoints(), voltage.breakpoints()])
+    breakpoints = jnp.sort(breakpoints)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(rhs),
+        options.solver(),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=z0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=options.controller(ts[0], ts[-1], n_fixed, breakpoints),
+        adjoint=options.diffrax_adjoint(),
+        max_steps=options.max_steps,
+        throw=False,
+    )
+    zs = sol.ys
+    xs = zs[:, :n] * scale
+    Ps = jax.vmap(pressure)(ts)
+    us = jax.vmap(voltage)(ts)
+    extra = {}
+    if energy:
+        W = zs[:, n:] * _ENERGY_SCALE
+        extra = dict(work_pressure=W[:, 0], work_voltage=W[:, 1], dissipated=W[:, 2])
+    traj = Trajectory(
+        ts=ts,
+        states=xs,
+        radius=jax.vmap(tube.radius)(xs),
+        current=jax.vmap(tube.current)(xs, us),
+        pressure=Ps,
+        voltage=us,
+        hamiltonian=jax.vmap(tube.hamiltonian)(xs),
+        num_steps=sol.stats["num_steps"],
+        num_rejected=sol.stats["num_rejected_steps"],
+        **extra,
+    )
+    return traj, sol.result
+
+
+def _failure_message(options, code=None) -> str:
+    what = {
+        None: "failed",
+    }.get(code, f"failed ({code})")
+    return (
+        f"jaxdea.simulate: the ODE solver {what}. Allowed: max_steps={options.max_steps}, "
+        f"method={options.method}, rtol={options.rtol}, atol={options.atol}, dt={options.dt}. "
+        "Raise max_steps, loosen the tolerances, or check the inputs (a voltage beyond "
+        "pull-in drives the tube unstable)."
+    )
+
+
+def _check_result(traj: Trajectory, result, options) -> Trajectory:
+    ok = result == diffrax.RESULTS.successful
+    finite = jnp.all(jnp.isfinite(traj.states))
+    if not isinstance(finite, jax.core.Tracer) and not isinstance(ok, jax.core.Tracer):
+        if not bool(ok):
+            raise SimulationError(_failure_message(options, diffrax.RESULTS[result]))
+        if not bool(finite):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(np.asarray(traj.states)), axis=1))[0])
+            raise SimulationError(
+                f"jaxdea.simulate: the state became non-finite at t = {float(traj.ts[bad]):.6g} s "
+                f"(save index {bad}); " + _failure_message(options))
+        return traj
+    states = eqx.error_if(traj.states, ~(ok & finite), _failure_message(options))
+    return eqx.tree_at(lambda t: t.states, traj, states)

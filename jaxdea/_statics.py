@@ -1,0 +1,177 @@
+"""Static equilibria of the tube: given (P, u), given (P, Q), the pre-stretch pressure,
+the static voltage–radius curve and the voltage-controlled pull-in point.
+
+At an equilibrium $p = 0$, $d_j = 0$ and the charge is set by the circuit, so every
+equilibrium reduces to one scalar force balance in $r$. We bracket its first root on
+the loading branch (the one reached from $r = 0$ by a quasi-static increase of the
+load) on a grid, refine it by Newton, and differentiate it by the implicit function
+theorem. Everything is jit/vmap/grad-friendly; outside jit a missing root raises
+`StaticsError`, inside jit `eqx.error_if` does.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._errors import StaticsError
+from ._model import Tube
+
+_GRID = 1024
+_NEWTON = 30
+
+
+def _r_range(tube: Tube):
+    r0 = tube.geometry.r0
+    return -0.3 * r0, 1.5 * r0
+
+
+def _is_concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+
+
+def _first_root(f, lo, hi, what: str):
+    """First root of `f` on [lo, hi] where it changes sign from + to -.
+
+    `f(r)` is the net outward force: positive below the equilibrium, negative above.
+    Returns the root with implicit-function gradients; NaN and an error if none.
+    """
+    grid = jnp.linspace(lo, hi, _GRID)
+    vals = jax.vmap(f)(jax.lax.stop_gradient(grid))
+    vals = jax.lax.stop_gradient(vals)
+    change = (vals[:-1] > 0) & (vals[1:] <= 0)
+    found = jnp.any(change)
+    i = jnp.argmax(change)
+    a, b = grid[i], grid[i + 1]
+    fa = vals[i]
+
+    def body(state):
+        a, b, fa, x = state
+        fx, dfx = jax.value_and_grad(f)(x)
+        # shrink the bracket [a, b] around the sign change, then take Newton's step
+        # if it stays inside, else bisect
+        same = jnp.sign(fx) == jnp.sign(fa)
+        a, fa, b = jnp.where(same, x, a), jnp.where(same, fx, fa), jnp.where(same, b, x)
+        newton = x - fx / dfx
+        inside = (newton >= jnp.minimum(a, b)) & (newton <= jnp.maximum(a, b)) & jnp.isfinite(newton)
+        x = jnp.where(fx == 0, x, jnp.where(inside, newton, 0.5 * (a + b)))
+        return a, b, fa, x
+
+    init = jax.lax.stop_gradient((a, b, fa, 0.5 * (a + b)))
+    _, _, _, x = jax.lax.fori_loop(0, _NEWTON, lambda _, s: jax.lax.stop_gradient(body(s)), init)
+    # one implicit-function step carries the derivative: dr/dθ = -(∂f/∂θ)/(∂f/∂r)
+    dfdr = jax.lax.stop_gradient(jax.grad(f)(x))
+    root = x - (f(x) - jax.lax.stop_gradient(f(x))) / dfdr
+    root = jnp.where(found, root, jnp.nan)
+    if _is_concrete(root):
+        if not bool(found):
+            raise StaticsError(f"no {what}: the force balance has no root for r in "
+                               f"[{float(lo)*1e3:.2f}, {float(hi)*1e3:.2f}] mm")
+        return root
+    return eqx.error_if(root, ~found, f"jaxdea: no {what} (force balance has no root)")
+
+
+def _net_force_voltage(tube: Tube, pressure, voltage):
+    def f(r):
+        Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
+        v = voltage * Rp / (Rs + Rp)
+        return (tube.surface(r) * pressure + 0.5 * v**2 * jax.grad(tube.capacitance)(r)
+                - jax.grad(tube.elastic_energy)(r))
+    return f
+
+
+def _net_force_charge(tube: Tube, pressure, charge):
+    def f(r):
+        return tube.surface(r) * pressure - jax.grad(
+            lambda s: tube.elastic_energy(s) + charge**2 / (2 * tube.capacitance(s)))(r)
+    return f
+
+
+def equilibrium(tube: Tube, pressure, voltage=0.0):
+    """The equilibrium state for constant pressure $P$ [Pa] and voltage $u$ [V].
+
+    $p = 0$, $d_j = 0$, $Q = C(r)\\, u R_p/(R_s + R_p)$ and $r$ the first root of the
+    force balance on the loading branch. Raises `StaticsError` if there is none
+    (e.g. $u$ beyond the pull-in voltage at that pressure).
+    """
+    pressure = jnp.asarray(pressure, jnp.float64)
+    voltage = jnp.asarray(voltage, jnp.float64)
+    lo, hi = _r_range(tube)
+    r = _first_root(_net_force_voltage(tube, pressure, voltage), lo, hi,
+                    f"equilibrium at P={_fmt(pressure, 'Pa')}, u={_fmt(voltage, 'V')}")
+    Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
+    Q = tube.capacitance(r) * voltage * Rp / (Rs + Rp)
+    return tube.state(r, 0.0, None, Q)
+
+
+def equilibrium_charge(tube: Tube, pressure, charge):
+    """The equilibrium for constant pressure $P$ [Pa] and a fixed charge $Q$ [C]
+    (an open-circuit, charge-controlled tube)."""
+    pressure = jnp.asarray(pressure, jnp.float64)
+    charge = jnp.asarray(charge, jnp.float64)
+    lo, hi = _r_range(tube)
+    r = _first_root(_net_force_charge(tube, pressure, charge), lo, hi,
+                    f"equilibrium at P={_fmt(pressure, 'Pa')}, Q={_fmt(charge, 'C')}")
+    return tube.state(r, 0.0, None, charge)
+
+
+def prestretch_pressure(tube: Tube, radius):
+    """Pressure [Pa] that holds the tube at radius $R$ [m] with $u = 0$:
+    $P = \\partial_r H_{mr}(r) / S(r)$."""
+    r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+    return jax.grad(tube.elastic_energy)(r) / tube.surface(r)
+
+
+def static_voltage(tube: Tube, pressure, radius):
+    """The constant voltage [V] that holds radius $R$ [m] at pressure $P$ [Pa]
+    (NaN where no voltage can: below the pressure-only equilibrium)."""
+    r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+    excess = jax.grad(tube.elastic_energy)(r) - tube.surface(r) * pressure
+    v2 = 2 * excess / jax.grad(tube.capacitance)(r)
+    Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
+    return jnp.where(v2 >= 0, jnp.sqrt(jnp.where(v2 >= 0, v2, 0.0)), jnp.nan) * (Rs + Rp) / Rp
+
+
+class StaticCurve(NamedTuple):
+    radius: jax.Array  # [m]
+    voltage: jax.Array  # [V]
+
+
+def static_curve(tube: Tube, pressure, num: int = 400, radius_max=None) -> StaticCurve:
+    """The static voltage–radius curve at pressure $P$, from the $u = 0$ equilibrium
+    up to `radius_max` (default: 1.5 r0 beyond r0)."""
+    r_start = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
+    r_end = tube.geometry.r0 * 2.5 if radius_max is None else radius_max
+    R = jnp.linspace(r_start, r_end, num)
+    return StaticCurve(R, jax.vmap(lambda s: static_voltage(tube, pressure, s))(R))
+
+
+class PullIn(NamedTuple):
+    radius: jax.Array  # [m]
+    voltage: jax.Array  # [V]
+
+
+def pull_in(tube: Tube, pressure) -> PullIn:
+    """Voltage-controlled pull-in (electromechanical instability) at pressure $P$:
+    the first maximum of the static voltage–radius curve, where $du/dR = 0$."""
+    pressure = jnp.asarray(pressure, jnp.float64)
+    R0 = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
+    u = lambda R: static_voltage(tube, pressure, R)  # noqa: E731
+    du = jax.grad(u)
+    lo = R0 + 1e-6
+    hi = tube.geometry.r0 * 2.5
+    # first maximum: du/dR goes from + to -
+    R = _first_root(lambda r: du(r + tube.geometry.r0), lo - tube.geometry.r0,
+                    hi - tube.geometry.r0, f"pull-in point at P={_fmt(pressure, 'Pa')}")
+    R = R + tube.geometry.r0
+    return PullIn(R, u(R))
+
+
+def _fmt(x, unit):
+    if _is_concrete(x):
+        return f"{float(np.asarray(x)):.6g}{unit}"
+    return f"<traced>{unit}"

@@ -1,0 +1,202 @@
+"""The `jaxdea` command line. Every value takes a unit (`107.4mmHg`, `5kV`, `1.95cm`,
+`20ms`, `10s`, `1kHz`); every `--out` refuses to overwrite unless `--force`."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from . import units
+from ._errors import JaxdeaError
+
+EPILOG_MAIN = """\
+examples:
+  jaxdea simulate --pressure 107.4mmHg --voltage 5kV --rise 20ms --duration 10s --out run.csv
+  jaxdea simulate --inputs run.csv --params tube.json --out replay.csv
+  jaxdea statics --pressure 107.4mmHg
+
+Run 'jaxdea COMMAND --help' for the options of one command.
+"""
+
+
+def _quantity(dimension):
+    def parse(text):
+        try:
+            return units.parse(text, dimension)
+        except units.UnitError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = dimension
+    return parse
+
+
+def _out_paths(out: str, force: bool, suffixes=(".png",)):
+    """The output file and its siblings (PNG...); refuse to overwrite unless forced."""
+    stem, ext = os.path.splitext(out)
+    if ext.lower() != ".csv":
+        raise JaxdeaError(f"--out {out!r} must end in .csv (a record); its figure goes next to it")
+    paths = [out] + [stem + s for s in suffixes]
+    if not force:
+        existing = [p for p in paths if os.path.exists(p)]
+        if existing:
+            raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise JaxdeaError(f"--out {out!r}: folder {parent} does not exist")
+    return paths
+
+
+def _progress(msg: str) -> None:
+    print(f"[jaxdea] {msg}", file=sys.stderr, flush=True)
+
+
+def cmd_simulate(args) -> int:
+    import jax
+    import numpy as np
+
+    from ._inputs import Constant, PiecewiseLinear, RateLimitedStep
+    from ._model import Tube
+    from ._params import TubeParams, load_params
+    from ._plot import plot_record
+    from ._records import read_record, record_from_trajectory, write_record
+    from ._simulate import SolverOptions, simulate
+
+    out, png = _out_paths(args.out, args.force)
+    params = load_params(args.params) if args.params else TubeParams()
+    tube = Tube(params)
+    if args.inputs:
+        rec = read_record(args.inputs)
+        ts = np.asarray(rec.time)
+        pressure = PiecewiseLinear(ts, rec.pressure)
+        voltage = PiecewiseLinear(ts, rec.voltage)
+        source = f"replay of {args.inputs}"
+    else:
+        if args.duration <= 0:
+            raise JaxdeaError(f"--duration {args.duration} s must be > 0")
+        if args.rate <= 0:
+            raise JaxdeaError(f"--rate {args.rate} Hz must be > 0")
+        n = int(round(args.duration * args.rate))
+        ts = np.arange(n + 1) / args.rate
+        pressure = Constant(args.pressure)
+        voltage = RateLimitedStep(args.voltage, args.step_at, args.rise) if args.voltage else Constant(0.0)
+        source = (f"P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')} "
+                  f"step at {args.step_at:g}s with {units.format(args.rise, 'time', 'ms')} rise")
+    options = SolverOptions(method=args.method, rtol=args.rtol, atol=args.rtol)
+    _progress(f"simulating {source} over {ts[-1] - ts[0]:g} s ({len(ts)} samples); "
+              "the first run compiles (~10 s)")
+    t0 = time.perf_counter()
+    traj = simulate(tube, pressure, voltage, ts, options=options)
+    jax.block_until_ready(traj.radius)
+    _progress(f"done in {time.perf_counter() - t0:.1f} s, {int(traj.num_steps)} solver steps "
+              f"({int(traj.num_rejected)} rejected)")
+    C = jax.vmap(tube.capacitance)(traj.states[:, 0])
+    Rs = jax.vmap(tube.series_resistance)(traj.states[:, 0])
+    meta = {
+        "campaign": "simulate",
+        "sample_rate_hz": f"{args.rate:g}" if not args.inputs else rec.metadata.get("sample_rate_hz", ""),
+        "tube": args.params or "table1",
+        "source": source,
+        "solver": f"{args.method} rtol=atol={args.rtol:g}",
+    }
+    record = record_from_trajectory(traj, meta)
+    write_record(out, record, overwrite=args.force)
+    plot_record(record, png, title=source, overwrite=args.force)
+    R = np.asarray(traj.radius)
+    print(f"radius   {units.format(R[0], 'length', 'cm')} -> {units.format(R[-1], 'length', 'cm')} "
+          f"(max {units.format(R.max(), 'length', 'cm')})")
+    print(f"current  peak {units.format(np.abs(np.asarray(traj.current)).max(), 'current', 'uA')}")
+    print(f"C(r)     {float(C.min()) * 1e9:.4g}–{float(C.max()) * 1e9:.4g} nF;  "
+          f"R_s(r) {float(Rs.min()) / 1e3:.4g}–{float(Rs.max()) / 1e3:.4g} kΩ")
+    print(f"wrote    {out}, {png}")
+    return 0
+
+
+def cmd_statics(args) -> int:
+    import numpy as np
+
+    from ._model import Tube
+    from ._params import TubeParams, load_params
+    from ._statics import equilibrium, pull_in
+
+    tube = Tube(load_params(args.params) if args.params else TubeParams())
+    x = equilibrium(tube, args.pressure, args.voltage)
+    R = float(x[0] + tube.geometry.r0)
+    print(f"equilibrium at P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')}: "
+          f"R = {units.format(R, 'length', 'cm')}, C = {float(tube.capacitance(x[0])) * 1e9:.4g} nF")
+    pi = pull_in(tube, args.pressure)
+    print(f"pull-in at P={units.format(args.pressure, 'pressure')}: u = {units.format(pi.voltage, 'voltage')}, "
+          f"R = {units.format(pi.radius, 'length', 'cm')}")
+    del np
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxdea",
+        description="Differentiable simulator, identifier and controller-design bench for the DEA tube.",
+        epilog=EPILOG_MAIN,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"jaxdea {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "simulate",
+        help="simulate the open-loop tube and write a record (CSV) + figure (PNG)",
+        description="Simulate the tube from the u = 0 equilibrium at the given pressure, with a "
+        "rate-limited voltage step (or replay a record's pressure and voltage), and write a record "
+        "sampled at --rate plus a PNG of radius, voltage and current next to it.",
+        epilog="example:\n  jaxdea simulate --pressure 107.4mmHg --voltage 5kV --rise 20ms --duration 10s --out run.csv",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--pressure", type=_quantity("pressure"), default=units.parse("107.4mmHg"),
+                   help="constant pressure (default 107.4mmHg: pre-stretch to R = 1.85 cm)")
+    p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("5kV"),
+                   help="step amplitude (default 5kV)")
+    p.add_argument("--rise", type=_quantity("time"), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
+    p.add_argument("--step-at", type=_quantity("time"), default=0.0, help="start of the step (default 0s)")
+    p.add_argument("--duration", type=_quantity("time"), default=units.parse("10s"), help="length of the run (default 10s)")
+    p.add_argument("--rate", type=_quantity("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
+    p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
+    p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
+    p.add_argument("--method", default="kvaerno3", help="ODE solver (default kvaerno3)")
+    p.add_argument("--rtol", type=float, default=1e-7, help="solver tolerance on the scaled states (default 1e-7)")
+    p.add_argument("--out", required=True, metavar="RUN.csv", help="record to write; the PNG goes next to it")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "statics",
+        help="equilibrium radius and the pull-in point at a pressure",
+        epilog="example:\n  jaxdea statics --pressure 107.4mmHg --voltage 4kV",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--pressure", type=_quantity("pressure"), default=units.parse("107.4mmHg"))
+    p.add_argument("--voltage", type=_quantity("voltage"), default=0.0)
+    p.add_argument("--params", metavar="FILE")
+    p.set_defaults(func=cmd_statics)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return args.func(args)
+    except JaxdeaError as e:
+        print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
