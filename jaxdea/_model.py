@@ -156,7 +156,7 @@ class Tube(eqx.Module):
         return jnp.zeros(self.n_state).at[-1].set(1.0 / self.series_resistance(x[0]))
 
     def vector_field(self, x: State, pressure: Scalar, voltage: Scalar) -> State:
-        """$\dot x = (J - R(x))\nabla H + g_P(x) P + g_u(x) u$, eq. (20).
+        """$\\dot x = (J - R(x))\\nabla H + g_P(x) P + g_u(x) u$, eq. (20).
 
         $\nabla H$ comes from autodiff; the products with the sparse $J$, $R$, $g$ are
         written out (`structure_vector_field` forms the matrices, and the tests check

@@ -17,9 +17,12 @@ Numerics (measured, see `tests/test_accuracy.py` and `benchmarks/bench_simulate.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import diffrax
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -48,8 +51,10 @@ class SolverOptions(eqx.Module):
     - `rtol`, `atol`: tolerances of the PID step-size controller on the scaled states.
     - `dt`: if given, fixed steps of this size [s] instead of adaptive ones.
     - `max_steps`: the most steps before the solve fails with `SimulationError`.
-    - `adjoint`: `"recursive"` (reverse mode, `jax.grad`) or `"forward"`
-      (forward mode, `jax.jacfwd`, e.g. for Levenberg–Marquardt).
+    - `adjoint`: how derivatives are taken. `"reverse"` (default): `jax.grad`/`vjp`
+      work, served by exact forward sensitivities (see `_solve_reverse`); `"forward"`:
+      `jax.jvp`/`jacfwd` (e.g. for Levenberg–Marquardt); `"checkpoint"`: diffrax's
+      own reverse mode through the solver steps, measured 1–3 % off on this model.
     """
 
     method: str = eqx.field(static=True, default="kvaerno3")
@@ -57,13 +62,13 @@ class SolverOptions(eqx.Module):
     atol: float = eqx.field(static=True, default=1e-7)
     dt: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=100_000)
-    adjoint: str = eqx.field(static=True, default="recursive")
+    adjoint: str = eqx.field(static=True, default="reverse")
 
     def __check_init__(self):
         if self.method not in _SOLVERS:
             raise ValueError(f"unknown solver method {self.method!r}; choose from {sorted(_SOLVERS)}")
-        if self.adjoint not in ("recursive", "forward"):
-            raise ValueError(f"adjoint must be 'recursive' or 'forward', got {self.adjoint!r}")
+        if self.adjoint not in ("reverse", "forward", "checkpoint"):
+            raise ValueError(f"adjoint must be 'reverse', 'forward' or 'checkpoint', got {self.adjoint!r}")
         if self.dt is not None and not self.dt > 0:
             raise ValueError(f"fixed step dt = {self.dt} s must be > 0")
         if not (self.rtol > 0 and self.atol > 0):
@@ -88,7 +93,7 @@ class SolverOptions(eqx.Module):
         return cls(root_finder=root, root_find_max_steps=20)
 
     def diffrax_adjoint(self):
-        if self.adjoint == "forward":
+        if self.adjoint in ("forward", "reverse"):
             return diffrax.ForwardMode()
         return diffrax.RecursiveCheckpointAdjoint()
 
@@ -151,7 +156,8 @@ def simulate(
         raise RuntimeError("jaxdea needs float64: jax_enable_x64 was switched off after importing "
                            "jaxdea; call jax.config.update('jax_enable_x64', True)")
     pressure, voltage = as_input(pressure), as_input(voltage)
-    ts = jnp.asarray(ts, jnp.float64)
+    if not isinstance(ts, jax.core.Tracer):
+        ts = np.asarray(ts, dtype=np.float64)
     _check_ts(ts)
     if x0 is not None:
         x0 = jnp.asarray(x0, jnp.float64)
@@ -163,32 +169,53 @@ def simulate(
         if isinstance(ts, jax.core.Tracer):
             raise ValueError("fixed-step simulation needs concrete save times ts (close over them "
                              "instead of passing them through jit)")
-        span = float(ts[-1] - ts[0])
+        ts_np = np.asarray(ts)
+        span = float(ts_np[-1] - ts_np[0])
         n_fixed = max(1, int(np.ceil(span / options.dt - 1e-9)))
         if n_fixed + 1 > options.max_steps:
             raise SimulationError(f"fixed step dt={options.dt} s over {span} s needs {n_fixed} steps, "
                                   f"more than max_steps={options.max_steps}")
+    if x0 is None and not _is_traced((tube, pressure, voltage, ts)):
+        # find the starting equilibrium first, so that a missing one is a StaticsError
+        t0 = jnp.asarray(ts[0])
+        x0, found = _equilibrium_or_nan(tube, pressure(t0), voltage(t0))
+        if not bool(found):
+            equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
     traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
     return _check_result(traj, result, options)
 
 
+def _is_traced(tree) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+@eqx.filter_jit
+def _equilibrium_or_nan(tube, P, u):
+    x = equilibrium(tube, P, u, check=False)
+    return x, jnp.all(jnp.isfinite(x))
+
+
 def _check_ts(ts):
-    if ts.ndim != 1 or ts.shape[0] < 2:
-        raise ValueError(f"ts must be a 1-d array of at least two save times, got shape {ts.shape}")
+    if np.ndim(ts) != 1 or ts.shape[0] < 2:
+        raise ValueError(f"ts must be a 1-d array of at least two save times, got shape {np.shape(ts)}")
     if not isinstance(ts, jax.core.Tracer):
         t = np.asarray(ts)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("ts must be finite and strictly increasing")
 
 
-@eqx.filter_jit
-def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+_MAX_REVERSE_INPUT_SIZE = 256
+
+
+def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+    """The diffrax solve: returns the scaled saved states and (result, steps, rejected)."""
     if x0 is None:
         x0 = equilibrium(tube, pressure(ts[0]), voltage(ts[0]))
     scale = tube.state_scale()
     n = tube.n_state
 
     def rhs(t, z, args):
+        tube, pressure, voltage = args
         x = z[:n] * scale
         P, u = pressure(t), voltage(t)
         dz = tube.vector_field(x, P, u) / scale
@@ -199,8 +226,8 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
     z0 = x0 / scale
     if energy:
         z0 = jnp.concatenate([z0, jnp.zeros(3)])
-    breakpoints = jnp.concatenate([pressure.breakpoints(), voltage.breakpoints()])
-    breakpoints = jnp.sort(breakpoints)
+    breakpoints = jnp.sort(jnp.concatenate([pressure.breakpoints(), voltage.breakpoints()]))
+    breakpoints = jax.lax.stop_gradient(breakpoints)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
         options.solver(),
@@ -208,14 +235,79 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         t1=ts[-1],
         dt0=None,
         y0=z0,
+        args=(tube, pressure, voltage),
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=options.controller(ts[0], ts[-1], n_fixed, breakpoints),
         adjoint=options.diffrax_adjoint(),
         max_steps=options.max_steps,
         throw=False,
     )
-    zs = sol.ys
-    xs = zs[:, :n] * scale
+    info = (sol.result._value, sol.stats["num_steps"], sol.stats["num_rejected_steps"])
+    return sol.ys, info
+
+
+def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+    """`_solve` with a reverse-mode rule computed from forward sensitivities.
+
+    Reverse-mode autodiff through diffrax's implicit Runge–Kutta steps was measured to
+    be off by 1–3 % on this model (diffrax 0.7.2), while forward mode agrees with
+    finite differences to 1e-9. With a few dozen parameters the full forward Jacobian
+    is cheap, so `jax.grad` is served by it: exact, and vmap-able.
+    """
+    dyn, static = eqx.partition((tube, pressure, voltage, x0), eqx.is_inexact_array)
+    # long sampled inputs (a replayed record) are data here: their gradient would
+    # cost one tangent per sample (use adjoint="forward" for it)
+    tube_dyn, p_dyn, v_dyn, x0_dyn = dyn
+    input_size = sum(x.size for x in jax.tree_util.tree_leaves((p_dyn, v_dyn)))
+    if input_size > _MAX_REVERSE_INPUT_SIZE:
+        data = (p_dyn, v_dyn)
+        dyn = (tube_dyn, None, None, x0_dyn)
+    else:
+        data = (None, None)
+    flat, unravel = jax.flatten_util.ravel_pytree(dyn)
+    fwd_options = dataclasses.replace(options, adjoint="forward")
+
+    def run(flat, data, ts, opts):
+        tube_d, p_d, v_d, x0_d = unravel(flat)
+        if p_d is None:
+            p_d, v_d = data
+        tube_c, p_c, v_c, x0_c = eqx.combine((tube_d, p_d, v_d, x0_d), static)
+        return _solve(tube_c, p_c, v_c, ts, x0_c, opts, energy, n_fixed)
+
+    @jax.custom_vjp
+    def ys_of(flat, data, ts):
+        return run(flat, data, ts, fwd_options)
+
+    def fwd(flat, data, ts):
+        ys, info = run(flat, data, ts, fwd_options)
+
+        def tangent(v):
+            return jax.jvp(lambda f: run(f, data, ts, fwd_options)[0], (flat,), (v,))[1]
+
+        jac = jax.vmap(tangent, out_axes=-1)(jnp.eye(flat.size, dtype=flat.dtype))
+        return (ys, info), (jac, data, ts)
+
+    def bwd(res, cotangents):
+        jac, data, ts = res
+        g_ys = cotangents[0]
+        g_flat = jnp.tensordot(g_ys, jac, axes=g_ys.ndim)
+        return g_flat, jax.tree_util.tree_map(jnp.zeros_like, data), jnp.zeros_like(ts)
+
+    ys_of.defvjp(fwd, bwd)
+    return ys_of(flat, data, ts)
+
+
+@eqx.filter_jit
+def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+    ts = jnp.asarray(ts, jnp.float64)
+    if options.adjoint == "reverse":
+        zs, (result, num_steps, num_rejected) = _solve_reverse(
+            tube, pressure, voltage, ts, x0, options, energy, n_fixed)
+    else:
+        zs, (result, num_steps, num_rejected) = _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
+    scale = tube.state_scale()
+    n = tube.n_state
+    xs = zs[:, :n] * scale[None, :]
     Ps = jax.vmap(pressure)(ts)
     us = jax.vmap(voltage)(ts)
     extra = {}
@@ -230,11 +322,11 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         pressure=Ps,
         voltage=us,
         hamiltonian=jax.vmap(tube.hamiltonian)(xs),
-        num_steps=sol.stats["num_steps"],
-        num_rejected=sol.stats["num_rejected_steps"],
+        num_steps=num_steps,
+        num_rejected=num_rejected,
         **extra,
     )
-    return traj, sol.result
+    return traj, result
 
 
 def _failure_message(options, code=None) -> str:
@@ -250,11 +342,11 @@ def _failure_message(options, code=None) -> str:
 
 
 def _check_result(traj: Trajectory, result, options) -> Trajectory:
-    ok = result == diffrax.RESULTS.successful
+    ok = result == diffrax.RESULTS.successful._value
     finite = jnp.all(jnp.isfinite(traj.states))
     if not isinstance(finite, jax.core.Tracer) and not isinstance(ok, jax.core.Tracer):
         if not bool(ok):
-            raise SimulationError(_failure_message(options, diffrax.RESULTS[result]))
+            raise SimulationError(_failure_message(options, diffrax.RESULTS._index_to_message[int(result)]))
         if not bool(finite):
             bad = int(np.flatnonzero(~np.all(np.isfinite(np.asarray(traj.states)), axis=1))[0])
             raise SimulationError(

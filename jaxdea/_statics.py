@@ -34,7 +34,7 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
-def _first_root(f, lo, hi, what: str):
+def _first_root(f, lo, hi, what: str, check: bool = True):
     """First root of `f` on [lo, hi] where it changes sign from + to -.
 
     `f(r)` is the net outward force: positive below the equilibrium, negative above.
@@ -67,6 +67,8 @@ def _first_root(f, lo, hi, what: str):
     dfdr = jax.lax.stop_gradient(jax.grad(f)(x))
     root = x - (f(x) - jax.lax.stop_gradient(f(x))) / dfdr
     root = jnp.where(found, root, jnp.nan)
+    if not check:
+        return root
     if _is_concrete(root):
         if not bool(found):
             raise StaticsError(f"no {what}: the force balance has no root for r in "
@@ -91,18 +93,19 @@ def _net_force_charge(tube: Tube, pressure, charge):
     return f
 
 
-def equilibrium(tube: Tube, pressure, voltage=0.0):
+def equilibrium(tube: Tube, pressure, voltage=0.0, *, check: bool = True):
     """The equilibrium state for constant pressure $P$ [Pa] and voltage $u$ [V].
 
     $p = 0$, $d_j = 0$, $Q = C(r)\\, u R_p/(R_s + R_p)$ and $r$ the first root of the
     force balance on the loading branch. Raises `StaticsError` if there is none
-    (e.g. $u$ beyond the pull-in voltage at that pressure).
+    (e.g. $u$ beyond the pull-in voltage at that pressure); with `check=False` the
+    state is NaN instead.
     """
     pressure = jnp.asarray(pressure, jnp.float64)
     voltage = jnp.asarray(voltage, jnp.float64)
     lo, hi = _r_range(tube)
     r = _first_root(_net_force_voltage(tube, pressure, voltage), lo, hi,
-                    f"equilibrium at P={_fmt(pressure, 'Pa')}, u={_fmt(voltage, 'V')}")
+                    f"equilibrium at P={_fmt(pressure, 'Pa')}, u={_fmt(voltage, 'V')}", check)
     Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
     Q = tube.capacitance(r) * voltage * Rp / (Rs + Rp)
     return tube.state(r, 0.0, None, Q)

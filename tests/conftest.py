@@ -1,0 +1,22 @@
+import random
+
+import jax
+import pytest
+
+import jaxdea  # noqa: F401  (turns on float64)
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture
+def getkey():
+    """A JAX key factory whose seed is printed, so a random failure can be reproduced."""
+    seed = random.randint(0, 2**31 - 1)
+    print(f"getkey seed: {seed}")
+    key = [jax.random.PRNGKey(seed)]
+
+    def _get():
+        key[0], sub = jax.random.split(key[0])
+        return sub
+
+    return _get
