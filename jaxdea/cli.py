@@ -80,6 +80,17 @@ def cmd_simulate(args) -> int:
         n = int(round(args.duration * args.rate))
         ts = np.arange(n + 1) / args.rate
         pressure = Constant(args.pressure)
+        if args.voltage and not args.allow_pull_in:
+            from ._statics import pull_in
+
+            pi = pull_in(tube, args.pressure)
+            if abs(args.voltage) >= float(pi.voltage):
+                raise JaxdeaError(
+                    f"--voltage {units.format(args.voltage, 'voltage')} is beyond the pull-in voltage "
+                    f"{units.format(pi.voltage, 'voltage')} at {units.format(args.pressure, 'pressure')}: "
+                    "the tube has no equilibrium there and expands without bound (electromechanical "
+                    f"instability). Allowed: below {units.format(pi.voltage, 'voltage')}, or add "
+                    "--allow-pull-in to simulate the runaway anyway")
         voltage = RateLimitedStep(args.voltage, args.step_at, args.rise) if args.voltage else Constant(0.0)
         source = (f"P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')} "
                   f"step at {args.step_at:g}s with {units.format(args.rise, 'time', 'ms')} rise")
@@ -165,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
     p.add_argument("--method", default="kvaerno3", help="ODE solver (default kvaerno3)")
     p.add_argument("--rtol", type=float, default=1e-7, help="solver tolerance on the scaled states (default 1e-7)")
+    p.add_argument("--allow-pull-in", action="store_true",
+                   help="simulate a voltage beyond the static pull-in voltage (the runaway)")
     p.add_argument("--out", required=True, metavar="RUN.csv", help="record to write; the PNG goes next to it")
     p.add_argument("--force", action="store_true", help="overwrite existing output files")
     p.set_defaults(func=cmd_simulate)

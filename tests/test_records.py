@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+
+import jaxdea
+from jaxdea import OverwriteError, RecordError
+
+GOOD = """# jaxdea-record: 1
+# campaign: theta2-step
+# sample_rate_hz: 1000
+time_s,pressure_Pa,voltage_V,radius_m,current_A
+0.000,14323.1,0.0,0.0185000,0.0
+0.001,14323.1,250.0,0.0185001,1.2e-3
+0.002,14323.0,500.0,0.0185004,2.1e-3
+"""
+
+
+def write(tmp_path, text, name="r.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_read_good(tmp_path):
+    rec = jaxdea.read_record(write(tmp_path, GOOD))
+    assert rec.metadata["campaign"] == "theta2-step"
+    np.testing.assert_array_equal(rec.voltage, [0.0, 250.0, 500.0])
+    assert rec.has("current_A") and not rec.has("reference_m")
+
+
+def test_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    cols = {"time_s": np.arange(50) / 1e3, "pressure_Pa": 14000 + rng.normal(size=50),
+            "voltage_V": rng.uniform(0, 5000, 50), "radius_m": 0.0185 + 1e-4 * rng.normal(size=50),
+            "current_A": 1e-3 * rng.normal(size=50), "extra_col": rng.normal(size=50)}
+    rec = jaxdea.Record(cols, {"tube": "rig-A"})
+    path = tmp_path / "rt.csv"
+    jaxdea.write_record(path, rec)
+    back = jaxdea.read_record(path)
+    assert list(back.columns) == list(cols)
+    for k in cols:
+        np.testing.assert_array_equal(back[k], cols[k])
+    assert back.metadata["tube"] == "rig-A"
+    with pytest.raises(OverwriteError):
+        jaxdea.write_record(path, rec)
+    jaxdea.write_record(path, rec, overwrite=True)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (GOOD.replace(",radius_m", ",radius_x"), r"line 4: missing required column\(s\) radius_m"),
+        (GOOD.replace("0.002,14323.0", "0.001,14323.0"), "line 7: time_s .* does not increase"),
+        (GOOD.replace("250.0", "nan"), "line 6: voltage_V = nan is not finite"),
+        (GOOD.replace("0.0185004", "1.85004"), "line 7: radius_m .* cm"),
+        (GOOD.replace("250.0", "0.25").replace("500.0", "0.5"), "looks like kV"),
+        (GOOD.replace("1.2e-3", "1.2e-3,7"), "line 6: 6 values for 5 columns"),
+        (GOOD.replace("14323.1,250.0", "14323.1,abc"), "line 6: voltage_V = 'abc' is not a number"),
+        ("# campaign x\n", "metadata must be"),
+        ("# a: b\n", "no header"),
+        (GOOD.replace("current_A", "time_s"), "appears twice"),
+    ],
+)
+def test_malformed_records_name_file_line_problem(tmp_path, text, match):
+    p = write(tmp_path, text, "bad.csv")
+    with pytest.raises(RecordError, match=match) as e:
+        jaxdea.read_record(p)
+    assert str(p) in str(e.value)
+
+
+def test_lab_export_variants(tmp_path):
+    text = ("time_s;pressure_Pa;voltage_V;radius_m\n"
+            "0,000;14323,1;0,0;1,850\n0,001;14323,1;0,25;1,851\n")
+    p = write(tmp_path, text)
+    with pytest.raises(RecordError):
+        jaxdea.read_record(p, sep=";", decimal=",")  # cm and kV, not declared
+    rec = jaxdea.read_record(p, sep=";", decimal=",", units={"radius_m": "cm", "voltage_V": "kV"})
+    np.testing.assert_allclose(rec.radius, [0.0185, 0.01851])
+    np.testing.assert_allclose(rec.voltage, [0.0, 250.0])
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(RecordError, match="no such record"):
+        jaxdea.read_record(tmp_path / "nope.csv")
