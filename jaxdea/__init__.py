@@ -13,50 +13,43 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from . import units as units  # noqa: E402
-from ._errors import (  # noqa: E402
-    JaxdeaError as JaxdeaError,
-    OverwriteError as OverwriteError,
-    ParameterError as ParameterError,
-    RecordError as RecordError,
-    SimulationError as SimulationError,
-    StaticsError as StaticsError,
-)
-from ._inputs import (  # noqa: E402
-    AbstractInput as AbstractInput,
-    Constant as Constant,
-    PiecewiseLinear as PiecewiseLinear,
-    Ramp as Ramp,
-    RateLimitedStep as RateLimitedStep,
-    Sum as Sum,
-)
-from ._model import Kinematics as Kinematics, Tube as Tube  # noqa: E402
-from ._params import (  # noqa: E402
-    DEFAULT_PARAMS as DEFAULT_PARAMS,
-    Geometry as Geometry,
-    LogParams as LogParams,
-    TubeParams as TubeParams,
-    abc_to_yeoh as abc_to_yeoh,
-    from_log as from_log,
-    load_params as load_params,
-    save_params as save_params,
-    to_log as to_log,
-    yeoh_to_abc as yeoh_to_abc,
-)
-from ._records import (  # noqa: E402
-    Record as Record,
-    read_record as read_record,
-    record_from_trajectory as record_from_trajectory,
-    write_record as write_record,
-)
-from ._simulate import SolverOptions as SolverOptions, Trajectory as Trajectory, simulate as simulate  # noqa: E402
-from ._statics import (  # noqa: E402
-    equilibrium as equilibrium,
-    equilibrium_charge as equilibrium_charge,
-    prestretch_pressure as prestretch_pressure,
-    pull_in as pull_in,
-    static_curve as static_curve,
-    static_voltage as static_voltage,
-)
+from ._errors import JaxdeaError as JaxdeaError  # noqa: E402
+from ._errors import OverwriteError as OverwriteError
+from ._errors import ParameterError as ParameterError
+from ._errors import RecordError as RecordError
+from ._errors import SimulationError as SimulationError
+from ._errors import StaticsError as StaticsError
+from ._inputs import AbstractInput as AbstractInput  # noqa: E402
+from ._inputs import Constant as Constant
+from ._inputs import PiecewiseLinear as PiecewiseLinear
+from ._inputs import Ramp as Ramp
+from ._inputs import RateLimitedStep as RateLimitedStep
+from ._inputs import Sum as Sum
+from ._model import Kinematics as Kinematics  # noqa: E402
+from ._model import Tube as Tube
+from ._params import DEFAULT_PARAMS as DEFAULT_PARAMS  # noqa: E402
+from ._params import Geometry as Geometry
+from ._params import LogParams as LogParams
+from ._params import TubeParams as TubeParams
+from ._params import abc_to_yeoh as abc_to_yeoh
+from ._params import from_log as from_log
+from ._params import load_params as load_params
+from ._params import save_params as save_params
+from ._params import to_log as to_log
+from ._params import yeoh_to_abc as yeoh_to_abc
+from ._records import Record as Record  # noqa: E402
+from ._records import read_record as read_record
+from ._records import record_from_trajectory as record_from_trajectory
+from ._records import write_record as write_record
+from ._simulate import SolverOptions as SolverOptions  # noqa: E402
+from ._simulate import Trajectory as Trajectory
+from ._simulate import simulate as simulate
+from ._statics import equilibrium as equilibrium  # noqa: E402
+from ._statics import equilibrium_charge as equilibrium_charge
+from ._statics import prestretch_pressure as prestretch_pressure
+from ._statics import pull_in as pull_in
+from ._statics import static_curve as static_curve
+from ._statics import static_voltage as static_voltage
 
 try:
     __version__ = importlib.metadata.version("jaxdea")

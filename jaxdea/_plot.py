@@ -16,8 +16,6 @@ def _plt():
 
 def plot_record(record, path: str, title: str | None = None, *, overwrite: bool = False) -> None:
     """Radius, voltage (and current, when present) against time."""
-    from ._params import write_text  # noqa: F401  (same refusal rule as every writer)
-
     if os.path.exists(path) and not overwrite:
         from ._errors import OverwriteError
 

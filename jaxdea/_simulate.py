@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import diffrax
+import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp

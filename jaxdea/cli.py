@@ -125,8 +125,6 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_statics(args) -> int:
-    import numpy as np
-
     from ._model import Tube
     from ._params import TubeParams, load_params
     from ._statics import equilibrium, pull_in
@@ -139,7 +137,6 @@ def cmd_statics(args) -> int:
     pi = pull_in(tube, args.pressure)
     print(f"pull-in at P={units.format(args.pressure, 'pressure')}: u = {units.format(pi.voltage, 'voltage')}, "
           f"R = {units.format(pi.radius, 'length', 'cm')}")
-    del np
     return 0
 
 
