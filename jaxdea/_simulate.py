@@ -330,9 +330,7 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
 
 
 def _failure_message(options, code=None) -> str:
-    what = {
-        None: "failed",
-    }.get(code, f"failed ({code})")
+    what = "failed" if code is None else f"failed ({code})"
     return (
         f"jaxdea.simulate: the ODE solver {what}. Allowed: max_steps={options.max_steps}, "
         f"method={options.method}, rtol={options.rtol}, atol={options.atol}, dt={options.dt}. "
