@@ -8,19 +8,17 @@ stepping across a kink. Inputs add: `Constant(1.0) + Ramp(...)` is a `Sum`.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import ParameterError
+from ._misc import is_traced
 
 
 def _concrete(x):
     """`x` as a NumPy array, or None when it is traced."""
-    if isinstance(x, jax.core.Tracer):
-        return None
-    return np.asarray(x)
+    return None if is_traced(x) else np.asarray(x)
 
 
 class AbstractInput(eqx.Module):

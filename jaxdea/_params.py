@@ -13,12 +13,12 @@ from collections.abc import Mapping
 from typing import Any
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._errors import OverwriteError, ParameterError, RecordError
+from ._errors import ParameterError, RecordError
+from ._misc import is_traced, write_text
 
 EPS0 = 8.854e-12
 """Vacuum permittivity in F/m (the paper prints "nF/m": a typo)."""
@@ -28,13 +28,9 @@ def _f64(x) -> Array:
     return jnp.asarray(x, dtype=jnp.float64)
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer) and isinstance(x, (np.ndarray, jax.Array, float, int))
-
-
 def _check(name: str, value, *, positive: bool = True, finite: bool = True) -> None:
     """Check a parameter value when it is concrete (skipped under tracing)."""
-    if not _is_concrete(value):
+    if is_traced(value):
         return
     arr = np.asarray(value, dtype=float)
     if finite and not np.all(np.isfinite(arr)):
@@ -199,7 +195,7 @@ class LogParams(eqx.Module):
 def to_log(params: TubeParams) -> LogParams:
     """Map parameters to unconstrained log coordinates (raises if $C_\\alpha, C_\\beta, C_\\gamma > 0$ fails)."""
     Ca, Cb, Cg = yeoh_to_abc(params.C1, params.C2, params.C3)
-    if all(_is_concrete(v) for v in (Ca, Cb, Cg)):
+    if not is_traced((Ca, Cb, Cg)):
         for name, v in (("C_alpha = sqrt(C3)", Ca), ("C_beta = -C2/(2 C_alpha)", Cb),
                         ("C_gamma = C1 - C_beta^2", Cg)):
             if not np.all(np.asarray(v) > 0):
@@ -287,12 +283,3 @@ def save_params(path: str | os.PathLike, params: TubeParams, extra: Mapping[str,
         data.update(extra)
     write_text(path, json.dumps(data, indent=2) + "\n", overwrite=overwrite)
 
-
-def write_text(path: str, text: str, *, overwrite: bool = False) -> None:
-    """Write a file, refusing to replace an existing one unless `overwrite`."""
-    mode = "w" if overwrite else "x"
-    try:
-        with open(path, mode) as f:
-            f.write(text)
-    except FileExistsError:
-        raise OverwriteError(f"{path} exists; refusing to overwrite it (use --force / overwrite=True)") from None

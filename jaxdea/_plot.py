@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import os
+from ._misc import check_overwrite
 
 
 def _plt():
@@ -16,10 +16,7 @@ def _plt():
 
 def plot_record(record, path: str, title: str | None = None, *, overwrite: bool = False) -> None:
     """Radius, voltage (and current, when present) against time."""
-    if os.path.exists(path) and not overwrite:
-        from ._errors import OverwriteError
-
-        raise OverwriteError(f"{path} exists; refusing to overwrite it (use --force)")
+    check_overwrite(path, overwrite)
     plt = _plt()
     has_current = record.has("current_A")
     rows = 3 if has_current else 2

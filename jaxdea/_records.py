@@ -19,7 +19,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ._errors import RecordError
-from ._params import write_text
+from ._misc import write_text
 
 REQUIRED = ("time_s", "pressure_Pa", "voltage_V", "radius_m")
 OPTIONAL = ("current_A", "reference_m", "command_V")

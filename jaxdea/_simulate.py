@@ -1,6 +1,6 @@
 """Simulation of the open-loop tube with diffrax.
 
-Numerics (measured, see `tests/test_accuracy.py` and `benchmarks/bench_simulate.py`):
+Numerics (measured, see `tests/test_simulate.py` and `benchmarks/bench_simulate.py`):
 
 - States are scaled to O(1) (`Tube.state_scale`): $r$ in mm, $p$ in 1e-4 kg·m/s,
   $d_j$ in 0.1 mm, $Q$ in 0.1 mC; tolerances apply to the scaled states.
@@ -30,6 +30,7 @@ from jaxtyping import Array, Float, Int
 
 from ._errors import SimulationError
 from ._inputs import AbstractInput, as_input
+from ._misc import is_traced
 from ._model import Tube
 from ._statics import equilibrium
 
@@ -156,7 +157,7 @@ def simulate(
         raise RuntimeError("jaxdea needs float64: jax_enable_x64 was switched off after importing "
                            "jaxdea; call jax.config.update('jax_enable_x64', True)")
     pressure, voltage = as_input(pressure), as_input(voltage)
-    if not isinstance(ts, jax.core.Tracer):
+    if not is_traced(ts):
         ts = np.asarray(ts, dtype=np.float64)
     _check_ts(ts)
     if x0 is not None:
@@ -166,7 +167,7 @@ def simulate(
                              f"[r, p, d_1..d_{tube.n_branches}, Q]")
     n_fixed = None
     if options.dt is not None:
-        if isinstance(ts, jax.core.Tracer):
+        if is_traced(ts):
             raise ValueError("fixed-step simulation needs concrete save times ts (close over them "
                              "instead of passing them through jit)")
         ts_np = np.asarray(ts)
@@ -175,7 +176,7 @@ def simulate(
         if n_fixed + 1 > options.max_steps:
             raise SimulationError(f"fixed step dt={options.dt} s over {span} s needs {n_fixed} steps, "
                                   f"more than max_steps={options.max_steps}")
-    if x0 is None and not _is_traced((tube, pressure, voltage, ts)):
+    if x0 is None and not is_traced((tube, pressure, voltage, ts)):
         # find the starting equilibrium first, so that a missing one is a StaticsError
         t0 = jnp.asarray(ts[0])
         x0, found = _equilibrium_or_nan(tube, pressure(t0), voltage(t0))
@@ -183,10 +184,6 @@ def simulate(
             equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
     traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
     return _check_result(traj, result, options)
-
-
-def _is_traced(tree) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
 @eqx.filter_jit
@@ -198,7 +195,7 @@ def _equilibrium_or_nan(tube, P, u):
 def _check_ts(ts):
     if np.ndim(ts) != 1 or ts.shape[0] < 2:
         raise ValueError(f"ts must be a 1-d array of at least two save times, got shape {np.shape(ts)}")
-    if not isinstance(ts, jax.core.Tracer):
+    if not is_traced(ts):
         t = np.asarray(ts)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("ts must be finite and strictly increasing")
@@ -279,12 +276,12 @@ def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         return run(flat, data, ts, fwd_options)
 
     def fwd(flat, data, ts):
-        ys, info = run(flat, data, ts, fwd_options)
-
+        # one solve carries the primal (unbatched) and all tangent directions (batched)
         def tangent(v):
-            return jax.jvp(lambda f: run(f, data, ts, fwd_options)[0], (flat,), (v,))[1]
+            return jax.jvp(lambda f: run(f, data, ts, fwd_options), (flat,), (v,), has_aux=True)
 
-        jac = jax.vmap(tangent, out_axes=-1)(jnp.eye(flat.size, dtype=flat.dtype))
+        eye = jnp.eye(flat.size, dtype=flat.dtype)
+        ys, jac, info = jax.vmap(tangent, out_axes=(None, -1, None))(eye)
         return (ys, info), (jac, data, ts)
 
     def bwd(res, cotangents):
@@ -342,7 +339,7 @@ def _failure_message(options, code=None) -> str:
 def _check_result(traj: Trajectory, result, options) -> Trajectory:
     ok = result == diffrax.RESULTS.successful._value
     finite = jnp.all(jnp.isfinite(traj.states))
-    if not isinstance(finite, jax.core.Tracer) and not isinstance(ok, jax.core.Tracer):
+    if not is_traced((finite, ok)):
         if not bool(ok):
             raise SimulationError(_failure_message(options, diffrax.RESULTS._index_to_message[int(result)]))
         if not bool(finite):

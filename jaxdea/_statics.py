@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import StaticsError
+from ._misc import is_traced
 from ._model import Tube
 
 _GRID = 1024
@@ -28,10 +29,6 @@ _NEWTON = 30
 def _r_range(tube: Tube):
     r0 = tube.geometry.r0
     return -0.3 * r0, 1.5 * r0
-
-
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 def _first_root(f, lo, hi, what: str, check: bool = True):
@@ -69,7 +66,7 @@ def _first_root(f, lo, hi, what: str, check: bool = True):
     root = jnp.where(found, root, jnp.nan)
     if not check:
         return root
-    if _is_concrete(root):
+    if not is_traced(root):
         if not bool(found):
             raise StaticsError(f"no {what}: the force balance has no root for r in "
                                f"[{float(lo)*1e3:.2f}, {float(hi)*1e3:.2f}] mm")
@@ -175,6 +172,6 @@ def pull_in(tube: Tube, pressure) -> PullIn:
 
 
 def _fmt(x, unit):
-    if _is_concrete(x):
+    if not is_traced(x):
         return f"{float(np.asarray(x)):.6g}{unit}"
     return f"<traced>{unit}"
