@@ -25,6 +25,7 @@ from ._inputs import PiecewiseLinear as PiecewiseLinear
 from ._inputs import Ramp as Ramp
 from ._inputs import RateLimitedStep as RateLimitedStep
 from ._inputs import Sum as Sum
+from ._inputs import ZeroOrderHold as ZeroOrderHold
 from ._model import Kinematics as Kinematics  # noqa: E402
 from ._model import Tube as Tube
 from ._params import DEFAULT_PARAMS as DEFAULT_PARAMS  # noqa: E402

@@ -30,6 +30,11 @@ class AbstractInput(eqx.Module):
     def breakpoints(self) -> Float[Array, " k"]:
         return jnp.zeros((0,))
 
+    def jumps(self) -> Float[Array, " k"]:
+        """Times where the signal itself jumps (a zero-order hold); the integrator
+        evaluates on either side of them."""
+        return jnp.zeros((0,))
+
     def __add__(self, other: AbstractInput) -> Sum:
         return Sum((self, other))
 
@@ -117,6 +122,35 @@ class PiecewiseLinear(AbstractInput):
         return self.times
 
 
+class ZeroOrderHold(AbstractInput):
+    """Samples `(times, values)` held constant from each sample time to the next: the
+    voltage of a sampled rig (the record metadata `voltage_hold: zoh`)."""
+
+    times: Float[Array, " k"]
+    values: Float[Array, " k"]
+    _jumps: Float[Array, " j"]
+
+    def __init__(self, times, values):
+        self.times = jnp.asarray(times, jnp.float64)
+        self.values = jnp.asarray(values, jnp.float64)
+        t, v = _concrete(self.times), _concrete(self.values)
+        if t is not None and v is not None and t.ndim == 1 and t.shape == v.shape:
+            # only where the value changes (a held step has a few dozen, not one per sample)
+            self._jumps = jnp.asarray(t[1:][np.diff(v) != 0])
+        else:
+            self._jumps = self.times
+
+    def __check_init__(self):
+        PiecewiseLinear.__check_init__(self)
+
+    def __call__(self, t):
+        i = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, self.times.shape[0] - 1)
+        return self.values[i]
+
+    def jumps(self):
+        return self._jumps
+
+
 class Sum(AbstractInput):
     """The sum of several inputs."""
 
@@ -127,6 +161,9 @@ class Sum(AbstractInput):
 
     def breakpoints(self):
         return jnp.concatenate([term.breakpoints() for term in self.terms])
+
+    def jumps(self):
+        return jnp.concatenate([term.jumps() for term in self.terms])
 
 
 def as_input(value) -> AbstractInput:

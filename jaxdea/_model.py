@@ -104,6 +104,17 @@ class Tube(eqx.Module):
         kin = self.kinematics(r)
         return 4 * jnp.pi * (kin.R + self.geometry.r0) * kin.L
 
+    def swept_volume(self, r: Scalar) -> Scalar:
+        """$V(r) = \\int_0^r S(s)\\,ds$, the volume the tube's wall sweeps from $r = 0$
+        (closed form; $dV/dr = S$, so $P\\,dV$ is the work of the pressure port)."""
+        l0, r0 = self.geometry.l0, self.geometry.r0
+
+        def F(s):
+            root = jnp.sqrt(s**2 + l0**2)
+            return root**3 / 3 + r0 * (s * root + l0**2 * jnp.arcsinh(s / l0))
+
+        return 4 * jnp.pi * (F(r) - F(0.0))
+
     # --- energy -----------------------------------------------------------------
     def strain_energy_density(self, r: Scalar) -> Scalar:
         """Yeoh $W = C_1 I + C_2 I^2 + C_3 I^3$, eq. (2)."""

@@ -15,11 +15,13 @@ def _plt():
 
 
 def plot_record(record, path: str, title: str | None = None, *, overwrite: bool = False) -> None:
-    """Radius, voltage (and current, when present) against time."""
+    """Radius, voltage (and current, when present) and pressure against time."""
+    import numpy as np
+
     check_overwrite(path, overwrite)
     plt = _plt()
     has_current = record.has("current_A")
-    rows = 3 if has_current else 2
+    rows = 4 if has_current else 3
     fig, axes = plt.subplots(rows, 1, figsize=(7, 2.3 * rows), sharex=True)
     t = record.time
     ax = axes[0]
@@ -33,6 +35,8 @@ def plot_record(record, path: str, title: str | None = None, *, overwrite: bool 
     if has_current:
         axes[2].plot(t, record.current * 1e6, color="C2")
         axes[2].set_ylabel("current i [µA]")
+    axes[-1].plot(t, np.asarray(record.pressure) / 133.322387415, color="C3")
+    axes[-1].set_ylabel("pressure P [mmHg]")
     axes[-1].set_xlabel("time t [s]")
     for a in axes:
         a.grid(alpha=0.3)

@@ -106,7 +106,7 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
 
 
 def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
-                units: Mapping[str, str] | None = None) -> Record:
+                units: Mapping[str, str] | None = None, rename: Mapping[str, str] | None = None) -> Record:
     """Read and validate a record.
 
     **Arguments:**
@@ -115,6 +115,8 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
     - `sep`, `decimal`: for lab exports with `;` separators and decimal commas.
     - `units`: explicit units of columns whose values are not SI, e.g.
       `{"radius_m": "mm", "voltage_V": "kV"}` (values are converted to SI).
+    - `rename`: header names of a lab export mapped to the record's, e.g.
+      `{"R [mm]": "radius_m", "U [kV]": "voltage_V"}` (applied before `units`).
 
     Raises `RecordError` naming the file, the line and the problem.
     """
@@ -146,6 +148,11 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
     if header_line is None:
         raise RecordError(f"{path}: no header line (expected e.g. {','.join(REQUIRED)})")
     names = [c.strip() for c in lines[header_line - 1].split(sep)]
+    for old in (rename or {}):
+        if old not in names:
+            raise RecordError(f"{path}: line {header_line}: rename names column {old!r}, which the header "
+                              f"does not have (columns: {', '.join(names)})")
+    names = [(rename or {}).get(n, n) for n in names]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")

@@ -75,15 +75,16 @@ class SolverOptions(eqx.Module):
         if not (self.rtol > 0 and self.atol > 0):
             raise ValueError(f"tolerances must be > 0, got rtol={self.rtol}, atol={self.atol}")
 
-    def controller(self, t0, t1, n_fixed, breakpoints):
+    def controller(self, t0, t1, n_fixed, breakpoints, jumps):
         if self.dt is not None:
             # fixed steps on the grid t0 + k dt (choose dt so that it divides the
             # inputs' breakpoints, e.g. 1 ms for a 20 ms ramp or a 1 kHz record)
             return diffrax.StepTo(ts=jnp.linspace(t0, t1, n_fixed + 1))
         base = diffrax.PIDController(rtol=self.rtol, atol=self.atol)
-        if breakpoints.shape[0] == 0:
+        if breakpoints.shape[0] == 0 and jumps.shape[0] == 0:
             return base
-        return diffrax.ClipStepSizeController(base, step_ts=breakpoints)
+        return diffrax.ClipStepSizeController(base, step_ts=breakpoints if breakpoints.shape[0] else None,
+                                              jump_ts=jumps if jumps.shape[0] else None)
 
     def solver(self):
         cls = _SOLVERS[self.method]
@@ -225,6 +226,7 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         z0 = jnp.concatenate([z0, jnp.zeros(3)])
     breakpoints = jnp.sort(jnp.concatenate([pressure.breakpoints(), voltage.breakpoints()]))
     breakpoints = jax.lax.stop_gradient(breakpoints)
+    jumps = jax.lax.stop_gradient(jnp.sort(jnp.concatenate([pressure.jumps(), voltage.jumps()])))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
         options.solver(),
@@ -234,7 +236,7 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         y0=z0,
         args=(tube, pressure, voltage),
         saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=options.controller(ts[0], ts[-1], n_fixed, breakpoints),
+        stepsize_controller=options.controller(ts[0], ts[-1], n_fixed, breakpoints, jumps),
         adjoint=options.diffrax_adjoint(),
         max_steps=options.max_steps,
         throw=False,

@@ -67,3 +67,35 @@ def test_params_file(tmp_path, capsys):
 def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "jaxdea", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "simulate" in r.stdout
+
+
+def test_rig_campaign_records_manifest_and_overwrite(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "rig"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main(["rig", "theta2", "--quick", "--out", str(out), "--seed", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "theta2-5kV" in printed and "nF" in printed
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["seed"] == 3 and manifest["tube"]["params"]["eps_r"] == pytest.approx(2.74)
+    assert manifest["rig"]["radius_sensor_m"]["noise"] == pytest.approx(1e-6)
+    entry = {e["file"]: e for e in manifest["records"]}["theta2-5kV.csv"]
+    lo, hi = entry["C_nF"]
+    assert 17.0 < lo < 17.6 and 19.0 < hi < 20.5  # beside Fig. 8's 17.3-20.4 nF
+    assert entry["paper_fig8"]["C_nF"] == [17.3, 20.4]
+    assert entry["breakdown_trips"] == 0
+    rec = jaxdea.read_record(out / "theta2-5kV.csv")
+    assert rec.metadata["voltage_hold"] == "zoh" and rec.metadata["syringe"] == "blocked"
+    assert rec.has("current_A") and rec.has("command_V")
+    assert (out / "theta2-5kV.png").stat().st_size > 10_000
+    before = (out / "theta2-5kV.csv").read_bytes()
+    # refuses to overwrite, before running anything; the user's other file is untouched
+    assert main(["rig", "theta2", "--quick", "--out", str(out), "--seed", "4"]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert (out / "theta2-5kV.csv").read_bytes() == before
+    # the same seed gives the same record
+    assert main(["rig", "theta2", "--quick", "--out", str(out), "--seed", "3", "--force"]) == 0
+    assert (out / "theta2-5kV.csv").read_bytes() == before
+    assert (out / "notes.txt").read_text() == "mine"

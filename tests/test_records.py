@@ -78,6 +78,21 @@ def test_lab_export_variants(tmp_path):
     np.testing.assert_allclose(rec.voltage, [0.0, 250.0])
 
 
+def test_lab_export_with_own_header_names(tmp_path):
+    text = "# exported by: LabVIEW\nt [s];p [mmHg];U [kV];R [mm];I [uA]\n0,0;107,4;0,0;18,50;0,0\n0,001;107,4;0,25;18,51;12,5\n"
+    p = write(tmp_path, text)
+    rename = {"t [s]": "time_s", "p [mmHg]": "pressure_Pa", "U [kV]": "voltage_V", "R [mm]": "radius_m",
+              "I [uA]": "current_A"}
+    rec = jaxdea.read_record(p, sep=";", decimal=",", rename=rename,
+                             units={"pressure_Pa": "mmHg", "voltage_V": "kV", "radius_m": "mm", "current_A": "uA"})
+    np.testing.assert_allclose(rec.radius, [0.0185, 0.01851])
+    np.testing.assert_allclose(rec.pressure, [107.4 * jaxdea.units.MMHG] * 2)
+    np.testing.assert_allclose(rec.current, [0.0, 12.5e-6])
+    assert rec.metadata["exported by"] == "LabVIEW"
+    with pytest.raises(RecordError, match="line 2: rename names column 'R'"):
+        jaxdea.read_record(p, sep=";", rename={"R": "radius_m"})
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(RecordError, match="no such record"):
         jaxdea.read_record(tmp_path / "nope.csv")

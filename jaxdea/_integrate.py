@@ -1,0 +1,106 @@
+"""A lean fixed-step stiff integrator for sampled-data runs.
+
+The rig and the sampled closed loop hold the voltage constant between sample instants
+(zero-order hold), so the integrator must stop at every sample: a fixed grid aligned
+with the samples, `substeps` steps per sample. On such a grid an adaptive solver buys
+nothing, and under `vmap` its cost would hinge on the slowest member (SPEC §8).
+
+The methods are L-stable, stiffly accurate Rosenbrock methods (Hairer & Wanner,
+*Solving ODEs II*, §IV.7; tableaus as in Sandu et al., Atmos. Environ. 31, 1997):
+RODAS3 (4 stages, order 3) and RODAS4 (6 stages, order 4). Per step: one Jacobian by forward mode, one LU factorisation
+and one linear solve per stage — no Newton iteration, so the cost per step is fixed,
+vmap runs members in lock-step without waiting for a slowest one, and `jax.grad`
+through it is the exact derivative of the discrete scheme.
+
+Their orders are checked in `tests/test_integrate.py`; their accuracy on the tube at
+the rig's 1 kHz grid against the adaptive `simulate` is in `tests/test_rig.py`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+
+class Tableau(NamedTuple):
+    """Rosenbrock coefficients in the form $G K_i = F(t + \\alpha_i h, Y_i) +
+    \\sum_j C_{ij}/h\\, K_j + h\\gamma_i F_t$, $G = 1/(h\\gamma) - J$,
+    $Y_i = y + \\sum_j A_{ij} K_j$, $y_1 = y + \\sum_i M_i K_i$."""
+
+    A: np.ndarray
+    C: np.ndarray
+    M: np.ndarray
+    alpha: np.ndarray
+    gamma_i: np.ndarray
+    gamma: float
+
+
+def _lower(n, entries):
+    out = np.zeros((n, n))
+    k = 0
+    for i in range(1, n):
+        for j in range(i):
+            out[i, j] = entries[k]
+            k += 1
+    return out
+
+
+TABLEAUS = {
+    "rodas3": Tableau(
+        A=_lower(4, [0.0, 2.0, 0.0, 2.0, 0.0, 1.0]),
+        C=_lower(4, [4.0, 1.0, -1.0, 1.0, -1.0, -8.0 / 3.0]),
+        M=np.array([2.0, 0.0, 1.0, 1.0]), alpha=np.array([0.0, 0.0, 1.0, 1.0]),
+        gamma_i=np.array([0.5, 1.5, 0.0, 0.0]), gamma=0.5),
+    "rodas4": Tableau(
+        A=_lower(6, [1.544, 0.9466785280815826, 0.2557011698983284, 3.314825187068521,
+                     2.896124015972201, 0.9986419139977817, 1.221224509226641, 6.019134481288629,
+                     12.53708332932087, -0.687886036105895, 1.221224509226641, 6.019134481288629,
+                     12.53708332932087, -0.687886036105895, 1.0]),
+        C=_lower(6, [-5.6688, -2.430093356833875, -0.2063599157091915, -0.1073529058151375,
+                     -9.594562251023355, -20.47028614809616, 7.496443313967647, -10.24680431464352,
+                     -33.99990352819905, 11.7089089320616, 8.083246795921522, -7.981132988064893,
+                     -31.52159432874371, 16.31930543123136, -6.058818238834054]),
+        M=np.array([1.221224509226641, 6.019134481288629, 12.53708332932087, -0.687886036105895,
+                    1.0, 1.0]),
+        alpha=np.array([0.0, 0.386, 0.21, 0.63, 1.0, 1.0]),
+        gamma_i=np.array([0.25, -0.1043, 0.1035, -0.0362, 0.0, 0.0]), gamma=0.25),
+}
+
+
+def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4"):
+    """One Rosenbrock step of $\\dot z = f(t, z, \\text{args})$ from `t` with step `h`."""
+    tab = TABLEAUS[method]
+    n_stages = tab.M.shape[0]
+    t = jnp.asarray(t, z.dtype)
+    f0, jvp_z = jax.linearize(lambda zz: f(t, zz, args), z)
+    J = jax.vmap(jvp_z, out_axes=-1)(jnp.eye(z.shape[0], dtype=z.dtype))
+    # the right derivative in t: inputs may kink at the step start (a ramp begins)
+    ft = jax.jvp(lambda tt: f(tt, z, args), (t + 1e-9 * h,), (jnp.ones_like(t),))[1]
+    lu = jsl.lu_factor(jnp.eye(z.shape[0], dtype=z.dtype) / (h * tab.gamma) - J)
+    ks = []
+    for i in range(n_stages):
+        if i == 0:
+            fi = f0
+        elif np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1]:
+            zi = z + sum(tab.A[i, j] * ks[j] for j in range(i) if tab.A[i, j] != 0.0)
+            fi = f(t + tab.alpha[i] * h, zi, args)
+        # else: the stage point equals the previous one; reuse its evaluation
+        rhs = fi + sum(tab.C[i, j] / h * ks[j] for j in range(i) if tab.C[i, j] != 0.0)
+        if tab.gamma_i[i] != 0.0:
+            rhs = rhs + h * tab.gamma_i[i] * ft
+        ks.append(jsl.lu_solve(lu, rhs))
+    return z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
+
+
+def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4"):
+    """`n_steps` steps of size `h` from `(t0, z0)`; returns z at `t0 + n_steps h`."""
+
+    def body(i, z):
+        return rosenbrock_step(f, t0 + i * h, z, h, args, method)
+
+    return jax.lax.fori_loop(0, n_steps, body, z0)
