@@ -103,14 +103,17 @@ class Amplifier(eqx.Module):
 
 
 class Measurement(eqx.Module):
-    """What a controller sees at sample $t_k$: measured radius and pressure, and the
-    previous sample's voltage and measured current."""
+    """What a controller sees at sample $t_k$: measured radius and pressure, the voltage
+    held since the previous sample and the amplifier current measured at $t_k$ just
+    before the update, $(u_{k-1} - Q/C)/R_s$. `true_state` is the plant's state, which
+    no real rig gives: only an ideal observer (`observer=None`) may read it."""
 
     t: Float[Array, ""]
     radius: Float[Array, ""]
     pressure: Float[Array, ""]
     voltage_prev: Float[Array, ""]
-    current_prev: Float[Array, ""]
+    current: Float[Array, ""]
+    true_state: Float[Array, " state"]
 
 
 class AbstractController(eqx.Module):
@@ -277,19 +280,21 @@ def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, 
         x = z * scale
         return tube.vector_field(x, pressure_at(t, x), u) / scale
 
-    noise = jax.random.normal(key, (n, 3), dtype=jnp.float64)
+    noise = jax.random.normal(key, (n, 4), dtype=jnp.float64)
     y0 = Measurement(t0, rig.radius_sensor(tube.radius(x0), noise[0, 0]),
-                     rig.pressure_sensor(pressure_at(t0, x0), noise[0, 1]),
-                     jnp.zeros(()), jnp.zeros(()))
+                     rig.pressure_sensor(pressure_at(t0, x0), noise[0, 1]), jnp.zeros(()),
+                     rig.current_sensor(tube.current(x0, 0.0), noise[0, 3]), x0)
     c_state0 = controller.init(rig, y0)
 
     def sample(carry, inp):
-        x, u_prev, i_prev, tripped, c_state = carry
+        x, u_prev, tripped, c_state = carry
         k, z = inp
         t = t0 + k * dt
         P_true = pressure_at(t, x)
         R_true = tube.radius(x)
-        y = Measurement(t, rig.radius_sensor(R_true, z[0]), rig.pressure_sensor(P_true, z[1]), u_prev, i_prev)
+        i_before = rig.current_sensor(tube.current(x, u_prev), z[3])
+        y = Measurement(t, rig.radius_sensor(R_true, z[0]), rig.pressure_sensor(P_true, z[1]), u_prev,
+                        i_before, x)
         c_state, command = controller(c_state, y, rig)
         u = rig.amplifier(command, u_prev, dt)
         field = u / tube.kinematics(x[0]).ha
@@ -299,9 +304,9 @@ def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, 
         i_meas = rig.current_sensor(i_true, z[2])
         z_next = rosenbrock_integrate(rhs, t, x / scale, h, rig.substeps, u, rig.method)
         out = (y.radius, y.pressure, u, i_meas, command, x, R_true, P_true, i_true, tripped, c_state)
-        return (z_next * scale, u, i_meas, tripped, c_state), out
+        return (z_next * scale, u, tripped, c_state), out
 
-    carry0 = (x0, jnp.zeros(()), jnp.zeros(()), jnp.zeros((), bool), c_state0)
+    carry0 = (x0, jnp.zeros(()), jnp.zeros((), bool), c_state0)
     _, out = jax.lax.scan(sample, carry0, (jnp.arange(n), noise))
     R, P, u, i, c, xs, R_true, P_true, i_true, tripped, c_states = out
     return RigRun(ts=t0 + jnp.arange(n) * dt, radius=R, pressure=P, voltage=u, current=i, command=c,

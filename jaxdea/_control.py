@@ -1,0 +1,547 @@
+"""Controllers of the tube: IDA-PBC (section 4, Proposition 5, SPEC §5), a PID
+baseline, a Luenberger observer, and the closed loop in continuous time and on the rig.
+
+IDA-PBC. For a target $r^*$ at pressure $P$ the equilibrium charge $Q^*$ solves the
+static balance with the pressure term (the paper's (25a) folds $P$ into $H_m$):
+
+$$\\partial_r H_{mr}(r^*) - S(r^*) P = \\tfrac12 (Q^*/C(r^*))^2\\, C'(r^*).$$
+
+A target whose left side is $\\le 0$ (at or below the pressure-only equilibrium) cannot
+be reached by any voltage and is refused. With
+
+$\\alpha = C'(r)/(2C^2)\\, C_Q (Q + Q^*)$ and
+$u = R_s(r)\\,[-\\alpha p/m - (Q - Q^*)/(\\delta C_Q) + Q/(R_e(r) C(r))]$,
+
+the closed loop is $\\dot x = (J_d - R_d)\\nabla H_d$ with
+$H_d = H_m + (Q - Q^*)^2/(2C_Q) + Q^{*2}/(2C(r)) - \\text{const}$, where
+$H_m = H_{mr} + \\tfrac12\\sum k_j d_j^2 + p^2/(2m) - P\\,V(r)$ includes the pressure
+potential ($V$ = `Tube.swept_volume`, $V' = S$) and the constant makes $H_d(x^*) = 0$;
+$J_d = J + \\alpha (e_p e_Q^T - e_Q e_p^T)$, $R_d = \\mathrm{diag}(0, \\eta_0, 1/\\eta_j,
+1/\\delta)$. The creep branches keep their own dissipation $1/\\eta_j$: the controller
+cannot speed up their 4 s time constants, which is the creep residue of Remark 6.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._errors import ParameterError
+from ._inputs import AbstractInput, as_input
+from ._integrate import rosenbrock_integrate
+from ._misc import is_traced
+from ._model import Tube
+from ._rig import AbstractController, Measurement, VirtualRig
+from ._statics import equilibrium, static_voltage
+
+# the paper's tuned values (section 4)
+PAPER_CQ = 2.9973e-7  # F
+PAPER_DELTA = 9.3064e4  # Ω
+
+
+class ControlError(ParameterError):
+    """A target or a controller setting that cannot work (e.g. an unreachable radius)."""
+
+
+# --- references -----------------------------------------------------------------
+
+
+class SmoothStep(AbstractInput):
+    """A smooth reference from `start` to `end` that begins at `t_on` and arrives
+    `rise` seconds later: the quintic $s(\\tau) = 10\\tau^3 - 15\\tau^4 + 6\\tau^5$ (zero
+    velocity and acceleration at both ends). Radii in m."""
+
+    start: Float[Array, ""]
+    end: Float[Array, ""]
+    t_on: Float[Array, ""]
+    rise: Float[Array, ""]
+
+    def __init__(self, start, end, t_on=0.0, rise=0.3):
+        self.start = jnp.asarray(start, jnp.float64)
+        self.end = jnp.asarray(end, jnp.float64)
+        self.t_on = jnp.asarray(t_on, jnp.float64)
+        self.rise = jnp.asarray(rise, jnp.float64)
+
+    def __check_init__(self):
+        if not is_traced(self.rise) and not float(self.rise) > 0:
+            raise ControlError(f"reference rise time {float(self.rise)} s must be > 0")
+
+    def __call__(self, t):
+        tau = jnp.clip((t - self.t_on) / self.rise, 0.0, 1.0)
+        s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+        return self.start + (self.end - self.start) * s
+
+    def breakpoints(self):
+        return jnp.stack([self.t_on, self.t_on + self.rise])
+
+
+# --- IDA-PBC ---------------------------------------------------------------------
+
+
+def _excess_force(tube: Tube, r, P):
+    return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
+
+
+def target_charge(tube: Tube, radius, pressure, *, check: bool = True):
+    """$Q^*(r^*, P)$ [C] for the target radius $R^*$ [m] (SPEC §5, with the pressure
+    term). Raises `ControlError` for a target no voltage can reach; under jit the
+    value is NaN there and `check` turns it into an `eqx.error_if`."""
+    r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+    excess = _excess_force(tube, r, pressure)
+    dC = jax.grad(tube.capacitance)(r)
+    # the pressure-only equilibrium itself (Q* = 0) is reachable: allow round-off there
+    tol = 1e-9 * (jnp.abs(tube.surface(r) * pressure) + 1.0)
+    reachable = excess > -tol
+    if check and not is_traced((excess, dC)):
+        if not bool(reachable):
+            R_eq = float(equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0)
+            raise ControlError(
+                f"target radius {float(radius) * 100:.4g} cm is unreachable at P = "
+                f"{float(pressure) / 133.322387415:.4g} mmHg: the pressure alone holds the tube at "
+                f"{R_eq * 100:.4g} cm and the electrostatic force only expands it; choose a target "
+                f"above {R_eq * 100:.4g} cm (and below pull-in)")
+    # a floor of 1e-9 N keeps d/dr finite at the pressure-only equilibrium (Q* ~ 1e-9 C there)
+    Q = tube.capacitance(r) * jnp.sqrt(2 * jnp.maximum(excess, 1e-9) / dC)
+    Q = jnp.where(reachable, Q, jnp.nan)
+    if check and is_traced(Q):
+        Q = eqx.error_if(Q, ~reachable, "target radius unreachable: at or below the pressure-only equilibrium")
+    return Q
+
+
+class IDAPBC(eqx.Module):
+    """The energy-shaping controller of Proposition 5 on a model `tube`.
+
+    **Arguments:**
+
+    - `tube`: the controller's model (the identified parameters).
+    - `reference`: target radius $R^*(t)$ [m] (an `AbstractInput` or a number).
+    - `pressure`: the pressure the controller assumes [Pa] (number or input).
+    - `C_Q` [F], `delta` [Ω]: the tuning (default the paper's 2.9973e-7 F, 9.3064e4 Ω).
+    """
+
+    tube: Tube
+    reference: AbstractInput
+    pressure: AbstractInput
+    C_Q: Float[Array, ""]
+    delta: Float[Array, ""]
+
+    def __init__(self, tube: Tube, reference, pressure, C_Q=PAPER_CQ, delta=PAPER_DELTA):
+        self.tube = tube
+        self.reference = as_input(reference)
+        self.pressure = as_input(pressure)
+        self.C_Q = jnp.asarray(C_Q, jnp.float64)
+        self.delta = jnp.asarray(delta, jnp.float64)
+
+    def __check_init__(self):
+        for name in ("C_Q", "delta"):
+            v = getattr(self, name)
+            if not is_traced(v) and not float(v) > 0:
+                raise ControlError(f"IDA-PBC {name} = {float(v)} must be > 0")
+
+    def check_reachable(self, ts) -> None:
+        """Raise `ControlError` if the reference leaves the reachable set anywhere on `ts`."""
+        R = np.asarray(jax.vmap(self.reference)(jnp.asarray(ts)))
+        P = np.asarray(jax.vmap(self.pressure)(jnp.asarray(ts)))
+        for Ri, Pi in {(float(a), float(b)) for a, b in zip(R[[0, -1]], P[[0, -1]])} | {(float(R.min()), float(P.max()))}:
+            target_charge(self.tube, Ri, Pi)
+
+    def q_star(self, t):
+        return target_charge(self.tube, self.reference(t), self.pressure(t), check=False)
+
+    def alpha(self, x, Q_star):
+        tube = self.tube
+        r, Q = x[0], x[-1]
+        C = tube.capacitance(r)
+        return jax.grad(tube.capacitance)(r) / (2 * C**2) * self.C_Q * (Q + Q_star)
+
+    def voltage(self, x, t):
+        """The control law (26) at state `x` and time `t`."""
+        tube, Qs = self.tube, self.q_star(t)
+        r, p, Q = x[0], x[1], x[-1]
+        C = tube.capacitance(r)
+        a = self.alpha(x, Qs)
+        return tube.series_resistance(r) * (
+            -a * p / tube.geometry.m - (Q - Qs) / (self.delta * self.C_Q) + Q / (tube.equivalent_resistance(r) * C))
+
+    def target_state(self, t):
+        """$x^* = [r^*, 0, 0, Q^*]$."""
+        r = self.reference(t) - self.tube.geometry.r0
+        return self.tube.state(r, 0.0, None, self.q_star(t))
+
+    def closed_loop_hamiltonian(self, x, t):
+        """$H_d(x)$ at the target of time `t` ($H_d(x^*) = 0$)."""
+        tube, Qs, P = self.tube, self.q_star(t), self.pressure(t)
+        r, p, d, Q = tube.split(x)
+        rs = self.reference(t) - tube.geometry.r0
+        par = tube.params
+
+        def shaped(r, p, d, Q):
+            Hm = (tube.elastic_energy(r) + 0.5 * jnp.sum(par.k * d**2) + p**2 / (2 * tube.geometry.m)
+                  - P * tube.swept_volume(r))
+            return Hm + (Q - Qs) ** 2 / (2 * self.C_Q) + Qs**2 / (2 * tube.capacitance(r))
+
+        return shaped(r, p, d, Q) - shaped(rs, 0.0, jnp.zeros_like(d), Qs)
+
+    def structure(self, x, t):
+        """$(J_d, R_d)$ of the closed loop at `x`."""
+        tube = self.tube
+        n = tube.n_state
+        a = self.alpha(x, self.q_star(t))
+        Jd = tube.interconnection().at[1, n - 1].add(a).at[n - 1, 1].add(-a)
+        Rd = jnp.diag(jnp.concatenate([jnp.zeros(1), tube.params.eta0[None], 1.0 / tube.params.eta,
+                                       (1.0 / self.delta)[None]]))
+        return Jd, Rd
+
+    def certificate(self, t=None) -> dict:
+        """Check $x^*$: $H_d(x^*) = 0$, $\\nabla H_d(x^*) = 0$ and the Hessian of $H_d$ at
+        $x^*$ (autodiff); `strict_minimum` when all its eigenvalues are > 0."""
+        t = jnp.asarray(0.0 if t is None else t, jnp.float64)
+        xs = self.target_state(t)
+        Hd = lambda x: self.closed_loop_hamiltonian(x, t)  # noqa: E731
+        hess = jax.hessian(Hd)(xs)
+        scale = self.tube.state_scale()
+        eig = np.linalg.eigvalsh(np.asarray(hess * scale[:, None] * scale[None, :]))  # scaled: comparable
+        return {
+            "target_radius_m": float(self.reference(t)),
+            "Q_star_C": float(xs[-1]),
+            "u_star_V": float(self.voltage(xs, t)),
+            "H_d_at_target_J": float(Hd(xs)),
+            "grad_H_d_norm": float(jnp.linalg.norm(jax.grad(Hd)(xs) * scale)),
+            "d2H_d_dr2": float(hess[0, 0]),
+            "hessian_eigenvalues_scaled": [float(v) for v in eig],
+            "strict_minimum": bool(eig.min() > 0),
+        }
+
+
+# --- PID --------------------------------------------------------------------------
+
+
+class PID(eqx.Module):
+    """PID on the radius error $e = R^* - R$, output $u$ [V], with output limits,
+    back-calculation anti-windup, a filtered derivative (on the measurement) and an
+    optional static feed-forward $u_{ff}(R^*)$ from the model `tube` at `pressure`.
+
+    Its state is $[\\int e\\,dt, R_f]$ (integral and the derivative filter's output).
+    """
+
+    kp: Float[Array, ""]
+    ki: Float[Array, ""]
+    kd: Float[Array, ""]
+    reference: AbstractInput
+    u_min: Float[Array, ""]
+    u_max: Float[Array, ""]
+    tau_d: Float[Array, ""]
+    t_aw: Float[Array, ""]
+    feedforward: bool = eqx.field(static=True)
+    tube: Tube | None
+    pressure: AbstractInput
+
+    def __init__(self, kp, ki, kd, reference, *, u_min=0.0, u_max=10e3, tau_d=2e-3, t_aw=0.05,
+                 feedforward=False, tube=None, pressure=0.0):
+        self.kp, self.ki, self.kd = (jnp.asarray(v, jnp.float64) for v in (kp, ki, kd))
+        self.reference = as_input(reference)
+        self.u_min, self.u_max = jnp.asarray(u_min, jnp.float64), jnp.asarray(u_max, jnp.float64)
+        self.tau_d, self.t_aw = jnp.asarray(tau_d, jnp.float64), jnp.asarray(t_aw, jnp.float64)
+        self.feedforward = feedforward
+        if feedforward and tube is None:
+            raise ControlError("PID feed-forward needs the model tube (and the pressure)")
+        self.tube = tube
+        self.pressure = as_input(pressure)
+
+    def aux0(self, R0):
+        return jnp.stack([jnp.zeros(()), jnp.asarray(R0, jnp.float64)])
+
+    def output(self, R, aux, t):
+        """(saturated u, unsaturated u)."""
+        e = self.reference(t) - R
+        deriv = -(R - aux[1]) / self.tau_d  # d/dt of -R, filtered
+        u = self.kp * e + self.ki * aux[0] + self.kd * deriv
+        if self.feedforward:
+            u = u + jnp.nan_to_num(static_voltage(self.tube, self.pressure(t), self.reference(t)))
+        return jnp.clip(u, self.u_min, self.u_max), u
+
+    def aux_rhs(self, R, aux, t):
+        u_sat, u = self.output(R, aux, t)
+        e = self.reference(t) - R
+        ki = jnp.where(self.ki != 0, self.ki, 1.0)
+        windup = jnp.where(self.ki != 0, (u_sat - u) / (ki * self.t_aw), 0.0)
+        return jnp.stack([e + windup, (R - aux[1]) / self.tau_d])
+
+
+# --- Luenberger observer --------------------------------------------------------
+
+
+def _dare_filter(A, C, W, V, iters: int = 40):
+    """Steady-state prediction covariance of $x_{k+1} = A x_k + w$, $y = C x + v$
+    (structure-preserving doubling on the dual control Riccati equation)."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A.T, C.T @ jnp.linalg.solve(V, C), W
+
+    def body(_, carry):
+        Ak, Gk, Hk = carry
+        Wm = jnp.eye(n) + Gk @ Hk
+        AW = jnp.linalg.solve(Wm.T, Ak.T).T  # Ak Wm^{-1}
+        return AW @ Ak, Gk + AW @ Gk @ Ak.T, Hk + Ak.T @ Hk @ jnp.linalg.solve(Wm, Ak)
+
+    _, _, P = jax.lax.fori_loop(0, iters, body, (Ak, Gk, Hk))
+    return 0.5 * (P + P.T)
+
+
+class Luenberger(eqx.Module):
+    """A discrete Luenberger observer at the rig's rate, on the model linearised at an
+    operating point $(x_{op}, u_{op}, P_{op})$ — the paper's section 5 observer.
+
+    The model is discretised exactly for a zero-order-hold voltage ($e^{A\\,dt}$); the
+    gain is the steady-state Kalman gain for process noise `process_noise` (std per
+    scaled state per sample) and the sensors' noise (documented design choice: it
+    places the poles by the noise levels instead of by hand, and always gives a stable
+    observer when the pair is detectable). It estimates $p$, $d_j$ and $Q$ from the
+    measured radius, and optionally the amplifier current too.
+    """
+
+    x_op: Float[Array, " n"]
+    u_op: Float[Array, ""]
+    P_op: Float[Array, ""]
+    Ad: Float[Array, "n n"]
+    Bd: Float[Array, " n"]
+    Cm: Float[Array, "m n"]
+    Dm: Float[Array, " m"]
+    y_op: Float[Array, " m"]
+    L: Float[Array, "n m"]
+    scale: Float[Array, " n"]
+    r0: Float[Array, ""]
+    use_current: bool = eqx.field(static=True)
+
+    @staticmethod
+    def design(tube: Tube, radius, pressure, dt: float = 1e-3, *, use_current: bool = False,
+               radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3):
+        """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
+        (held by the static voltage) and build the observer."""
+        r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+        Qs = target_charge(tube, radius, pressure)
+        x_op = tube.state(r, 0.0, None, Qs)
+        u_op = Qs / tube.capacitance(r) * (1 + tube.series_resistance(r) / tube.parallel_resistance(r))
+        P_op = jnp.asarray(pressure, jnp.float64)
+        s = tube.state_scale()
+        f = lambda z, u: tube.vector_field(x_op + z * s, P_op, u) / s  # noqa: E731
+        z0 = jnp.zeros_like(s)
+        A = jax.jacfwd(f)(z0, u_op)
+        B = jax.jacfwd(f, argnums=1)(z0, u_op)
+        n = A.shape[0]
+        M = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(A).at[:n, n].set(B)
+        E = jsl.expm(M * dt)
+        Ad, Bd = E[:n, :n], E[:n, n]
+        outputs = [lambda z, u: tube.radius(x_op + z * s)]
+        noise = [radius_noise]
+        if use_current:
+            outputs.append(lambda z, u: tube.current(x_op + z * s, u))
+            noise.append(current_noise)
+        Cm = jnp.stack([jax.grad(h)(z0, u_op) for h in outputs])
+        Dm = jnp.stack([jax.grad(h, argnums=1)(z0, u_op) for h in outputs])
+        y_op = jnp.stack([h(z0, u_op) for h in outputs])
+        V = jnp.diag(jnp.asarray(noise) ** 2)
+        W = jnp.eye(n) * process_noise**2
+        Pp = _dare_filter(Ad, Cm, W, V)
+        L = Pp @ Cm.T @ jnp.linalg.inv(Cm @ Pp @ Cm.T + V)
+        return Luenberger(x_op, u_op, P_op, Ad, Bd, Cm, Dm, y_op, L, s, tube.geometry.r0, use_current)
+
+    def poles(self):
+        """Eigenvalues of the error dynamics $(I - LC) A_d$ (inside the unit circle)."""
+        n = self.Ad.shape[0]
+        return np.linalg.eigvals(np.asarray((jnp.eye(n) - self.L @ self.Cm) @ self.Ad))
+
+    def init(self):
+        return jnp.zeros_like(self.scale)  # start at the operating point... (set by the caller)
+
+    def correct(self, z_pred, y: Measurement):
+        meas = [y.radius]
+        if self.use_current:
+            meas.append(y.current)
+        ymeas = jnp.stack(meas)
+        ypred = self.y_op + self.Cm @ z_pred + self.Dm * (y.voltage_prev - self.u_op)
+        return z_pred + self.L @ (ymeas - ypred)
+
+    def predict(self, z, u):
+        return self.Ad @ z + self.Bd * (u - self.u_op)
+
+    def state(self, z):
+        return self.x_op + z * self.scale
+
+    def deviation(self, x):
+        return (x - self.x_op) / self.scale
+
+
+# --- the loops ----------------------------------------------------------------------
+
+
+class ClosedLoopRun(eqx.Module):
+    """A closed-loop run sampled at `ts`: true `states`, `radius`, `reference`, applied
+    `voltage`, amplifier `current`, the plant's `pressure`, and for IDA-PBC the shaped
+    energy `H_d` (NaN otherwise). Rig runs add the measured radius and the estimates."""
+
+    ts: Float[Array, " n"]
+    states: Float[Array, "n state"]
+    radius: Float[Array, " n"]
+    reference: Float[Array, " n"]
+    voltage: Float[Array, " n"]
+    current: Float[Array, " n"]
+    pressure: Float[Array, " n"]
+    H_d: Float[Array, " n"]
+    measured_radius: Float[Array, " n"] | None = None
+    estimates: Float[Array, "n state"] | None = None
+    tripped: Array | None = None
+
+
+def _voltage_and_aux(controller, x, aux, t, tube_plant):
+    if isinstance(controller, IDAPBC):
+        return controller.voltage(x, t), jnp.zeros((0,))
+    if isinstance(controller, PID):
+        R = tube_plant.radius(x)
+        u, _ = controller.output(R, aux, t)
+        return u, controller.aux_rhs(R, aux, t)
+    raise ControlError(f"continuous mode needs an IDAPBC or PID controller, got {type(controller).__name__}")
+
+
+def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, rate: float = 1000.0,
+                         substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4") -> ClosedLoopRun:
+    """Continuous-time closed loop (the controller inside the vector field; the paper's
+    simulations, Figs. 10–14), integrated by fixed-step RODAS4 (`substeps` per output
+    sample at `rate`), differentiable and vmappable.
+
+    `x0` defaults to the plant's equilibrium at `pressure(0)` with u = 0; `u_limits`
+    optionally clips the voltage, e.g. `(0, 10e3)`.
+    """
+    pressure = as_input(pressure)
+    n = int(round(duration * rate)) + 1
+    if isinstance(controller, IDAPBC) and not is_traced(controller):
+        controller.check_reachable(jnp.linspace(0.0, duration, 64))
+    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method)
+
+
+@eqx.filter_jit
+def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method):
+    if x0 is None:
+        x0 = equilibrium(plant, pressure(0.0), 0.0)
+    s = plant.state_scale()
+    N = plant.n_state
+    aux0 = controller.aux0(plant.radius(x0)) if isinstance(controller, PID) else jnp.zeros((0,))
+
+    def volt(x, aux, t):
+        u, daux = _voltage_and_aux(controller, x, aux, t, plant)
+        if u_limits is not None:
+            u = jnp.clip(u, u_limits[0], u_limits[1])
+        return u, daux
+
+    def rhs(t, z, _):
+        x, aux = z[:N] * s, z[N:]
+        u, daux = volt(x, aux, t)
+        return jnp.concatenate([plant.vector_field(x, pressure(t), u) / s, daux])
+
+    def step(z, k):
+        t = k * dt
+        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, None, method)
+        return z_next, z
+
+    z0 = jnp.concatenate([x0 / s, aux0])
+    _, zs = jax.lax.scan(step, z0, jnp.arange(n))
+    ts = jnp.arange(n) * dt
+    xs = zs[:, :N] * s[None, :]
+    us = jax.vmap(lambda z, t: volt(z[:N] * s, z[N:], t)[0])(zs, ts)
+    Hd = (jax.vmap(controller.closed_loop_hamiltonian)(xs, ts) if isinstance(controller, IDAPBC)
+          else jnp.full(ts.shape, jnp.nan))
+    return ClosedLoopRun(ts=ts, states=xs, radius=jax.vmap(plant.radius)(xs),
+                         reference=jax.vmap(controller.reference)(ts), voltage=us,
+                         current=jax.vmap(plant.current)(xs, us), pressure=jax.vmap(pressure)(ts), H_d=Hd)
+
+
+class SampledController(AbstractController):
+    """A controller on the rig at its sample rate: IDA-PBC or PID, fed by an observer
+    (`Luenberger`) or, with `observer=None`, by the true state (an ideal observer, which
+    no real rig has; for comparison)."""
+
+    law: IDAPBC | PID
+    observer: Luenberger | None
+
+    def init(self, rig: VirtualRig, y0: Measurement):
+        z = jnp.zeros(0)
+        if self.observer is not None:
+            # the loop starts at rest with the voltage off: p = d = Q = 0, r from the laser
+            x_start = jnp.zeros_like(self.observer.x_op).at[0].set(y0.radius - self.observer.r0)
+            z = self.observer.deviation(x_start)
+        aux = self.law.aux0(y0.radius) if isinstance(self.law, PID) else jnp.zeros((0,))
+        return z, aux, y0.true_state
+
+    def __call__(self, state, y: Measurement, rig: VirtualRig):
+        z_pred, aux, _ = state
+        if self.observer is not None:
+            z = self.observer.correct(z_pred, y)
+            x_hat = self.observer.state(z)
+        else:
+            z, x_hat = z_pred, y.true_state
+        if isinstance(self.law, IDAPBC):
+            u = self.law.voltage(x_hat, y.t)
+        else:
+            u, _ = self.law.output(y.radius, aux, y.t)
+            aux = aux + rig.dt * self.law.aux_rhs(y.radius, aux, y.t)
+        command = u / rig.amplifier.gain
+        if self.observer is not None:
+            u_applied = rig.amplifier(command, y.voltage_prev, rig.dt)
+            z = self.observer.predict(z, u_applied)
+        return (z, aux, x_hat), command
+
+
+def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duration: float, *, key=None,
+               blocked: bool = False, x0=None) -> ClosedLoopRun:
+    """The sampled-data loop through the virtual rig (the paper's section 5 experiments):
+    1 kHz, zero-order hold, amplifier range, sensor noise, breakdown guard, the observer
+    in the loop. The integrator never steps across a sample instant."""
+    n = int(round(duration * rig.sample_rate)) + 1
+    run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0)
+    law = controller.law
+    xs_hat = run.controller_states[2]
+    Hd = (jax.vmap(law.closed_loop_hamiltonian)(run.states, run.ts) if isinstance(law, IDAPBC)
+          else jnp.full(run.ts.shape, jnp.nan))
+    return ClosedLoopRun(ts=run.ts, states=run.states, radius=run.true_radius,
+                         reference=jax.vmap(law.reference)(run.ts), voltage=run.voltage,
+                         current=run.current, pressure=run.true_pressure, H_d=Hd,
+                         measured_radius=run.radius, estimates=xs_hat, tripped=run.tripped)
+
+
+# --- metrics ----------------------------------------------------------------------------
+
+
+def step_metrics(run: ClosedLoopRun, *, band: float = 0.02, tail: float = 0.1) -> dict:
+    """Settling time (into ±`band` of the step around the final target, for good; NaN
+    if not within the run — the creep residue of Remark 6 can keep IDA-PBC just outside
+    a 2 % band for seconds), overshoot [% of the step], steady-state error (mean
+    |R − R*| over the last `tail` of the run) [m], peak voltage [V], and `stable`: the
+    run stays finite and ends near its target, calm (over the tail: within 25 % of the
+    step of it, peak-to-peak under 10 % of the step)."""
+    ts, R, ref = (np.asarray(a) for a in (run.ts, run.radius, run.reference))
+    step = ref[-1] - ref[0]
+    scale = abs(step) if step != 0 else 1e-3
+    err = R - ref[-1]
+    tol = band * scale
+    outside = np.flatnonzero(np.abs(err) > tol)
+    settled = bool(outside.size == 0 or outside[-1] < len(ts) - 1)
+    settling = float(ts[outside[-1] + 1] - ts[0]) if outside.size and settled else (0.0 if settled else float("nan"))
+    k = max(2, int(tail * len(ts)))
+    finite = bool(np.all(np.isfinite(R)))
+    if not finite:
+        nan = float("nan")
+        return {"settling_time_s": nan, "overshoot_percent": nan, "steady_state_error_m": nan,
+                "peak_voltage_V": float(np.nanmax(np.abs(np.asarray(run.voltage)))), "stable": False}
+    over = float(max(0.0, np.max((R - ref[-1]) * np.sign(step))) / abs(step) * 100) if step != 0 else 0.0
+    tail_err = np.abs(R[-k:] - ref[-k:])
+    calm = float(np.ptp(R[-k:])) < 0.1 * scale
+    return {
+        "settling_time_s": settling,
+        "overshoot_percent": over,
+        "steady_state_error_m": float(np.mean(tail_err)),
+        "peak_voltage_V": float(np.max(np.abs(np.asarray(run.voltage)))),
+        "stable": bool(np.max(tail_err) < 0.25 * scale and calm),
+    }
