@@ -515,7 +515,7 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
 
 
 def step_metrics(run: ClosedLoopRun, *, band: float = 0.02, tail: float = 0.1) -> dict:
-    """Settling time (into ±`band` of the step around the final target, for good; NaN
+    """Rise time (10 → 90 % of the step), settling time (into ±`band` of the step around the final target, for good; NaN
     if not within the run — the creep residue of Remark 6 can keep IDA-PBC just outside
     a 2 % band for seconds), overshoot [% of the step], steady-state error (mean
     |R − R*| over the last `tail` of the run) [m], peak voltage [V], and `stable`: the
@@ -533,15 +533,19 @@ def step_metrics(run: ClosedLoopRun, *, band: float = 0.02, tail: float = 0.1) -
     finite = bool(np.all(np.isfinite(R)))
     if not finite:
         nan = float("nan")
-        return {"settling_time_s": nan, "overshoot_percent": nan, "steady_state_error_m": nan,
+        return {"rise_time_s": nan, "settling_time_s": nan, "overshoot_percent": nan, "steady_state_error_m": nan,
                 "peak_voltage_V": float(np.nanmax(np.abs(np.asarray(run.voltage)))), "stable": False}
     over = float(max(0.0, np.max((R - ref[-1]) * np.sign(step))) / abs(step) * 100) if step != 0 else 0.0
     tail_err = np.abs(R[-k:] - ref[-k:])
     calm = float(np.ptp(R[-k:])) < 0.1 * scale
+    progress = (R - ref[0]) / step if step != 0 else np.ones_like(R)
+    t10 = ts[np.argmax(progress >= 0.1)] if np.any(progress >= 0.1) else np.nan
+    t90 = ts[np.argmax(progress >= 0.9)] if np.any(progress >= 0.9) else np.nan
     return {
+        "rise_time_s": float(t90 - t10),
         "settling_time_s": settling,
         "overshoot_percent": over,
         "steady_state_error_m": float(np.mean(tail_err)),
         "peak_voltage_V": float(np.max(np.abs(np.asarray(run.voltage)))),
-        "stable": bool(np.max(tail_err) < 0.25 * scale and calm),
+        "stable": bool(calm and not (run.tripped is not None and np.any(np.asarray(run.tripped)))),
     }

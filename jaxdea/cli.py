@@ -17,6 +17,7 @@ examples:
   jaxdea simulate --inputs run.csv --params tube.json --out replay.csv
   jaxdea statics --pressure 107.4mmHg
   jaxdea rig all --out rig-data --seed 0
+  jaxdea control --controller idapbc --target 1.95cm --prestretch 1.85cm --rise 0.3s --out run.csv
 
 Run 'jaxdea COMMAND --help' for the options of one command.
 """
@@ -138,6 +139,107 @@ def cmd_statics(args) -> int:
     pi = pull_in(tube, args.pressure)
     print(f"pull-in at P={units.format(args.pressure, 'pressure')}: u = {units.format(pi.voltage, 'voltage')}, "
           f"R = {units.format(pi.radius, 'length', 'cm')}")
+    return 0
+
+
+def _si_or_unit(dimension):
+    """A bare number in SI units (`2.9973e-7`) or a value with a unit (`299.73nF`)."""
+
+    def parse(text):
+        try:
+            return float(text)
+        except ValueError:
+            pass
+        try:
+            return units.parse(text, dimension)
+        except units.UnitError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    parse.__name__ = dimension
+    return parse
+
+
+def cmd_control(args) -> int:
+    import json
+
+    import jax
+    import numpy as np
+
+    from ._control import (
+        IDAPBC,
+        PID,
+        Luenberger,
+        SampledController,
+        SmoothStep,
+        run_on_rig,
+        simulate_closed_loop,
+        step_metrics,
+    )
+    from ._model import Tube
+    from ._params import TubeParams, load_params
+    from ._plot import plot_record
+    from ._records import Record, write_record
+    from ._rig import VirtualRig
+    from ._statics import prestretch_pressure, pull_in
+
+    paths = _out_paths(args.out, args.force, (".png", ".json"))
+    model = Tube(load_params(args.params) if args.params else TubeParams())
+    plant = Tube(load_params(args.tube) if args.tube else model.params)
+    # the pre-stretch is set by the measured radius (SPEC §5): the plant's own pressure
+    P = float(prestretch_pressure(plant, args.prestretch))
+    pi = pull_in(model, P)
+    if not args.target < float(pi.radius):
+        raise JaxdeaError(f"--target {args.target * 100:.4g}cm is at or beyond the pull-in radius "
+                          f"{float(pi.radius) * 100:.4g} cm at {P / units.MMHG:.4g} mmHg")
+    ref = SmoothStep(args.prestretch, args.target, args.step_at, args.rise)
+    if args.controller == "idapbc":
+        law = IDAPBC(model, ref, P, C_Q=args.cq, delta=args.delta)
+        law.check_reachable(np.linspace(0.0, args.duration, 64))
+    else:
+        law = PID(args.kp, args.ki, args.kd, ref, u_max=args.u_max, feedforward=args.feedforward,
+                  tube=model, pressure=P)
+    _progress(f"{args.controller} {args.mode} loop: R {args.prestretch * 100:.4g} -> {args.target * 100:.4g} cm "
+              f"(rise {args.rise:g} s) at P = {P / units.MMHG:.4g} mmHg for {args.duration:g} s")
+    t0 = time.perf_counter()
+    meta = {"campaign": f"closed-loop-{args.controller}", "mode": args.mode, "sample_rate_hz": "1000",
+            "controller": args.controller, "pressure_Pa": repr(P)}
+    if args.mode == "continuous":
+        run = simulate_closed_loop(plant, law, P, args.duration, u_limits=(0.0, args.u_max))
+        cols = {}
+    else:
+        observer = None
+        if args.observer == "luenberger":
+            observer = Luenberger.design(model, args.target, P, 1e-3, use_current=args.use_current)
+        rig = VirtualRig(tube=plant)
+        run = run_on_rig(rig, SampledController(law, observer), P, args.duration,
+                         key=jax.random.key(args.seed))
+        meta.update(seed=str(args.seed), observer=args.observer, voltage_hold="zoh")
+        cols = {"true_radius_m": np.asarray(run.radius)}
+    run = jax.tree_util.tree_map(lambda a: np.asarray(a) if hasattr(a, "shape") else a, run)
+    if not np.all(np.isfinite(run.radius)):
+        raise JaxdeaError("the closed loop diverged (non-finite state); lower the gains or the target")
+    R = run.measured_radius if run.measured_radius is not None else run.radius
+    columns = {"time_s": run.ts, "pressure_Pa": run.pressure, "voltage_V": run.voltage, "radius_m": R,
+               "current_A": run.current, "reference_m": run.reference, **cols}
+    record = Record(columns=columns, metadata=meta)
+    write_record(paths[0], record, overwrite=args.force)
+    plot_record(record, paths[1], f"{args.controller} ({args.mode}) to {args.target * 100:.4g} cm",
+                overwrite=args.force)
+    m = step_metrics(run)
+    if run.tripped is not None:
+        m["breakdown_guard_tripped"] = bool(np.any(run.tripped))
+    from ._misc import write_text
+
+    write_text(paths[2], json.dumps({"metrics": m, "pressure_Pa": P, "target_m": args.target,
+                                     "controller": args.controller, "mode": args.mode}, indent=2) + "\n",
+               overwrite=args.force)
+    settle = (f"{m['settling_time_s']:.3f} s" if np.isfinite(m["settling_time_s"])
+              else "not within the run (creep residue, Remark 6)")
+    print(f"settling (2 %): {settle}; overshoot {m['overshoot_percent']:.2f} %; steady-state error "
+          f"{m['steady_state_error_m'] * 1e6:.2f} µm; peak voltage {m['peak_voltage_V'] / 1e3:.3f} kV; "
+          f"{'stable' if m['stable'] else 'NOT STABLE'}"
+          + ("; BREAKDOWN GUARD TRIPPED" if m.get("breakdown_guard_tripped") else ""))
+    print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -267,6 +369,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="short runs (for a first look)")
     p.add_argument("--force", action="store_true", help="overwrite existing records of the same names")
     p.set_defaults(func=cmd_rig)
+
+    p = sub.add_parser(
+        "control",
+        help="closed loop (IDA-PBC or PID) to a target radius: record + PNG + metrics JSON",
+        description="Run the closed loop from the u = 0 pre-stretch to a target radius along a smooth "
+        "reference: continuous time (controller inside the vector field, the paper's simulations) or "
+        "sampled through the virtual rig at 1 kHz with a zero-order hold, amplifier, sensor noise, breakdown "
+        "guard and a Luenberger observer (the paper's experiments). Prints settling time, overshoot, "
+        "steady-state error and peak voltage.",
+        epilog="examples:\n  jaxdea control --controller idapbc --target 1.95cm --prestretch 1.85cm --rise 0.3s "
+        "--duration 3s --out run.csv\n"
+        "  jaxdea control --controller idapbc --cq 2.9973e-7 --delta 9.3064e4 --mode rig --observer luenberger "
+        "--target 1.95cm --out rig.csv\n"
+        "  jaxdea control --controller pid --kp 3e7 --ki 9e8 --kd 9e4 --mode rig --observer none --target 1.88cm "
+        "--out pid.csv",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc")
+    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"), help="target radius R*")
+    p.add_argument("--prestretch", type=_quantity("length"), default=units.parse("1.85cm"),
+                   help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
+    p.add_argument("--rise", type=_quantity("time"), default=units.parse("0.3s"), help="rise of the reference")
+    p.add_argument("--step-at", type=_quantity("time"), default=0.0, help="start of the reference (default 0s)")
+    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"))
+    p.add_argument("--cq", type=_si_or_unit("capacitance"), default=2.9973e-7, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
+    p.add_argument("--delta", type=_si_or_unit("resistance"), default=9.3064e4, help="IDA-PBC delta [Ohm]")
+    p.add_argument("--kp", type=float, default=3e7, help="PID proportional gain [V/m]")
+    p.add_argument("--ki", type=float, default=9e8, help="PID integral gain [V/(m s)]")
+    p.add_argument("--kd", type=float, default=9e4, help="PID derivative gain [V s/m]")
+    p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
+    p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
+    p.add_argument("--mode", choices=["continuous", "rig"], default="continuous")
+    p.add_argument("--observer", choices=["luenberger", "none"], default="luenberger",
+                   help="rig mode: estimate p, d, Q from the radius (none: the true state, an ideal observer)")
+    p.add_argument("--use-current", action="store_true", help="observer also uses the measured current")
+    p.add_argument("--params", metavar="FILE", help="the controller's model (JSON); default Table 1")
+    p.add_argument("--tube", metavar="FILE", help="the plant, if not the model (e.g. a second tube)")
+    p.add_argument("--seed", type=int, default=0, help="rig mode: seed of the sensor noise")
+    p.add_argument("--out", required=True, metavar="RUN.csv", help="record; PNG and JSON go next to it")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_control)
     return parser
 
 

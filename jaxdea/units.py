@@ -50,6 +50,13 @@ _UNITS: dict[str, tuple[str, float]] = {
     "uF": ("capacitance", 1e-6),
     "nF": ("capacitance", 1e-9),
     "pF": ("capacitance", 1e-12),
+    # resistance
+    "Ohm": ("resistance", 1.0),
+    "kOhm": ("resistance", 1e3),
+    "MOhm": ("resistance", 1e6),
+    "Ω": ("resistance", 1.0),
+    "kΩ": ("resistance", 1e3),
+    "MΩ": ("resistance", 1e6),
     # fraction
     "%": ("fraction", 1e-2),
 }
@@ -62,6 +69,7 @@ _DISPLAY = {
     "frequency": "Hz",
     "current": "uA",
     "capacitance": "nF",
+    "resistance": "kOhm",
     "fraction": "%",
 }
 

@@ -99,3 +99,24 @@ def test_rig_campaign_records_manifest_and_overwrite(tmp_path, capsys):
     assert main(["rig", "theta2", "--quick", "--out", str(out), "--seed", "3", "--force"]) == 0
     assert (out / "theta2-5kV.csv").read_bytes() == before
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_control_writes_record_with_reference_and_metrics(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "loop.csv"
+    assert main(["control", "--controller", "idapbc", "--target", "1.95cm", "--prestretch", "1.85cm",
+                 "--rise", "0.3s", "--duration", "1.5s", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "peak voltage" in printed and "stable" in printed
+    rec = jaxdea.read_record(out)
+    assert rec.has("reference_m") and rec["reference_m"][-1] == pytest.approx(0.0195)
+    assert abs(rec.radius[-1] - 0.0195) < 1e-4
+    metrics = json.loads((tmp_path / "loop.json").read_text())["metrics"]
+    assert metrics["stable"] and metrics["peak_voltage_V"] == pytest.approx(rec.voltage.max())
+    assert (tmp_path / "loop.png").exists()
+    assert main(["control", "--target", "1.95cm", "--duration", "1.5s", "--out", str(out)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert main(["control", "--target", "1.80cm", "--out", str(tmp_path / "x.csv")]) == 2
+    assert "unreachable" in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
