@@ -243,6 +243,82 @@ def cmd_control(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    import json
+
+    import numpy as np
+
+    from ._identify import identify, information_criteria, plot_fit, validation_rmse
+    from ._misc import write_text
+    from ._model import Tube
+    from ._params import load_params, params_to_dict, save_params
+    from ._records import read_record
+
+    if not args.out.endswith(".json"):
+        raise JaxdeaError(f"--out {args.out!r} must end in .json (a parameter file)")
+    stem = args.out[:-5]
+    report = stem + "-report.md"
+    for p in (args.out, report):
+        if os.path.exists(p) and not args.force:
+            raise JaxdeaError(f"{p} exists; refusing to overwrite (add --force)")
+    records = [read_record(p) for p in args.records]
+    stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
+    start = Tube(load_params(args.start)) if args.start else None
+    fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
+    val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
+    t0 = time.perf_counter()
+    tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
+                          max_steps=args.max_steps, progress=_progress)
+    last = fits[-1]
+    extra = {"identification": {
+        "stages": [f.summary() | information_criteria(f) for f in fits],
+        "records": [r.path for r in fit_recs],
+        "optimizer": args.optimizer,
+        "start": args.start or "default_start (Table 1 scaled by 1.2/0.8)",
+        "relative_std_error": last.summary()["relative_std_error"],
+        "unidentifiable": last.unidentifiable,
+    }}
+    rows = []
+    if val_recs:
+        rows = validation_rmse(tube, val_recs)
+        extra["identification"]["validation_rmse"] = rows
+    save_params(args.out, tube.params, extra, overwrite=args.force)
+    lines = [f"# Identification report ({', '.join(stages)})", "",
+             f"Records: {', '.join(r.path for r in fit_recs)}; optimizer {args.optimizer}; "
+             f"{time.perf_counter() - t0:.1f} s.", "", "| parameter | value |", "|---|---|"]
+    pd = params_to_dict(tube.params)
+    for k, v in pd.items():
+        lines.append(f"| {k} | {v} |")
+    lines += ["", "| stage | loss | rms weighted residual | iterations | not determined |", "|---|---|---|---|---|"]
+    for f in fits:
+        s = f.summary()
+        lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
+                     f"{', '.join(f.unidentifiable) or '-'} |")
+    lines += ["", "Relative standard errors (last stage, Gauss–Newton at the sensors' noise):", ""]
+    lines += [f"- {k}: {v:.3g}" for k, v in last.summary()["relative_std_error"].items()]
+    if rows:
+        lines += ["", "Validation (Table 2):", "", "| record | RMSE radius [µm] | RMSE current [µA] |", "|---|---|---|"]
+        for row in rows:
+            cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
+            lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
+    figs = []
+    for r in records:
+        name = os.path.splitext(os.path.basename(r.path))[0]
+        png = f"{stem}-{name}.png"
+        plot_fit(tube, r, png, overwrite=args.force)
+        figs.append(png)
+    lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
+    write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
+    for f in fits:
+        print(f"{f.stage}: loss {f.loss:.6g}, {f.iterations} iterations, {f.seconds:.1f} s"
+              + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else ""))
+    for row in rows:
+        print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
+    print(f"wrote {args.out}, {report} and {len(figs)} figures")
+    del json, np
+    return 0
+
+
 def _percent(text):
     t = text.strip()
     try:
@@ -410,6 +486,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="RUN.csv", help="record; PNG and JSON go next to it")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_control)
+
+    p = sub.add_parser(
+        "identify",
+        help="fit the tube's parameters to records through the simulation (staged, with uncertainties)",
+        description="Identify Θ1 (slow pressure ramp), Θ2 (voltage steps), ρ (current) and a joint refinement "
+        "through the differentiable replay of the records, with exact Jacobians; writes the SPEC §7 parameter "
+        "file with standard errors, a Markdown report and one PNG of measured vs simulated per record. "
+        "Records whose campaign is 'validation' are not fitted but scored (Table 2).",
+        epilog="examples:\n  jaxdea identify rig-data/theta1-ramp.csv rig-data/theta2-*.csv --out tube.json\n"
+        "  jaxdea identify rig-data/*.csv --stage theta2 --start tube.json --out tube2.json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("records", nargs="+", metavar="RECORD")
+    p.add_argument("--out", required=True, metavar="PARAMS.json")
+    p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all")
+    p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")
+    p.add_argument("--start", metavar="FILE", help="starting parameters (default: Table 1 scaled by 1.2/0.8)")
+    p.add_argument("--max-steps", type=int, default=60)
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_identify)
     return parser
 
 

@@ -1,0 +1,535 @@
+"""Identification through the simulation (section 3.1 of the paper, SPEC §4).
+
+Each record is replayed: its measured pressure (linear between samples) and voltage
+(zero-order hold when the record says `voltage_hold: zoh`, as the rig writes, else
+linear) drive the model from the equilibrium at the first sample, integrated by the
+same fixed-step L-stable RODAS4 as the rig (`_integrate`), and the simulated radius and
+current are compared with the measured ones. Records of one length are batched with
+`vmap`. Residuals are weighted by the sensors' noise (`sigma_radius`, `sigma_current`),
+so that at the optimum the loss per sample is ~1 and the Gauss–Newton covariance is
+in the right units.
+
+Stages (SPEC §4): Θ1 = [K1, C1, C2, C3] on the slow ramp (radius), through the Yeoh
+re-parameterisation $C_\\alpha, C_\\beta, C_\\gamma > 0$; Θ2 = [η0, k_j, η_j, εr] on the
+voltage steps (radius); ρ = [ρ_s, ρ_p] on the current over the first second after the
+voltage comes on; `joint` = all of them on all records. Positive parameters are fitted
+in log space.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._errors import JaxdeaError, RecordError
+from ._integrate import rosenbrock_integrate
+from ._model import Tube
+from ._params import TubeParams, abc_to_yeoh, yeoh_to_abc
+from ._records import Record
+from ._statics import equilibrium
+
+STAGES = ("theta1", "theta2", "rho", "joint")
+STAGE_PARAMS = {
+    "theta1": ("K1", "Ca", "Cb", "Cg"),
+    "theta2": ("eta0", "k", "eta", "eps_r"),
+    "rho": ("rho_s", "rho_p"),
+}
+STAGE_PARAMS["joint"] = STAGE_PARAMS["theta1"] + STAGE_PARAMS["theta2"] + STAGE_PARAMS["rho"]
+# which signal each stage fits, and which records it wants (by the `campaign` metadata)
+STAGE_SIGNALS = {"theta1": ("radius",), "theta2": ("radius",), "rho": ("current",), "joint": ("radius", "current")}
+
+
+class Experiment(eqx.Module):
+    """One record, ready to replay: samples as arrays, the hold of the voltage, and the
+    mask of samples each signal uses."""
+
+    ts: jax.Array
+    pressure: jax.Array
+    voltage: jax.Array
+    radius: jax.Array
+    current: jax.Array
+    radius_mask: jax.Array
+    current_mask: jax.Array
+    zoh: bool = eqx.field(static=True)
+
+
+def experiment_from_record(record: Record, *, rho_window: float = 1.0) -> Experiment:
+    """Turn a record into an `Experiment`. The current (when present) is used over
+    `rho_window` seconds from the first sample where the voltage is on."""
+    t = np.asarray(record.time, float)
+    u = np.asarray(record.voltage, float)
+    has_i = record.has("current_A")
+    i = np.asarray(record.current, float) if has_i else np.zeros_like(t)
+    on = np.flatnonzero(np.abs(u) > 0)
+    cmask = np.zeros_like(t, bool)
+    if has_i and on.size:
+        cmask = (t >= t[on[0]]) & (t <= t[on[0]] + rho_window)
+    return Experiment(jnp.asarray(t), jnp.asarray(record.pressure, float), jnp.asarray(u),
+                      jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
+                      jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh")
+
+
+def substeps_for(ts, max_step: float = 1e-3) -> int:
+    """Integrator steps per sample interval so that no step exceeds `max_step`."""
+    dt_max = float(np.max(np.diff(np.asarray(ts))))
+    return max(1, int(math.ceil(dt_max / max_step - 1e-9)))
+
+
+def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4"):
+    """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval:
+    (radius, current) at the record's sample times."""
+    ts = exp.ts
+    n = ts.shape[0]
+    s = tube.state_scale()
+    x0 = equilibrium(tube, exp.pressure[0], exp.voltage[0], check=False)
+
+    def rhs(t, z, seg):
+        t0, t1, P0, P1, u0, u1 = seg
+        w = (t - t0) / (t1 - t0)
+        P = P0 + (P1 - P0) * w
+        u = u0 if exp.zoh else u0 + (u1 - u0) * w
+        return tube.vector_field(z * s, P, u) / s
+
+    def step(z, k):
+        seg = (ts[k], ts[k + 1], exp.pressure[k], exp.pressure[k + 1], exp.voltage[k], exp.voltage[k + 1])
+        h = (ts[k + 1] - ts[k]) / substeps
+        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method)
+        return z1, z1
+
+    _, zs = jax.lax.scan(step, x0 / s, jnp.arange(n - 1))
+    xs = jnp.concatenate([x0[None, :], zs * s[None, :]])
+    return jax.vmap(tube.radius)(xs), jax.vmap(tube.current)(xs, exp.voltage)
+
+
+# --- parameter vectors ------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Which parameters a fit moves and how a vector θ (log coordinates) maps to them."""
+
+    names: tuple[str, ...]
+    n_branches: int
+
+    @property
+    def labels(self) -> list[str]:
+        out = []
+        for nm in self.names:
+            if nm in ("k", "eta"):
+                out += [f"{nm}{j + 1}" for j in range(self.n_branches)]
+            else:
+                out.append(nm)
+        return out
+
+    def size(self) -> int:
+        return len(self.labels)
+
+    def to_theta(self, params: TubeParams) -> jax.Array:
+        Ca, Cb, Cg = yeoh_to_abc(params.C1, params.C2, params.C3)
+        vals = {"K1": params.K1, "Ca": Ca, "Cb": Cb, "Cg": Cg, "eta0": params.eta0, "k": params.k,
+                "eta": params.eta, "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
+        parts = [jnp.atleast_1d(jnp.log(vals[nm])) for nm in self.names]
+        return jnp.concatenate(parts)
+
+    def from_theta(self, theta, base: TubeParams) -> TubeParams:
+        vals = {}
+        i = 0
+        for nm in self.names:
+            m = self.n_branches if nm in ("k", "eta") else 1
+            v = jnp.exp(theta[i:i + m])
+            vals[nm] = v if m > 1 or nm in ("k", "eta") else v[0]
+            i += m
+        Ca0, Cb0, Cg0 = yeoh_to_abc(base.C1, base.C2, base.C3)
+        C1, C2, C3 = abc_to_yeoh(vals.get("Ca", Ca0), vals.get("Cb", Cb0), vals.get("Cg", Cg0))
+        return TubeParams(vals.get("K1", base.K1), C1, C2, C3, vals.get("eta0", base.eta0), vals.get("k", base.k),
+                          vals.get("eta", base.eta), vals.get("eps_r", base.eps_r), vals.get("rho_s", base.rho_s),
+                          vals.get("rho_p", base.rho_p))
+
+
+# --- residuals ------------------------------------------------------------------------
+
+
+def _groups(exps: Sequence[Experiment]):
+    """Experiments stacked by (length, hold) for vmap."""
+    groups: dict = {}
+    for e in exps:
+        groups.setdefault((e.ts.shape[0], e.zoh), []).append(e)
+    return [jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *g) for g in groups.values()], [
+        g for g in groups.values()]
+
+
+def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
+                   sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3) -> Callable:
+    """θ ↦ the weighted residual vector over all experiments (masked samples are 0)."""
+    stacked, members = _groups(exps)
+    subs = [max(substeps_for(e.ts, max_step) for e in m) for m in members]
+
+    def residuals(theta, _=None):
+        tube = Tube(layout.from_theta(theta, base.params), base.geometry)
+        out = []
+        for g, sub in zip(stacked, subs):
+            R, i = jax.vmap(lambda e: replay(tube, e, sub))(g)
+            if "radius" in signals:
+                out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
+            if "current" in signals:
+                out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
+        return jnp.concatenate(out)
+
+    return residuals
+
+
+# --- results --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class FitResult:
+    """A fitted stage: parameters, loss, uncertainties, identifiability."""
+
+    stage: str
+    params: TubeParams
+    labels: list[str]
+    theta: np.ndarray
+    loss: float  # sum of squared weighted residuals
+    n_residuals: int
+    iterations: int
+    seconds: float
+    std_log: np.ndarray  # standard errors of log parameters (≈ relative errors)
+    correlation: np.ndarray
+    singular_values: np.ndarray
+    unidentifiable: list[str]
+    history: list[float]
+
+    def summary(self) -> dict:
+        return {
+            "stage": self.stage,
+            "loss": self.loss,
+            "rms_weighted_residual": math.sqrt(self.loss / max(self.n_residuals, 1)),
+            "n_residuals": self.n_residuals,
+            "iterations": self.iterations,
+            "seconds": self.seconds,
+            "parameters": {lab: float(np.exp(t)) for lab, t in zip(self.labels, self.theta)},
+            "relative_std_error": {lab: float(s) for lab, s in zip(self.labels, self.std_log)},
+            "singular_values": [float(v) for v in self.singular_values],
+            "correlation": [[float(c) for c in row] for row in self.correlation],
+            "unidentifiable": self.unidentifiable,
+        }
+
+
+def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, known_noise: bool = True):
+    """Gauss–Newton covariance at `theta`: standard errors of the log parameters
+    (≈ relative errors), correlations, singular values of the Jacobian (log parameters,
+    noise-weighted residuals), and the parameters the data cannot determine (relative
+    standard error above `threshold`).
+
+    With `known_noise` (default) the residuals are taken to be weighted by the true
+    sensor noise, so the covariance is $(J^TJ)^{-1}$: what the records could tell at the
+    rig's noise, also for noise-free records. Otherwise it is scaled by the residual
+    variance $s^2 = \|r\|^2/(N - p)$."""
+    J = np.asarray(jax.jacfwd(residuals)(theta))
+    r = np.asarray(residuals(theta))
+    dof = max(J.shape[0] - J.shape[1], 1)
+    s2 = 1.0 if known_noise else max(float(r @ r) / dof, 1e-300)
+    U, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    inv = np.where(sv > sv[0] * 1e-14, 1.0 / np.maximum(sv, 1e-300) ** 2, np.inf)
+    cov = (Vt.T * np.where(np.isfinite(inv), inv, 0.0)) @ Vt * s2
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    # a direction with (numerically) no singular value leaves its parameters undetermined
+    for j in np.flatnonzero(~np.isfinite(inv)):
+        std[np.abs(Vt[j]) > 0.1] = np.inf
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    bad = [lab for lab, sd in zip(labels, std) if not sd < threshold]
+    return std, corr, sv, bad, s2
+
+
+# --- the fits ---------------------------------------------------------------------------
+
+
+def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
+    campaigns = [r.metadata.get("campaign", "") for r in records]
+    if stage == "theta1":
+        chosen = [r for r, c in zip(records, campaigns) if c.startswith("theta1")]
+        what = "a Θ1 record (campaign: theta1..., a slow pressure ramp at u = 0)"
+    elif stage in ("theta2", "rho"):
+        chosen = [r for r, c in zip(records, campaigns) if c.startswith("theta2")]
+        what = "a Θ2 record (campaign: theta2-step, a voltage step)"
+    else:
+        chosen = [r for r, c in zip(records, campaigns) if c.startswith(("theta1", "theta2"))]
+        what = "Θ1 or Θ2 records"
+    if not chosen:
+        # records without campaign metadata: use all of them
+        chosen = [r for r, c in zip(records, campaigns) if not c] or []
+    if not chosen:
+        raise RecordError(f"stage {stage} needs {what}; got campaigns {campaigns}")
+    if stage in ("rho", "joint") and stage == "rho":
+        missing = [r.path or r.metadata.get("condition", "?") for r in chosen if not r.has("current_A")]
+        if missing:
+            raise RecordError(f"stage rho fits the current, but {', '.join(missing)} has no current_A column")
+    if stage == "theta2":
+        for r in chosen:
+            if not np.any(np.abs(r.voltage) > 0):
+                raise RecordError(f"stage theta2 needs a voltage step, but {r.path or 'a record'} has u = 0 throughout")
+    return chosen
+
+
+def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
+              sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
+              rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
+              prior_sigma: float | None = 1.0, prior: Tube | None = None) -> FitResult:
+    """Fit one stage from `start` (a `Tube`; its other parameters are held).
+
+    `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
+    (default the start), with this standard deviation (1.0 = one e-fold; None: none).
+    A parameter the records carry information about is not moved by it (its data
+    curvature is orders of magnitude larger); one they cannot determine — K1, whose
+    longitudinal spring carries ~0.1 % of the load, or ρ_p — stays near the prior
+    instead of drifting off to exp(−700), and the uncertainty report names it.
+    """
+    if stage not in STAGES:
+        raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
+    chosen = _records_for_stage(stage, records)
+    signals = STAGE_SIGNALS[stage]
+    if stage == "joint":
+        signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
+    exps = [experiment_from_record(r) for r in chosen]
+    layout = Layout(STAGE_PARAMS[stage], start.n_branches)
+    res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
+                         max_step=max_step)
+    theta0 = layout.to_theta(start.params)
+    if prior_sigma is not None:
+        centre = layout.to_theta((prior or start).params)
+        data_res = res
+
+        def res(theta, _=None):
+            return jnp.concatenate([data_res(theta), (theta - centre) / prior_sigma])
+
+    res_jit = jax.jit(res)
+    t0 = time.perf_counter()
+    history = [float(jnp.sum(res_jit(theta0) ** 2))]
+    if not np.isfinite(history[0]):
+        raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
+    if progress:
+        progress(f"{stage}: {layout.size()} parameters, {len(exps)} record(s), start loss {history[0]:.4g}")
+    if optimizer in ("lm", "trf"):
+        theta, iters = _scipy_lsq(res_jit, theta0, optimizer, max_steps, history, progress, stage)
+    elif optimizer == "lm-jax":
+        theta, iters = _lm(res_jit, theta0, max_steps, rtol, history, progress, stage)
+    elif optimizer == "optax":
+        theta, iters = _optax(res_jit, theta0, max_steps, learning_rate, history, progress, stage)
+    else:
+        raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
+    loss = float(jnp.sum(res_jit(theta) ** 2))
+    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels)
+    params = layout.from_theta(theta, start.params)
+    return FitResult(stage, params, layout.labels, np.asarray(theta), loss, int(res_jit(theta).size), iters,
+                     time.perf_counter() - t0, std, corr, sv, bad, history)
+
+
+def _scipy_lsq(res, theta0, method, max_steps, history, progress, stage):
+    """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
+    (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
+    scaled by the Jacobian's columns. Measured on the quick Θ1 record: both reach the
+    same optimum in 45–81 Jacobians, where optimistix's LM stalled (see `_lm`)."""
+    import scipy.optimize
+
+    jac = jax.jit(jax.jacfwd(res))
+    count = [0]
+
+    def fun(th):
+        r = np.asarray(res(jnp.asarray(th)))
+        count[0] += 1
+        loss = float(r @ r)
+        if np.isfinite(loss) and loss < history[-1]:
+            history.append(loss)
+            if progress:
+                progress(f"{stage}: evaluation {count[0]}: loss {loss:.6g}")
+        return r
+
+    out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
+                                       method=method, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                                       max_nfev=max_steps * (1 if method == "trf" else 1) * 4)
+    return jnp.asarray(out.x), int(out.njev or 0)
+
+
+def _lm(res, theta0, max_steps, rtol, history, progress, stage):
+    """Levenberg–Marquardt with Marquardt's scaling, the exact Jacobian by forward mode
+    (`jax.jacfwd` through the replay); the damping also keeps every step within 0.5 in
+    log space (a trust region).
+
+    optimistix's `LevenbergMarquardt` was tried first: on the Θ1 problem (Jacobian
+    singular values spread over six decades) its first Gauss–Newton step jumps by ~100
+    in log space and its trust region then needs many rejected steps (each with a new
+    Jacobian) to recover, ~10 s per step on the quick Θ1 record; this loop reaches the
+    optimum in a few accepted steps.
+    """
+    jac = jax.jit(jax.jacfwd(res))
+    theta = jnp.asarray(theta0)
+    r = res(theta)
+    loss = float(r @ r)
+    lam = 1e-3
+    iters = 0
+    for iters in range(1, max_steps + 1):
+        J = np.asarray(jac(theta))
+        rn = np.asarray(r)
+        A = J.T @ J
+        g = J.T @ rn
+        D = np.diag(np.maximum(np.diag(A), 1e-30 * max(np.max(np.diag(A)), 1e-300)))
+        accepted = False
+        for _ in range(30):
+            step = -np.linalg.solve(A + lam * D, g)
+            if not np.max(np.abs(step)) <= 5.0:  # a trust region of 5 e-folds in log space
+                lam *= 10.0
+                continue
+            cand = theta + jnp.asarray(step)
+            r_c = res(cand)
+            loss_c = float(r_c @ r_c)
+            if np.isfinite(loss_c) and loss_c < loss:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            break
+        rel = (loss - loss_c) / max(loss, 1e-300)
+        theta, r, loss = cand, r_c, loss_c
+        lam = max(lam / 3.0, 1e-12)
+        history.append(loss)
+        if progress:
+            progress(f"{stage}: LM iteration {iters}: loss {loss:.6g} (lambda {lam:.1e})")
+        if rel < rtol or np.max(np.abs(step)) < 1e-10:
+            break
+    return theta, iters
+
+
+def _optax(res, theta0, max_steps, lr, history, progress, stage):
+    """Adam for a third of the budget, then L-BFGS (optax), on the sum of squares with
+    reverse-mode gradients through the replay."""
+    loss = lambda th: jnp.sum(res(th) ** 2)  # noqa: E731
+    vg = jax.jit(jax.value_and_grad(loss))
+    adam = optax.adam(lr)
+    state = adam.init(theta0)
+    theta = theta0
+    n_adam = max_steps // 3
+    for k in range(n_adam):
+        v, g = vg(theta)
+        upd, state = adam.update(g, state)
+        theta = optax.apply_updates(theta, upd)
+        if progress and k % 10 == 0:
+            progress(f"{stage}: Adam step {k}: loss {float(v):.6g}")
+    lbfgs = optax.lbfgs()
+    state = lbfgs.init(theta)
+    vg_state = optax.value_and_grad_from_state(loss)
+    step = jax.jit(lambda th, st: _lbfgs_step(lbfgs, vg_state, loss, th, st))
+    for k in range(max_steps - n_adam):
+        theta, state, v = step(theta, state)
+        history.append(float(v))
+        if progress and k % 5 == 0:
+            progress(f"{stage}: L-BFGS step {k}: loss {float(v):.6g}")
+        if len(history) > 3 and abs(history[-2] - history[-1]) <= 1e-12 * abs(history[-1]):
+            break
+    return theta, max_steps
+
+
+def _lbfgs_step(opt, vg_state, loss, theta, state):
+    v, g = vg_state(theta, state=state)
+    upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=loss)
+    return optax.apply_updates(theta, upd), state, v
+
+
+# --- starts, staging, validation -------------------------------------------------------
+
+
+def default_start(n_branches: int = 4) -> Tube:
+    """A start that is not the truth: Table 1 with every parameter scaled by a fixed,
+    documented factor (×1.2 or ×0.8; the Yeoh constants so that the start stays inside
+    the cone $C_\alpha, C_\beta, C_\gamma > 0$), and for n < 4 branches the n slowest
+    Table 1 branches. The virtual tubes of the tests are drawn within ±10 % of Table 1,
+    so this start is 10–30 % off every true parameter."""
+    p = TubeParams()
+    order = np.argsort(-(np.asarray(p.eta) / np.asarray(p.k)))[:n_branches]  # slowest first
+    keep = np.sort(order)
+    f = [1.2, 0.8]
+    return Tube(TubeParams(p.K1 * 1.2, p.C1 * 1.2, p.C2 * 0.8, p.C3 * 1.2, p.eta0 * 0.8,
+                           np.asarray(p.k)[keep] * np.array([f[j % 2] for j in range(len(keep))]),
+                           np.asarray(p.eta)[keep] * np.array([f[(j + 1) % 2] for j in range(len(keep))]),
+                           p.eps_r * 0.8, p.rho_s * 1.2, p.rho_p * 0.8))
+
+
+def information_criteria(fit: FitResult) -> dict:
+    n, k = fit.n_residuals, len(fit.labels)
+    rss = max(fit.loss, 1e-300)
+    return {"aic": n * math.log(rss / n) + 2 * k, "bic": n * math.log(rss / n) + k * math.log(n)}
+
+
+def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 1e-3) -> list[dict]:
+    """RMSE of radius and current per record (the paper's Table 2)."""
+    out = []
+    for rec in records:
+        e = experiment_from_record(rec)
+        R, i = eqx.filter_jit(replay)(tube, e, substeps_for(e.ts, max_step))
+        row = {"record": rec.metadata.get("condition") or rec.path or "record", "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
+        if rec.has("current_A"):
+            row["rmse_current_A"] = float(jnp.sqrt(jnp.mean((i - e.current) ** 2)))
+        out.append(row)
+    return out
+
+
+# --- the staged workflow and its report ---------------------------------------------------
+
+
+def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "theta2", "rho", "joint"),
+             start: Tube | None = None, optimizer: str = "lm", max_steps: int = 60,
+             progress: Callable[[str], None] | None = None, **kw) -> tuple[Tube, list[FitResult]]:
+    """The paper's staged identification from `start` (default `default_start()`):
+    each stage starts from the previous one's result. Returns the tube and the fits."""
+    tube = default_start() if start is None else start
+    fits = []
+    for stage in stages:
+        max_step = kw.pop("max_step", None)
+        fit = fit_stage(stage, records, tube, optimizer=optimizer, max_steps=max_steps, progress=progress,
+                        max_step=max_step or (1e-2 if stage == "theta1" else 1e-3), **kw)
+        tube = Tube(fit.params, tube.geometry)
+        fits.append(fit)
+        if progress:
+            progress(f"{stage}: done in {fit.seconds:.1f} s, loss {fit.loss:.6g}"
+                     + (f"; not determined by these records: {', '.join(fit.unidentifiable)}" if fit.unidentifiable
+                        else ""))
+    return tube, fits
+
+
+def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) -> None:
+    """Measured against simulated radius (and current) of one record (cf. Figs. 5b, 6b, 7, 9)."""
+    from ._misc import check_overwrite
+    from ._plot import _plt
+
+    check_overwrite(path, overwrite)
+    e = experiment_from_record(record)
+    R, i = eqx.filter_jit(replay)(tube, e, substeps_for(e.ts, 1e-2 if np.median(np.diff(record.time)) > 5e-3
+                                                        else 1e-3))
+    plt = _plt()
+    rows = 2 if record.has("current_A") else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.6 * rows), sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    ax.plot(record.time, record.radius * 100, ".", ms=1.5, alpha=0.5, label="measured")
+    ax.plot(record.time, np.asarray(R) * 100, "k-", lw=1, label="identified model")
+    ax.set_ylabel("radius R [cm]")
+    ax.legend(loc="best")
+    ax.set_title(record.metadata.get("condition", record.path or "record"))
+    if rows == 2:
+        axes[1, 0].plot(record.time, record.current * 1e3, ".", ms=1.5, alpha=0.5)
+        axes[1, 0].plot(record.time, np.asarray(i) * 1e3, "k-", lw=1)
+        axes[1, 0].set_ylabel("current i [mA]")
+    axes[-1, 0].set_xlabel("time t [s]")
+    for a in axes[:, 0]:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

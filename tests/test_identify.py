@@ -1,0 +1,81 @@
+"""Identification through the replay: the replay reproduces the rig, each stage
+recovers what its records determine, and names what they cannot."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import jaxdea
+from jaxdea._campaigns import Condition, perturbed_tube, run_condition
+from jaxdea._identify import experiment_from_record, fit_stage, replay, substeps_for
+from jaxdea._rig import VirtualRig
+from jaxdea.cli import main
+
+# a true tube with two creep branches (Table 1's 0.21 s and 0.67 ms ones), ±10 % off
+BASE = jaxdea.Tube(dataclasses.replace(jaxdea.TubeParams(), k=jax.numpy.array([610.0, 1760.0]),
+                                       eta=jax.numpy.array([130.0, 1.18])))
+TRUE = perturbed_tube(jax.random.key(11), 0.1, BASE)
+
+
+@pytest.fixture(scope="module")
+def records():
+    rig = VirtualRig(tube=TRUE).noiseless()
+    step = Condition("theta2-5kV", "theta2", float("nan"), 5e3, 1.5, blocked=True, t_on_s=0.3)
+    ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 20.0, blocked=False, sample_rate_hz=50.0)
+    return {c.campaign: run_condition(rig, c, jax.random.key(0)).record for c in (step, ramp)}
+
+
+def with_params(**scaled):
+    p = TRUE.params
+    return jaxdea.Tube(dataclasses.replace(p, **{k: getattr(p, k) * v for k, v in scaled.items()}), TRUE.geometry)
+
+
+def test_replay_reproduces_the_rig(records):
+    for rec, tol in ((records["theta2"], 3e-7), (records["theta1"], 1e-7)):
+        e = experiment_from_record(rec)
+        R, i = jax.jit(replay, static_argnums=2)(TRUE, e, substeps_for(e.ts, 1e-3))
+        # the blocked syringe's P(r) is replayed from its samples (linear between them)
+        assert float(np.max(np.abs(np.asarray(R) - rec.radius))) < tol
+
+
+def test_rho_stage_recovers_series_resistivity_and_flags_leakage(records):
+    fit = fit_stage("rho", [records["theta2"]], with_params(rho_s=1.2, rho_p=0.8))
+    assert float(fit.params.rho_s / TRUE.params.rho_s) == pytest.approx(1.0, abs=5e-3)
+    assert fit.unidentifiable == ["rho_p"]  # TΩ leakage leaves no trace in 1 s
+    assert fit.loss < 1.0  # noise-free: the fit is exact
+
+
+def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
+    start = with_params(eta0=1.2, eps_r=0.9, k=np.array([1.1, 0.9]), eta=np.array([0.9, 1.1]))
+    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=40)
+    err = {lab: abs(float(np.exp(t)) / v - 1) for lab, t, v in zip(
+        fit.labels, fit.theta, [TRUE.params.eta0, *TRUE.params.k, *TRUE.params.eta, TRUE.params.eps_r])}
+    std = dict(zip(fit.labels, fit.std_log))
+    for lab in ("eps_r", "k1", "eta1"):
+        assert err[lab] < 5e-3, (lab, err, std)
+    # every parameter the fit calls determined is recovered within 3 of its standard errors (+0.1 %)
+    for lab in fit.labels:
+        if lab not in fit.unidentifiable:
+            assert err[lab] < 3 * std[lab] + 1e-3, (lab, err[lab], std[lab])
+
+
+def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
+    fit = fit_stage("theta1", [records["theta1"]], with_params(K1=1.2, C1=1.1, C2=0.9, C3=1.1),
+                    max_step=2e-2, max_steps=40)
+    assert fit.loss < fit.history[0] * 1e-4
+    assert "K1" in fit.unidentifiable  # the longitudinal spring carries ~0.1 % of the load
+    assert float(fit.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
+
+
+def test_stage_needs_the_right_records(records, tmp_path):
+    with pytest.raises(jaxdea.RecordError, match="stage theta1 needs"):
+        fit_stage("theta1", [records["theta2"]], TRUE)
+    rec = dataclasses.replace(records["theta2"], columns={k: v for k, v in records["theta2"].columns.items()
+                                                          if k != "current_A"})
+    with pytest.raises(jaxdea.RecordError, match="no current_A column"):
+        fit_stage("rho", [rec], TRUE)
+    path = tmp_path / "nocurrent.csv"
+    jaxdea.write_record(path, rec)
+    assert main(["identify", str(path), "--stage", "rho", "--out", str(tmp_path / "p.json")]) == 2
