@@ -86,10 +86,13 @@ def _excess_force(tube: Tube, r, P):
     return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
 
 
-def target_charge(tube: Tube, radius, pressure, *, check: bool = True):
+def target_charge(tube: Tube, radius, pressure, *, check: bool = True, clamp: bool = False):
     """$Q^*(r^*, P)$ [C] for the target radius $R^*$ [m] (SPEC §5, with the pressure
     term). Raises `ControlError` for a target no voltage can reach; under jit the
-    value is NaN there and `check` turns it into an `eqx.error_if`."""
+    value is NaN there and `check` turns it into an `eqx.error_if`. With `clamp` an
+    unreachable point gives Q* ≈ 0 instead (the best any voltage can do: none), which
+    the controller uses along a reference that starts at the pre-stretch of a plant
+    whose pressure differs slightly from its model's."""
     r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
     excess = _excess_force(tube, r, pressure)
     dC = jax.grad(tube.capacitance)(r)
@@ -106,9 +109,9 @@ def target_charge(tube: Tube, radius, pressure, *, check: bool = True):
                 f"above {R_eq * 100:.4g} cm (and below pull-in)")
     # a floor of 1e-9 N keeps d/dr finite at the pressure-only equilibrium (Q* ~ 1e-9 C there)
     Q = tube.capacitance(r) * jnp.sqrt(2 * jnp.maximum(excess, 1e-9) / dC)
-    Q = jnp.where(reachable, Q, jnp.nan)
+    Q = jnp.where(reachable | clamp, Q, jnp.nan)
     if check and is_traced(Q):
-        Q = eqx.error_if(Q, ~reachable, "target radius unreachable: at or below the pressure-only equilibrium")
+        Q = eqx.error_if(Q, ~(reachable | clamp), "target radius unreachable: at or below the pressure-only equilibrium")
     return Q
 
 
@@ -143,14 +146,16 @@ class IDAPBC(eqx.Module):
                 raise ControlError(f"IDA-PBC {name} = {float(v)} must be > 0")
 
     def check_reachable(self, ts) -> None:
-        """Raise `ControlError` if the reference leaves the reachable set anywhere on `ts`."""
+        """Raise `ControlError` if the reference's targets on `ts` (its end, and its
+        largest value) cannot be reached; points on the way up from the pre-stretch
+        get Q* = 0 where they lie at or below the pressure-only equilibrium."""
         R = np.asarray(jax.vmap(self.reference)(jnp.asarray(ts)))
         P = np.asarray(jax.vmap(self.pressure)(jnp.asarray(ts)))
-        for Ri, Pi in {(float(a), float(b)) for a, b in zip(R[[0, -1]], P[[0, -1]])} | {(float(R.min()), float(P.max()))}:
+        for Ri, Pi in {(float(R[-1]), float(P[-1])), (float(R.max()), float(P[np.argmax(R)]))}:
             target_charge(self.tube, Ri, Pi)
 
     def q_star(self, t):
-        return target_charge(self.tube, self.reference(t), self.pressure(t), check=False)
+        return target_charge(self.tube, self.reference(t), self.pressure(t), check=False, clamp=True)
 
     def alpha(self, x, Q_star):
         tube = self.tube

@@ -232,7 +232,7 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     With `known_noise` (default) the residuals are taken to be weighted by the true
     sensor noise, so the covariance is $(J^TJ)^{-1}$: what the records could tell at the
     rig's noise, also for noise-free records. Otherwise it is scaled by the residual
-    variance $s^2 = \|r\|^2/(N - p)$."""
+    variance $s^2 = \\|r\\|^2/(N - p)$."""
     J = np.asarray(jax.jacfwd(residuals)(theta))
     r = np.asarray(residuals(theta))
     dof = max(J.shape[0] - J.shape[1], 1)
@@ -450,7 +450,7 @@ def _lbfgs_step(opt, vg_state, loss, theta, state):
 def default_start(n_branches: int = 4) -> Tube:
     """A start that is not the truth: Table 1 with every parameter scaled by a fixed,
     documented factor (×1.2 or ×0.8; the Yeoh constants so that the start stays inside
-    the cone $C_\alpha, C_\beta, C_\gamma > 0$), and for n < 4 branches the n slowest
+    the cone $C_\\alpha, C_\\beta, C_\\gamma > 0$), and for n < 4 branches the n slowest
     Table 1 branches. The virtual tubes of the tests are drawn within ±10 % of Table 1,
     so this start is 10–30 % off every true parameter."""
     p = TubeParams()

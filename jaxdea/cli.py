@@ -319,6 +319,134 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def _write_json(path, data, force):
+    import json
+
+    from ._misc import write_text
+
+    write_text(path, json.dumps(data, indent=2, allow_nan=True) + "\n", overwrite=force)
+
+
+def _json_out(out: str, force: bool):
+    if not out.endswith(".json"):
+        raise JaxdeaError(f"--out {out!r} must end in .json; the PNG goes next to it")
+    paths = [out, out[:-5] + ".png"]
+    existing = [p for p in paths if os.path.exists(p)]
+    if existing and not force:
+        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    return paths
+
+
+def cmd_tune(args) -> int:
+    from ._plot import _plt
+    from ._tuning import Scenario, tune
+
+    js, png = _json_out(args.out, args.force)
+    sc = Scenario(prestretch=args.prestretch, target=args.target, rise=args.rise, duration=args.duration)
+    methods = ["gradient", "nelder-mead"] if args.method == "both" else [args.method]
+    results = {}
+    for m in methods:
+        _progress(f"tuning C_Q, delta by {m} from C_Q = {args.start_cq:.4g} F, delta = {args.start_delta:.4g} Ohm")
+        r = tune(sc, start=(args.start_cq, args.start_delta), method=m, steps=args.steps, progress=_progress)
+        results[m] = r
+        print(f"{m}: cost {r.cost:.6g} at C_Q = {r.C_Q:.5g} F, delta = {r.delta:.5g} Ohm after "
+              f"{r.forward_evaluations:.0f} forward-run equivalents ({r.seconds:.1f} s; a gradient costs "
+              f"{r.gradient_cost_ratio:.2f} forward runs)")
+    print("paper: C_Q = 2.9973e-07 F, delta = 9.3064e+04 Ohm")
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for m, r in results.items():
+        ev = [h["evaluations"] for h in r.history]
+        axes[0].semilogy(ev, [h["cost"] for h in r.history], label=m)
+        axes[1].loglog([h["C_Q"] for h in r.history], [h["delta"] for h in r.history], ".-", label=m)
+    axes[1].loglog([2.9973e-7], [9.3064e4], "k*", ms=12, label="paper")
+    axes[0].set_xlabel("forward-run equivalents")
+    axes[0].set_ylabel("cost (30)")
+    axes[1].set_xlabel("C_Q [F]")
+    axes[1].set_ylabel("delta [Ohm]")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend()
+    axes[0].set_title("tuning history (cf. Fig. 12)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    _write_json(js, {"scenario": sc.__dict__, "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
+                     "results": {m: {"C_Q": r.C_Q, "delta": r.delta, "cost": r.cost,
+                                     "forward_evaluations": r.forward_evaluations, "seconds": r.seconds,
+                                     "gradient_cost_ratio": r.gradient_cost_ratio, "history": r.history}
+                                 for m, r in results.items()}}, args.force)
+    print(f"wrote {js} and {png}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    import jax
+    import numpy as np
+
+    from ._plot import _plt
+    from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, monte_carlo, sensitivities
+
+    os.makedirs(args.out, exist_ok=True)
+    paths = [os.path.join(args.out, n) for n in ("sweep.json", "fig14.png", "monte_carlo.png")]
+    existing = [p for p in paths if os.path.exists(p)]
+    if existing and not args.force:
+        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    sc = Scenario(target=args.target, duration=args.duration)
+    t0 = time.perf_counter()
+    _progress(f"Fig. 14 sweep: 7 parameters at ±{args.spread * 100:g} % on {len(jax.devices())} device(s)")
+    out = fig14_sweep(scenario=sc, spread=args.spread, keep_pressure=args.keep_pressure)
+    m = out["metrics"]
+    order = np.argsort(-m["steady_state_error_m"])
+    for j in order:
+        print(f"{out['labels'][j]:14s}: steady-state error {m['steady_state_error_m'][j] * 1e6:8.1f} µm, "
+              f"peak {m['peak_voltage_V'][j] / 1e3:.3f} kV, start {m['start_radius_m'][j] * 100:.4f} cm")
+    print(f"nominal: {float(out['nominal']['steady_state_error_m']) * 1e6:.1f} µm; most sensitive: "
+          f"{out['labels'][order[0]].split()[0]} ({'nominal pressure kept' if args.keep_pressure else 'pressure re-set to the same start radius'})")
+    result = {"scenario": sc.__dict__, "spread": args.spread, "keep_pressure": args.keep_pressure,
+              "fig14": {"labels": out["labels"], **{k: v.tolist() for k, v in m.items()}},
+              "nominal": {k: v.tolist() for k, v in out["nominal"].items()}}
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.bar(out["labels"], m["steady_state_error_m"] * 1e6, color=["C0", "C1"] * 7)
+    ax.axhline(float(out["nominal"]["steady_state_error_m"]) * 1e6, color="k", ls="--", lw=1, label="nominal")
+    ax.set_ylabel("steady-state error [µm]")
+    ax.set_title(f"Fig. 14: plant ±{args.spread * 100:g} %, controller nominal")
+    ax.tick_params(axis="x", rotation=60)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=120)
+    plt.close(fig)
+    if args.samples:
+        _progress(f"Monte Carlo: {args.samples} joint perturbations (seed {args.seed})")
+        t1 = time.perf_counter()
+        f, mc = monte_carlo(args.samples, jax.random.key(args.seed), scenario=sc, spread=args.spread,
+                            keep_pressure=args.keep_pressure)
+        dt = time.perf_counter() - t1
+        ok = mc["stable"] & (mc["peak_field_V_per_m"] < BREAKDOWN_FIELD)
+        summary = {k: {"mean": float(np.nanmean(v)), "p5": float(np.nanpercentile(v, 5)),
+                       "p95": float(np.nanpercentile(v, 95))}
+                   for k, v in mc.items() if k in ("steady_state_error_m", "overshoot_m", "peak_voltage_V")}
+        result["monte_carlo"] = {"samples": args.samples, "seed": args.seed, "seconds": dt,
+                                 "fraction_stable_below_breakdown": float(np.mean(ok)), "summary": summary}
+        print(f"Monte Carlo: {args.samples} loops in {dt:.1f} s ({dt / args.samples * 1e3:.2f} ms per loop); "
+              f"{np.mean(ok) * 100:.2f} % stable and below the breakdown field; steady-state error "
+              f"p5-p95 {summary['steady_state_error_m']['p5'] * 1e6:.1f}-{summary['steady_state_error_m']['p95'] * 1e6:.1f} µm")
+        fig, axes = plt.subplots(1, 3, figsize=(11, 3.4))
+        for a, (k, unit, sc_) in zip(axes, (("steady_state_error_m", "µm", 1e6), ("overshoot_m", "µm", 1e6),
+                                            ("peak_voltage_V", "kV", 1e-3))):
+            a.hist(mc[k][np.isfinite(mc[k])] * sc_, bins=50)
+            a.set_xlabel(f"{k.rsplit('_', 1)[0].replace('_', ' ')} [{unit}]")
+        fig.suptitle(f"Monte Carlo, {args.samples} plants within ±{args.spread * 100:g} %")
+        fig.tight_layout()
+        fig.savefig(paths[2], dpi=120)
+        plt.close(fig)
+    if args.sensitivities:
+        result["sensitivities"] = sensitivities(scenario=sc)
+    _write_json(paths[0], result, args.force)
+    print(f"wrote {', '.join(p for p in paths if os.path.exists(p))} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def _percent(text):
     t = text.strip()
     try:
@@ -506,6 +634,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=60)
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser(
+        "tune",
+        help="tune IDA-PBC's C_Q and delta on cost (30) by gradient and/or Nelder-Mead (Fig. 12)",
+        epilog="examples:\n  jaxdea tune --target 1.95cm --start-cq 9e-7 --start-delta 2.8e5 --method both --out tuned.json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"))
+    p.add_argument("--prestretch", type=_quantity("length"), default=units.parse("1.85cm"))
+    p.add_argument("--rise", type=_quantity("time"), default=units.parse("0.3s"))
+    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"), help="t_f of cost (30)")
+    p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
+    p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4)
+    p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--out", required=True, metavar="TUNED.json")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser(
+        "sweep",
+        help="robustness: Fig. 14 (each parameter ±spread) in one vmapped call, and a Monte-Carlo study",
+        epilog="examples:\n  jaxdea sweep --spread 10% --out sweep\n  jaxdea sweep --samples 10000 --seed 1 --out mc",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--spread", type=_percent, default=0.1)
+    p.add_argument("--samples", type=int, default=0, help="Monte-Carlo joint perturbations (0: none)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"))
+    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"))
+    p.add_argument("--keep-pressure", action="store_true",
+                   help="keep the nominal pressure for every plant (default: re-set it to the same start radius)")
+    p.add_argument("--sensitivities", action="store_true", help="also the local gradients of the metrics")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_sweep)
     return parser
 
 

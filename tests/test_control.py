@@ -74,6 +74,7 @@ def test_unreachable_target_is_refused():
     with pytest.raises(ControlError, match="unreachable"):
         simulate_closed_loop(TUBE, IDAPBC(TUBE, SmoothStep(0.0185, 0.0182, 0.0, 0.3), P), P, 0.1)
     assert bool(jnp.isnan(target_charge(TUBE, 0.0180, P, check=False)))
+    assert float(target_charge(TUBE, 0.0180, P, check=False, clamp=True)) < 1e-8  # no charge: the best one can do
     with pytest.raises(ControlError, match="C_Q"):
         IDAPBC(TUBE, R_A, P, C_Q=-1.0)
 
@@ -119,12 +120,13 @@ def test_fixed_step_loop_matches_adaptive_reference(run_b):
         return TUBE.vector_field(x, P, ctl.voltage(x, t)) / s
 
     x0 = jaxdea.equilibrium(TUBE, P, 0.0)
+    n = 701  # the first 0.7 s: the whole transient
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(rhs), diffrax.Kvaerno5(), 0.0, DURATION, None, x0 / s,
-        saveat=diffrax.SaveAt(ts=run_b.ts),
+        diffrax.ODETerm(rhs), diffrax.Kvaerno5(), 0.0, float(run_b.ts[n - 1]), None, x0 / s,
+        saveat=diffrax.SaveAt(ts=run_b.ts[:n]),
         stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9, jump_ts=jnp.array([0.3])),
         max_steps=100_000)
-    err = float(jnp.max(jnp.abs(sol.ys[:, 0] * s[0] - run_b.states[:, 0])))
+    err = float(jnp.max(jnp.abs(sol.ys[:, 0] * s[0] - run_b.states[:n, 0])))
     assert err < 1e-8, err
 
 

@@ -22,8 +22,8 @@ TRUE = perturbed_tube(jax.random.key(11), 0.1, BASE)
 @pytest.fixture(scope="module")
 def records():
     rig = VirtualRig(tube=TRUE).noiseless()
-    step = Condition("theta2-5kV", "theta2", float("nan"), 5e3, 1.5, blocked=True, t_on_s=0.3)
-    ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 20.0, blocked=False, sample_rate_hz=50.0)
+    step = Condition("theta2-5kV", "theta2", float("nan"), 5e3, 1.2, blocked=True, t_on_s=0.2)
+    ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 12.0, blocked=False, sample_rate_hz=50.0)
     return {c.campaign: run_condition(rig, c, jax.random.key(0)).record for c in (step, ramp)}
 
 
@@ -49,7 +49,7 @@ def test_rho_stage_recovers_series_resistivity_and_flags_leakage(records):
 
 def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     start = with_params(eta0=1.2, eps_r=0.9, k=np.array([1.1, 0.9]), eta=np.array([0.9, 1.1]))
-    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=40)
+    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25)
     err = {lab: abs(float(np.exp(t)) / v - 1) for lab, t, v in zip(
         fit.labels, fit.theta, [TRUE.params.eta0, *TRUE.params.k, *TRUE.params.eta, TRUE.params.eps_r])}
     std = dict(zip(fit.labels, fit.std_log))
@@ -63,7 +63,7 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
 
 def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
     fit = fit_stage("theta1", [records["theta1"]], with_params(K1=1.2, C1=1.1, C2=0.9, C3=1.1),
-                    max_step=2e-2, max_steps=40)
+                    max_step=2e-2, max_steps=15)
     assert fit.loss < fit.history[0] * 1e-4
     assert "K1" in fit.unidentifiable  # the longitudinal spring carries ~0.1 % of the load
     assert float(fit.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)

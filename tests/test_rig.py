@@ -130,3 +130,14 @@ def test_bad_rig_configuration():
         dataclasses.replace(RIG, substeps=0)
     with pytest.raises(jaxdea.ParameterError, match="n_samples"):
         RIG.run(0, STEP, P_PRESTRETCH)
+
+
+def test_breakdown_event_lands_in_the_record_metadata():
+    from jaxdea._campaigns import Condition, run_condition
+
+    rig = eqx.tree_at(lambda r: r.breakdown_field, RIG, jnp.asarray(40e6))
+    cond = Condition("theta2-5kV", "theta2", float("nan"), 5e3, (N - 1) / 1000.0, blocked=True, t_on_s=0.2)
+    res = run_condition(rig, cond, jax.random.key(0))
+    assert res.summary["breakdown_trips"] == 1
+    assert res.record.metadata["breakdown_guard"].startswith("tripped at t = 0.2")
+    assert np.all(res.record.voltage[res.record.time > res.summary["breakdown_time_s"]] == 0.0)

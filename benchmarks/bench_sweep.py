@@ -1,0 +1,130 @@
+"""Robustness sweep throughput: jaxdea's vmapped (and sharded) closed loop against a
+scipy loop over the same IDA-PBC closed loop, side by side, same plants.
+
+    python benchmarks/bench_sweep.py [--samples 10000] [--scipy-samples 20] [--duration 3]
+
+Prints per-run times, the ratio, and the accuracy at which they were measured (the
+largest radius difference between the two on the scipy members).
+"""
+
+import argparse
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.integrate import solve_ivp
+
+import jaxdea
+from jaxdea._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
+from jaxdea._tuning import SWEEP_PARAMS, Scenario, _const, _scale_params, monte_carlo
+
+
+def elements(params, geometry):
+    p = {k: np.asarray(getattr(params, k), float) for k in ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p")}
+    g = {k: float(getattr(geometry, k)) for k in ("l0", "r0", "ha0", "he0", "m", "eps0", "n_layers", "volume")}
+
+    def at(r):
+        R, L = r + g["r0"], np.sqrt(r * r + g["l0"] ** 2)
+        s = r / L
+        lam1, lam2 = L / g["l0"], R / g["r0"]
+        lam3 = 1 / (lam1 * lam2)
+        I = lam1**2 + lam2**2 + lam3**2 - 3
+        dlam1, dlam2 = s / g["l0"], 1 / g["r0"]
+        dlam3 = -lam3 * (dlam1 / lam1 + dlam2 / lam2)
+        dI = 2 * (lam1 * dlam1 + lam2 * dlam2 + lam3 * dlam3)
+        dHmr = 2 * p["K1"] * (L - g["l0"]) * s + g["volume"] * (p["C1"] + 2 * p["C2"] * I + 3 * p["C3"] * I**2) * dI
+        c0 = 4 * np.pi * g["n_layers"] * g["eps0"] * p["eps_r"]
+        ha, he = g["ha0"] * lam3, g["he0"] * lam3
+        C = c0 * R * L / ha
+        dC = 2 * c0 / (g["l0"] * g["r0"] * g["ha0"]) * (R * L * L + R * R * L * s)
+        Rs = g["n_layers"] * p["rho_s"] / (2 * np.pi) * L / (R * he)
+        Rp = g["n_layers"] * p["rho_p"] / (4 * np.pi) * ha / (R * L)
+        return dHmr, C, dC, Rs, Rs * Rp / (Rs + Rp), 4 * np.pi * (R + g["r0"]) * L
+
+    return at
+
+
+def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):
+    """The same loop in NumPy (closed forms), LSODA rtol 1e-9 on scaled states."""
+    pe, me = elements(plant.params, plant.geometry), elements(model.params, model.geometry)
+    pp = plant.params
+    k, eta, eta0, m = np.asarray(pp.k), np.asarray(pp.eta), float(pp.eta0), float(plant.geometry.m)
+    r0 = float(plant.geometry.r0)
+    n = k.size
+    sc_ = np.asarray(plant.state_scale())
+
+    def ref(t):
+        tau = min(max(t / sc.rise, 0.0), 1.0)
+        return sc.prestretch + (sc.target - sc.prestretch) * tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+    def f(t, z):
+        x = z * sc_
+        r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
+        dHmr, C, dC, Rs, Re, S = pe(r)
+        mdHmr, mC, mdC, mRs, mRe, _ = me(r)
+        rs = ref(t) - r0
+        sdHmr, sC, sdC, _, _, sS = me(rs)
+        Qs = sC * np.sqrt(2 * max(sdHmr - sS * P_ctl, 1e-9) / sdC)
+        alpha = mdC / (2 * mC**2) * PAPER_CQ * (Q + Qs)
+        u = mRs * (-alpha * mom / m - (Q - Qs) / (PAPER_DELTA * PAPER_CQ) + Q / (mRe * mC))
+        v = Q / C
+        vel = mom / m
+        out = np.empty_like(x)
+        out[0] = vel
+        out[1] = -(dHmr - 0.5 * v * v * dC) - eta0 * vel - np.sum(k * d) + S * P_plant
+        out[2:2 + n] = vel - k / eta * d
+        out[-1] = -v / Re + u / Rs
+        return out / sc_
+
+    sol = solve_ivp(f, (ts[0], ts[-1]), np.asarray(x0) / sc_, method="LSODA", t_eval=ts, rtol=1e-9, atol=1e-9)
+    if not sol.success:
+        raise RuntimeError(sol.message)
+    return sol.y[0] * sc_[0] + r0
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=10_000)
+    ap.add_argument("--scipy-samples", type=int, default=20)
+    ap.add_argument("--duration", type=float, default=3.0)
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; jax {jax.__version__}, "
+          f"{len(jax.devices())} device(s) {jax.devices()[0].platform}")
+    sc = Scenario(duration=args.duration)
+    model = jaxdea.Tube()
+    key = jax.random.key(0)
+    # warm-up (compilation) on a small batch of the same chunk shape is not possible with a
+    # different batch size, so time a second call of the same size
+    t = time.perf_counter()
+    monte_carlo(args.samples, key, scenario=sc)
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    factors, mc = monte_carlo(args.samples, key, scenario=sc)
+    per = (time.perf_counter() - t) / args.samples
+    print(f"jaxdea vmapped sweep of {args.samples} loops ({sc.duration:g} s at 1 kHz, RODAS4 0.5 ms steps): "
+          f"{per * 1e3:.3f} ms per loop (first call with compilation {first:.1f} s)")
+    ts = np.linspace(0, sc.duration, int(round(sc.duration * sc.rate)) + 1)
+    P_ctl = float(jaxdea.prestretch_pressure(model, sc.prestretch))
+    times, errs = [], []
+    for i in range(args.scipy_samples):
+        plant = jaxdea.Tube(_scale_params(model.params, dict(zip(SWEEP_PARAMS, factors[i]))), model.geometry)
+        P = float(jaxdea.prestretch_pressure(plant, sc.prestretch))
+        x0 = np.asarray(jaxdea.equilibrium(plant, P, 0.0))
+        t = time.perf_counter()
+        R_sp = scipy_loop(plant, model, P, P_ctl, sc, ts, x0)
+        times.append(time.perf_counter() - t)
+        ctl = IDAPBC(model, SmoothStep(sc.prestretch, sc.target, 0.0, sc.rise), P_ctl)
+        run = _closed_loop(plant, ctl, _const(jnp.asarray(P)), ts.size, 1 / sc.rate, sc.substeps, None, None, "rodas4")
+        errs.append(float(np.max(np.abs(np.asarray(run.radius) - R_sp))))
+    per_sp = float(np.mean(times))
+    print(f"scipy LSODA (rtol 1e-9, NumPy closed forms) loop over {args.scipy_samples} of the same plants: "
+          f"{per_sp * 1e3:.1f} ms per loop")
+    print(f"max |R_jaxdea - R_scipy| over those plants: {max(errs):.2e} m")
+    print(f"RATIO per loop: {per_sp / per:.1f}x (target >= 500x)")
+
+
+if __name__ == "__main__":
+    main()

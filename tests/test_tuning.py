@@ -1,0 +1,73 @@
+"""Cost (30) and its gradient, the Fig. 14 sweep (εr dominates when the pre-stretch is
+re-set; C1 when the nominal pressure is kept), and sharded = unsharded."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdea
+from jaxdea._control import PAPER_CQ, PAPER_DELTA
+from jaxdea._tuning import Scenario, cost30, fig14_sweep, loop_cost
+
+SHORT = Scenario(duration=0.4)
+
+
+def test_cost30_matches_its_definition():
+    ts = jnp.linspace(0.0, 1.0, 1001)
+    e = 2e-4 * jnp.ones_like(ts)  # |r - r*| = 2 units of 0.1 mm
+    u = 1e4 * ts  # du/dt = 1e4 V/s
+    # ∫ t·2 dt = 1 and ∫ (1e4)²/1e8 dt = 1
+    assert float(cost30(ts, e, 0 * e, u)) == pytest.approx(2.0, rel=1e-6)
+
+
+def test_cost_gradient_matches_finite_differences():
+    plant = jaxdea.Tube()
+    lg = jnp.log(jnp.array([PAPER_CQ, PAPER_DELTA]))
+    f = jax.jit(lambda l: loop_cost(l, plant, plant, SHORT))
+    g = np.asarray(jax.jit(jax.jacfwd(lambda l: loop_cost(l, plant, plant, SHORT)))(lg))
+    for j in range(2):
+        h = jnp.zeros(2).at[j].set(1e-5)
+        fd = (float(f(lg + h)) - float(f(lg - h))) / 2e-5
+        assert g[j] == pytest.approx(fd, rel=1e-5), (j, g[j], fd)
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    sc = Scenario(duration=1.0)
+    return fig14_sweep(scenario=sc, shard=False), fig14_sweep(scenario=sc, keep_pressure=True, shard=False)
+
+
+def test_fig14_eps_r_dominates_with_reset_prestretch(sweeps):
+    reset, keep = sweeps
+    sse = reset["metrics"]["steady_state_error_m"]
+    top = reset["labels"][int(np.argmax(sse))]
+    assert top.startswith("eps_r"), dict(zip(reset["labels"], sse))
+    np.testing.assert_allclose(reset["metrics"]["start_radius_m"], 0.0185, atol=1e-12)  # same start
+    sse_k = keep["metrics"]["steady_state_error_m"]
+    assert keep["labels"][int(np.argmax(sse_k))].startswith("C1")
+    # keeping the nominal pressure, a 10 % change of C1 moves the start itself by ~1 mm
+    start = dict(zip(keep["labels"], keep["metrics"]["start_radius_m"]))
+    assert abs(start["C1 -10%"] - 0.0185) > 5e-4
+    assert np.all(reset["metrics"]["stable"])
+
+
+def test_sharded_sweep_equals_unsharded():
+    """Over 4 host devices; equal to round-off (1e-14: XLA vectorises a shard of 2 and a
+    batch of 6 differently)."""
+    code = (
+        "import numpy as np, jaxdea, jax\n"
+        "from jaxdea._tuning import Scenario, fig14_sweep\n"
+        "assert len(jax.devices()) == 4\n"
+        "sc = Scenario(duration=0.2)\n"
+        "a = fig14_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=True)['metrics']\n"
+        "b = fig14_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=False)['metrics']\n"
+        "for k in a: np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-18)\n"
+        "print('identical')\n")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "identical" in r.stdout, r.stderr[-3000:]
