@@ -238,7 +238,9 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     dof = max(J.shape[0] - J.shape[1], 1)
     s2 = 1.0 if known_noise else max(float(r @ r) / dof, 1e-300)
     U, sv, Vt = np.linalg.svd(J, full_matrices=False)
-    inv = np.where(sv > sv[0] * 1e-14, 1.0 / np.maximum(sv, 1e-300) ** 2, np.inf)
+    inv = np.full_like(sv, np.inf)
+    ok = sv > sv[0] * 1e-14
+    inv[ok] = 1.0 / sv[ok] ** 2
     cov = (Vt.T * np.where(np.isfinite(inv), inv, 0.0)) @ Vt * s2
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     # a direction with (numerically) no singular value leaves its parameters undetermined
