@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
-from bench_sweep import elements
+from numpy_model import elements
 from scipy.integrate import solve_ivp
 
 import jaxdea

@@ -17,6 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy_model import elements
 from scipy.integrate import solve_ivp
 
 import jaxdea
@@ -28,38 +29,21 @@ TS = np.linspace(0.0, 10.0, 10001)
 
 def numpy_rhs(params, geometry):
     """The same vector field in plain NumPy, closed forms (5), (17), (19): scipy's best case."""
-    p = {k: np.asarray(getattr(params, k), float) for k in ("K1", "C1", "C2", "C3", "eta0", "k", "eta",
-                                                            "eps_r", "rho_s", "rho_p")}
-    g = {k: float(getattr(geometry, k)) for k in ("l0", "r0", "ha0", "he0", "m", "eps0", "n_layers", "volume")}
-    n = p["k"].size
+    el = elements(params, geometry)
+    k, eta = np.asarray(params.k, float), np.asarray(params.eta, float)
+    eta0, m = float(params.eta0), float(geometry.m)
+    n = k.size
 
     def f(t, x):
         r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
-        R, L = r + g["r0"], np.sqrt(r * r + g["l0"] ** 2)
-        s = r / L
-        lam1, lam2 = L / g["l0"], R / g["r0"]
-        lam3 = 1 / (lam1 * lam2)
-        I = lam1**2 + lam2**2 + lam3**2 - 3
-        dlam1, dlam2 = s / g["l0"], 1 / g["r0"]
-        dlam3 = -lam3 * (dlam1 / lam1 + dlam2 / lam2)
-        dI = 2 * (lam1 * dlam1 + lam2 * dlam2 + lam3 * dlam3)
-        dHmr = 2 * p["K1"] * (L - g["l0"]) * s + g["volume"] * (p["C1"] + 2 * p["C2"] * I + 3 * p["C3"] * I**2) * dI
-        c0 = 4 * np.pi * g["n_layers"] * g["eps0"] * p["eps_r"]
-        ha, he = g["ha0"] * lam3, g["he0"] * lam3
-        C = c0 * R * L / ha
-        dC = 2 * c0 / (g["l0"] * g["r0"] * g["ha0"]) * (R * L * L + R * R * L * s)
-        Rs = g["n_layers"] * p["rho_s"] / (2 * np.pi) * L / (R * he)
-        Rp = g["n_layers"] * p["rho_p"] / (4 * np.pi) * ha / (R * L)
-        Re = Rs * Rp / (Rs + Rp)
+        dHmr, C, dC, Rs, Re, S = el(r)
         v = Q / C
         u = min(max(t / 0.02, 0.0), 1.0) * 5e3  # STEP, in plain Python
-        dHr = dHmr - 0.5 * v * v * dC
-        S = 4 * np.pi * (R + g["r0"]) * L
-        vel = mom / g["m"]
+        vel = mom / m
         out = np.empty_like(x)
         out[0] = vel
-        out[1] = -dHr - p["eta0"] * vel - np.sum(p["k"] * d) + S * P
-        out[2:2 + n] = vel - p["k"] / p["eta"] * d
+        out[1] = -(dHmr - 0.5 * v * v * dC) - eta0 * vel - np.sum(k * d) + S * P
+        out[2:2 + n] = vel - k / eta * d
         out[-1] = -v / Re + u / Rs
         return out
 
