@@ -160,8 +160,6 @@ def _si_or_unit(dimension):
 
 
 def cmd_control(args) -> int:
-    import json
-
     import jax
     import numpy as np
 
@@ -228,11 +226,8 @@ def cmd_control(args) -> int:
     m = step_metrics(run)
     if run.tripped is not None:
         m["breakdown_guard_tripped"] = bool(np.any(run.tripped))
-    from ._misc import write_text
-
-    write_text(paths[2], json.dumps({"metrics": m, "pressure_Pa": P, "target_m": args.target,
-                                     "controller": args.controller, "mode": args.mode}, indent=2) + "\n",
-               overwrite=args.force)
+    _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target, "controller": args.controller,
+                           "mode": args.mode}, args.force)
     settle = (f"{m['settling_time_s']:.3f} s" if np.isfinite(m["settling_time_s"])
               else "not within the run (creep residue, Remark 6)")
     print(f"settling (2 %): {settle}; overshoot {m['overshoot_percent']:.2f} %; steady-state error "
@@ -244,10 +239,6 @@ def cmd_control(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    import json
-
-    import numpy as np
-
     from ._identify import identify, information_criteria, plot_fit, validation_rmse
     from ._misc import write_text
     from ._model import Tube
@@ -315,7 +306,6 @@ def cmd_identify(args) -> int:
     for row in rows:
         print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
     print(f"wrote {args.out}, {report} and {len(figs)} figures")
-    del json, np
     return 0
 
 
