@@ -13,12 +13,27 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from . import units as units  # noqa: E402
+from ._campaigns import perturbed_tube as perturbed_tube  # noqa: E402
+from ._campaigns import run_campaigns as run_campaigns
+from ._control import IDAPBC as IDAPBC  # noqa: E402
+from ._control import PID as PID
+from ._control import ControlError as ControlError
+from ._control import Luenberger as Luenberger
+from ._control import SampledController as SampledController
+from ._control import SmoothStep as SmoothStep
+from ._control import run_on_rig as run_on_rig
+from ._control import simulate_closed_loop as simulate_closed_loop
+from ._control import step_metrics as step_metrics
+from ._control import target_charge as target_charge
 from ._errors import JaxdeaError as JaxdeaError  # noqa: E402
 from ._errors import OverwriteError as OverwriteError
 from ._errors import ParameterError as ParameterError
 from ._errors import RecordError as RecordError
 from ._errors import SimulationError as SimulationError
 from ._errors import StaticsError as StaticsError
+from ._identify import fit_stage as fit_stage  # noqa: E402
+from ._identify import identify as identify
+from ._identify import validation_rmse as validation_rmse
 from ._inputs import AbstractInput as AbstractInput  # noqa: E402
 from ._inputs import Constant as Constant
 from ._inputs import PiecewiseLinear as PiecewiseLinear
@@ -42,6 +57,10 @@ from ._records import Record as Record  # noqa: E402
 from ._records import read_record as read_record
 from ._records import record_from_trajectory as record_from_trajectory
 from ._records import write_record as write_record
+from ._rig import Amplifier as Amplifier  # noqa: E402
+from ._rig import OpenLoop as OpenLoop
+from ._rig import Sensor as Sensor
+from ._rig import VirtualRig as VirtualRig
 from ._simulate import SolverOptions as SolverOptions  # noqa: E402
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
@@ -51,6 +70,11 @@ from ._statics import prestretch_pressure as prestretch_pressure
 from ._statics import pull_in as pull_in
 from ._statics import static_curve as static_curve
 from ._statics import static_voltage as static_voltage
+from ._tuning import Scenario as Scenario  # noqa: E402
+from ._tuning import cost30 as cost30
+from ._tuning import fig14_sweep as fig14_sweep
+from ._tuning import monte_carlo as monte_carlo
+from ._tuning import tune as tune
 
 try:
     __version__ = importlib.metadata.version("jaxdea")
