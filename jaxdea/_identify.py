@@ -223,7 +223,8 @@ class FitResult:
         }
 
 
-def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, known_noise: bool = True):
+def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, known_noise: bool = True,
+                jacobian: Callable | None = None):
     """Gauss–Newton covariance at `theta`: standard errors of the log parameters
     (≈ relative errors), correlations, singular values of the Jacobian (log parameters,
     noise-weighted residuals), and the parameters the data cannot determine (relative
@@ -233,7 +234,7 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     sensor noise, so the covariance is $(J^TJ)^{-1}$: what the records could tell at the
     rig's noise, also for noise-free records. Otherwise it is scaled by the residual
     variance $s^2 = \\|r\\|^2/(N - p)$."""
-    J = np.asarray(jax.jacfwd(residuals)(theta))
+    J = np.asarray((jacobian or jax.jacfwd(residuals))(theta))
     r = np.asarray(residuals(theta))
     dof = max(J.shape[0] - J.shape[1], 1)
     s2 = 1.0 if known_noise else max(float(r @ r) / dof, 1e-300)
@@ -315,6 +316,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             return jnp.concatenate([data_res(theta), (theta - centre) / prior_sigma])
 
     res_jit = jax.jit(res)
+    jac_jit = jax.jit(jax.jacfwd(res))  # one compilation, shared by the optimiser and the covariance
     t0 = time.perf_counter()
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
@@ -322,28 +324,27 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if progress:
         progress(f"{stage}: {layout.size()} parameters, {len(exps)} record(s), start loss {history[0]:.4g}")
     if optimizer in ("lm", "trf"):
-        theta, iters = _scipy_lsq(res_jit, theta0, optimizer, max_steps, history, progress, stage)
+        theta, iters = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage)
     elif optimizer == "lm-jax":
-        theta, iters = _lm(res_jit, theta0, max_steps, rtol, history, progress, stage)
+        theta, iters = _lm(res_jit, jac_jit, theta0, max_steps, rtol, history, progress, stage)
     elif optimizer == "optax":
         theta, iters = _optax(res_jit, theta0, max_steps, learning_rate, history, progress, stage)
     else:
         raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
     loss = float(jnp.sum(res_jit(theta) ** 2))
-    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels)
+    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels, jacobian=jac_jit)
     params = layout.from_theta(theta, start.params)
     return FitResult(stage, params, layout.labels, np.asarray(theta), loss, int(res_jit(theta).size), iters,
                      time.perf_counter() - t0, std, corr, sv, bad, history)
 
 
-def _scipy_lsq(res, theta0, method, max_steps, history, progress, stage):
+def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
     """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
     (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
     scaled by the Jacobian's columns. Measured on the quick Θ1 record: both reach the
     same optimum in 45–81 Jacobians, where optimistix's LM stalled (see `_lm`)."""
     import scipy.optimize
 
-    jac = jax.jit(jax.jacfwd(res))
     count = [0]
 
     def fun(th):
@@ -362,10 +363,10 @@ def _scipy_lsq(res, theta0, method, max_steps, history, progress, stage):
     return jnp.asarray(out.x), int(out.njev or 0)
 
 
-def _lm(res, theta0, max_steps, rtol, history, progress, stage):
+def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
     """Levenberg–Marquardt with Marquardt's scaling, the exact Jacobian by forward mode
-    (`jax.jacfwd` through the replay); the damping also keeps every step within 0.5 in
-    log space (a trust region).
+    (`jax.jacfwd` through the replay); the damping also keeps every step within 5 e-folds
+    in log space (a trust region).
 
     optimistix's `LevenbergMarquardt` was tried first: on the Θ1 problem (Jacobian
     singular values spread over six decades) its first Gauss–Newton step jumps by ~100
@@ -373,7 +374,6 @@ def _lm(res, theta0, max_steps, rtol, history, progress, stage):
     Jacobian) to recover, ~10 s per step on the quick Θ1 record; this loop reaches the
     optimum in a few accepted steps.
     """
-    jac = jax.jit(jax.jacfwd(res))
     theta = jnp.asarray(theta0)
     r = res(theta)
     loss = float(r @ r)

@@ -180,10 +180,8 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     [V/m], stable (finite and calm tail), cost (30)."""
     # the controller keeps the identified values, the pressure it was designed for included
     P_ctl = prestretch_pressure(model, scenario.prestretch) if nominal_pressure is None else nominal_pressure
-    if keep_pressure:
-        P = P_ctl
-    else:  # the rig sets the pre-stretch by the measured radius: each plant its own pressure
-        P = prestretch_pressure(plant, scenario.prestretch)
+    # default: the rig sets the pre-stretch by the measured radius, each plant its own pressure
+    P = jnp.where(keep_pressure, P_ctl, prestretch_pressure(plant, scenario.prestretch))
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = IDAPBC(model, ref, P_ctl, C_Q=C_Q, delta=delta)
     n = int(round(scenario.duration * scenario.rate)) + 1
@@ -206,21 +204,30 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     }
 
 
-def _sharded_vmap(fn, batch, *, shard: bool = True):
-    """`vmap(fn)(batch)` with the batch axis sharded over all devices (padded to a
-    multiple of the device count). Identical to the unsharded result."""
+@eqx.filter_jit
+def _vmapped(member, batch, args):
+    return jax.vmap(lambda b: member(b, *args))(batch)
+
+
+def _sharded_vmap(member, batch, args, *, shard: bool = True):
+    """`vmap(member)(batch, *args)` (one compilation per member and shapes), with the
+    batch axis sharded over all devices (padded to a multiple of the device count).
+    Equal to the unsharded result to round-off."""
     n = jax.tree_util.tree_leaves(batch)[0].shape[0]
     devices = jax.devices()
-    vf = jax.jit(jax.vmap(fn))
     if not shard or len(devices) == 1:
-        return vf(batch)
+        return _vmapped(member, batch, args)
     pad = (-n) % len(devices)
     padded = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), batch)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    padded = jax.device_put(padded, sharding)
-    out = vf(padded)
+    out = _vmapped(member, jax.device_put(padded, sharding), args)
     return jax.tree_util.tree_map(lambda a: a[:n], out)
+
+
+def _scaled_member(factors, model, params, scenario, C_Q, delta, keep, P_nom):
+    plant = Tube(_scale_params(model.params, dict(zip(params, factors))), model.geometry)
+    return loop_metrics(plant, model, scenario, C_Q, delta, keep_pressure=keep, nominal_pressure=P_nom)
 
 
 def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
@@ -232,15 +239,15 @@ def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, s
     factors = np.ones((2 * len(params), len(params)))
     for j in range(len(params)):
         factors[2 * j, j], factors[2 * j + 1, j] = 1 - spread, 1 + spread
-    plants = jax.vmap(lambda f: Tube(_scale_params(model.params, dict(zip(params, f))), model.geometry))(
-        jnp.asarray(factors))
+    factors = np.vstack([factors, np.ones(len(params))])  # the last member is the nominal plant
     P_nom = prestretch_pressure(model, scenario.prestretch)
-    out = _sharded_vmap(lambda pl: loop_metrics(pl, model, scenario, C_Q, delta, keep_pressure=keep_pressure,
-                                                nominal_pressure=P_nom), plants, shard=shard)
-    nominal = jax.jit(lambda: loop_metrics(model, model, scenario, C_Q, delta))()
+    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom)
+    both = _sharded_vmap(_scaled_member, jnp.asarray(factors), args, shard=shard)
+    out = jax.tree_util.tree_map(lambda a: a[:-1], both)
+    nominal = jax.tree_util.tree_map(lambda a: a[-1], both)
     labels = [f"{p} {sign}{spread * 100:g}%" for p in params for sign in ("-", "+")]
     return {"labels": labels, "metrics": jax.tree_util.tree_map(np.asarray, out),
-            "nominal": jax.tree_util.tree_map(np.asarray, nominal), "keep_pressure": keep_pressure}
+            "nominal": jax.tree_util.tree_map(np.asarray, nominal), "keep_pressure": bool(keep_pressure)}
 
 
 def monte_carlo(n: int, key, model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
@@ -252,14 +259,11 @@ def monte_carlo(n: int, key, model: Tube | None = None, scenario: Scenario = Sce
     factors = np.asarray(jax.random.uniform(key, (n, len(params)), minval=1 - spread, maxval=1 + spread))
     P_nom = prestretch_pressure(model, scenario.prestretch)
 
-    def one(f):
-        plant = Tube(_scale_params(model.params, dict(zip(params, f))), model.geometry)
-        return loop_metrics(plant, model, scenario, C_Q, delta, keep_pressure=keep_pressure, nominal_pressure=P_nom)
-
+    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom)
     outs = []
     for i in range(0, n, chunk):
-        outs.append(jax.tree_util.tree_map(np.asarray, _sharded_vmap(one, jnp.asarray(factors[i:i + chunk]),
-                                                                     shard=shard)))
+        outs.append(jax.tree_util.tree_map(np.asarray, _sharded_vmap(_scaled_member, jnp.asarray(factors[i:i + chunk]),
+                                                                     args, shard=shard)))
     metrics = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     return factors, metrics
 
