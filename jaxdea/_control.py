@@ -32,7 +32,7 @@ from jaxtyping import Array, Float
 
 from ._errors import ParameterError
 from ._inputs import AbstractInput, as_input
-from ._integrate import rosenbrock_integrate
+from ._integrate import rosenbrock_integrate, rosenbrock_step
 from ._misc import is_traced
 from ._model import Tube
 from ._rig import AbstractController, Measurement, VirtualRig
@@ -306,6 +306,14 @@ class Luenberger(eqx.Module):
     places the poles by the noise levels instead of by hand, and always gives a stable
     observer when the pair is detectable). It estimates $p$, $d_j$ and $Q$ from the
     measured radius, and optionally the amplifier current too.
+
+    `nonlinear_prediction=True` keeps the gain but predicts with one RODAS4 step of the
+    nonlinear model (an "extended" Luenberger observer). The linear prediction is the
+    paper's; far from the operating point (the loop starts at the pre-stretch with Q = 0,
+    where the linearised electrostatic force has the wrong sign) it misleads the
+    controller for the first ~0.1 s — measured on the default (noisy) rig: the radius runs
+    143 µm ahead of a 0.3 s reference to 1.95 cm; with the nonlinear prediction it never
+    gets ahead (the noise-free case is in tests/test_control.py).
     """
 
     x_op: Float[Array, " n"]
@@ -320,10 +328,13 @@ class Luenberger(eqx.Module):
     scale: Float[Array, " n"]
     r0: Float[Array, ""]
     use_current: bool = eqx.field(static=True)
+    model: Tube | None = None
+    dt: float = eqx.field(static=True, default=1e-3)
 
     @staticmethod
     def design(tube: Tube, radius, pressure, dt: float = 1e-3, *, use_current: bool = False,
-               radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3):
+               radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3,
+               nonlinear_prediction: bool = False):
         """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
         (held by the static voltage) and build the observer."""
         r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
@@ -352,7 +363,8 @@ class Luenberger(eqx.Module):
         W = jnp.eye(n) * process_noise**2
         Pp = _dare_filter(Ad, Cm, W, V)
         L = Pp @ Cm.T @ jnp.linalg.inv(Cm @ Pp @ Cm.T + V)
-        return Luenberger(x_op, u_op, P_op, Ad, Bd, Cm, Dm, y_op, L, s, tube.geometry.r0, use_current)
+        return Luenberger(x_op, u_op, P_op, Ad, Bd, Cm, Dm, y_op, L, s, tube.geometry.r0, use_current,
+                          tube if nonlinear_prediction else None, float(dt))
 
     def poles(self):
         """Eigenvalues of the error dynamics $(I - LC) A_d$ (inside the unit circle)."""
@@ -371,7 +383,12 @@ class Luenberger(eqx.Module):
         return z_pred + self.L @ (ymeas - ypred)
 
     def predict(self, z, u):
-        return self.Ad @ z + self.Bd * (u - self.u_op)
+        if self.model is None:
+            return self.Ad @ z + self.Bd * (u - self.u_op)
+        model, s, P = self.model, self.scale, self.P_op
+        x = self.state(z)
+        x_next = rosenbrock_step(lambda t, w, uu: model.vector_field(w * s, P, uu) / s, 0.0, x / s, self.dt, u) * s
+        return self.deviation(x_next)
 
     def state(self, z):
         return self.x_op + z * self.scale

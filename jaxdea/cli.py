@@ -206,8 +206,9 @@ def cmd_control(args) -> int:
         cols = {}
     else:
         observer = None
-        if args.observer == "luenberger":
-            observer = Luenberger.design(model, args.target, P, 1e-3, use_current=args.use_current)
+        if args.observer in ("luenberger", "extended"):
+            observer = Luenberger.design(model, args.target, P, 1e-3, use_current=args.use_current,
+                                         nonlinear_prediction=args.observer == "extended")
         rig = VirtualRig(tube=plant)
         run = run_on_rig(rig, SampledController(law, observer), P, args.duration,
                          key=jax.random.key(args.seed))
@@ -595,8 +596,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
     p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
     p.add_argument("--mode", choices=["continuous", "rig"], default="continuous")
-    p.add_argument("--observer", choices=["luenberger", "none"], default="luenberger",
-                   help="rig mode: estimate p, d, Q from the radius (none: the true state, an ideal observer)")
+    p.add_argument("--observer", choices=["luenberger", "extended", "none"], default="luenberger",
+                   help="rig mode: estimate p, d, Q from the radius — luenberger: the paper's linear observer; "
+                   "extended: the same gain with the nonlinear model's prediction; none: the true state")
     p.add_argument("--use-current", action="store_true", help="observer also uses the measured current")
     p.add_argument("--params", metavar="FILE", help="the controller's model (JSON); default Table 1")
     p.add_argument("--tube", metavar="FILE", help="the plant, if not the model (e.g. a second tube)")

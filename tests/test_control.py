@@ -169,3 +169,13 @@ def test_sampled_loop_at_1khz_is_stable_at_paper_gains(rig_observer_run):
     m = step_metrics(run)
     assert m["stable"] and not bool(np.any(run.tripped))
     assert abs(float(run.radius[-1]) - R_B) < 1.5e-4  # creep residue and the linear observer's bias
+
+
+def test_nonlinear_prediction_removes_the_starting_spike(rig_observer_run):
+    _, linear = rig_observer_run
+    obs = Luenberger.design(TUBE, R_B, P, 1e-3, nonlinear_prediction=True)
+    run = run_on_rig(VirtualRig().noiseless(), SampledController(ida(R_B), obs), P, DURATION)
+    ahead = lambda r: float(jnp.max(r.radius[:200] - r.reference[:200]))  # noqa: E731
+    assert ahead(linear) > 5e-5  # the linear observer's start misleads the controller (~140 µm)
+    assert ahead(run) < 1e-6
+    assert step_metrics(run)["stable"]
