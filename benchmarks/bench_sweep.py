@@ -13,14 +13,13 @@ import platform
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from numpy_model import elements
 from scipy.integrate import solve_ivp
 
 import jaxdea
 from jaxdea._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
-from jaxdea._tuning import SWEEP_PARAMS, Scenario, _const, _scale_params, monte_carlo
+from jaxdea._tuning import SWEEP_PARAMS, Scenario, _scale_params, monte_carlo
 
 
 def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):
@@ -93,7 +92,7 @@ def main():
         R_sp = scipy_loop(plant, model, P, P_ctl, sc, ts, x0)
         times.append(time.perf_counter() - t)
         ctl = IDAPBC(model, SmoothStep(sc.prestretch, sc.target, 0.0, sc.rise), P_ctl)
-        run = _closed_loop(plant, ctl, _const(jnp.asarray(P)), ts.size, 1 / sc.rate, sc.substeps, None, None, "rodas4")
+        run = _closed_loop(plant, ctl, jaxdea.Constant(P), ts.size, 1 / sc.rate, sc.substeps, None, None, "rodas4")
         errs.append(float(np.max(np.abs(np.asarray(run.radius) - R_sp))))
     per_sp = float(np.mean(times))
     print(f"scipy LSODA (rtol 1e-9, NumPy closed forms) loop over {args.scipy_samples} of the same plants: "

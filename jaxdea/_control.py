@@ -371,9 +371,6 @@ class Luenberger(eqx.Module):
         n = self.Ad.shape[0]
         return np.linalg.eigvals(np.asarray((jnp.eye(n) - self.L @ self.Cm) @ self.Ad))
 
-    def init(self):
-        return jnp.zeros_like(self.scale)  # start at the operating point... (set by the caller)
-
     def correct(self, z_pred, y: Measurement):
         meas = [y.radius]
         if self.use_current:

@@ -273,7 +273,7 @@ def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
         chosen = [r for r, c in zip(records, campaigns) if not c] or []
     if not chosen:
         raise RecordError(f"stage {stage} needs {what}; got campaigns {campaigns}")
-    if stage in ("rho", "joint") and stage == "rho":
+    if stage == "rho":
         missing = [r.path or r.metadata.get("condition", "?") for r in chosen if not r.has("current_A")]
         if missing:
             raise RecordError(f"stage rho fits the current, but {', '.join(missing)} has no current_A column")
@@ -359,7 +359,7 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
 
     out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
                                        method=method, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                                       max_nfev=max_steps * (1 if method == "trf" else 1) * 4)
+                                       max_nfev=4 * max_steps)
     return jnp.asarray(out.x), int(out.njev or 0)
 
 
@@ -494,8 +494,8 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     each stage starts from the previous one's result. Returns the tube and the fits."""
     tube = default_start() if start is None else start
     fits = []
+    max_step = kw.pop("max_step", None)
     for stage in stages:
-        max_step = kw.pop("max_step", None)
         fit = fit_stage(stage, records, tube, optimizer=optimizer, max_steps=max_steps, progress=progress,
                         max_step=max_step or (1e-2 if stage == "theta1" else 1e-3), **kw)
         tube = Tube(fit.params, tube.geometry)

@@ -69,9 +69,6 @@ class Sensor(eqx.Module):
         rounded = jnp.where(self.resolution > 0, jnp.round(v / q) * q, v)
         return v + jax.lax.stop_gradient(rounded - v)
 
-    def ideal(self) -> Sensor:
-        return Sensor(0.0, 0.0, 0.0)
-
 
 class Amplifier(eqx.Module):
     """High-voltage amplifier: output $u = \\mathrm{clip}(\\text{gain}\\cdot c,

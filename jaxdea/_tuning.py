@@ -23,6 +23,7 @@ import numpy as np
 
 from ._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
 from ._errors import ParameterError
+from ._inputs import Constant
 from ._model import Tube
 from ._params import TubeParams
 from ._statics import equilibrium, prestretch_pressure
@@ -62,21 +63,8 @@ def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = IDAPBC(model, ref, P, C_Q=jnp.exp(log_gains[0]), delta=jnp.exp(log_gains[1]))
     n = int(round(scenario.duration * scenario.rate)) + 1
-    run = _closed_loop(plant, ctl, _const(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4")
+    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4")
     return cost30(run.ts, run.radius, run.reference, run.voltage)
-
-
-class _const(eqx.Module):
-    value: jax.Array
-
-    def __call__(self, t):
-        return self.value + 0.0 * t
-
-    def breakpoints(self):
-        return jnp.zeros((0,))
-
-    def jumps(self):
-        return jnp.zeros((0,))
 
 
 @dataclasses.dataclass
@@ -186,7 +174,7 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     ctl = IDAPBC(model, ref, P_ctl, C_Q=C_Q, delta=delta)
     n = int(round(scenario.duration * scenario.rate)) + 1
     x0 = equilibrium(plant, P, 0.0, check=False)
-    run = _closed_loop(plant, ctl, _const(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4")
+    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4")
     k = max(2, n // 10)
     err = run.radius - scenario.target
     tail = err[-k:]

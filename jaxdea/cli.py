@@ -472,8 +472,7 @@ def cmd_rig(args) -> int:
     rig = VirtualRig(tube=base)
     if args.no_noise:
         rig = rig.noiseless()
-    names = [c for c in campaigns]
-    _progress(f"rig campaigns {', '.join(names)} on the tube of {source}; seed {args.seed}")
+    _progress(f"rig campaigns {', '.join(campaigns)} on the tube of {source}; seed {args.seed}")
     t0 = time.perf_counter()
     results = run_campaigns(rig, campaigns, args.seed, quick=args.quick, tube_name=source, progress=_progress)
     manifest = write_campaigns(args.out, results, rig, seed=args.seed, tube_source=source, spread=args.spread,
