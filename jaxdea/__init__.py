@@ -31,7 +31,9 @@ from ._errors import ParameterError as ParameterError
 from ._errors import RecordError as RecordError
 from ._errors import SimulationError as SimulationError
 from ._errors import StaticsError as StaticsError
-from ._identify import fit_stage as fit_stage  # noqa: E402
+from ._identify import default_start as default_start  # noqa: E402
+from ._identify import fit_creep_order as fit_creep_order
+from ._identify import fit_stage as fit_stage
 from ._identify import identify as identify
 from ._identify import validation_rmse as validation_rmse
 from ._inputs import AbstractInput as AbstractInput  # noqa: E402
@@ -57,6 +59,7 @@ from ._records import Record as Record  # noqa: E402
 from ._records import read_record as read_record
 from ._records import record_from_trajectory as record_from_trajectory
 from ._records import write_record as write_record
+from ._reproduce import reproduce as reproduce  # noqa: E402
 from ._rig import Amplifier as Amplifier  # noqa: E402
 from ._rig import OpenLoop as OpenLoop
 from ._rig import Sensor as Sensor

@@ -91,7 +91,7 @@ def conditions(campaign: str, *, quick: bool = False) -> list[Condition]:
         return [Condition(f"theta2-{kv:g}kV", "theta2", float("nan"), kv * 1e3, dur, blocked=True)
                 for kv in (4.0, 5.0)]
     if campaign == "validation":
-        dur = 2.0 if quick else 5.0
+        dur = 3.0 if quick else 5.0
         return [Condition(f"validation-{p:g}mmHg-{kv:g}kV", "validation", p * MMHG, kv * 1e3, dur, blocked=True)
                 for p, kv in VALIDATION_CONDITIONS]
     raise JaxdeaError(f"unknown campaign {campaign!r}; choose from {', '.join(CAMPAIGNS)} or 'all'")

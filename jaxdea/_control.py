@@ -415,6 +415,12 @@ class ClosedLoopRun(eqx.Module):
     tripped: Array | None = None
 
 
+def _same_state(controller, plant: Tube) -> bool:
+    """H_d is defined on the controller model's state space: only when it is an IDA-PBC
+    whose model has as many creep branches as the plant (else H_d is reported as NaN)."""
+    return isinstance(controller, IDAPBC) and controller.tube.n_state == plant.n_state
+
+
 def _voltage_and_aux(controller, x, aux, t, tube_plant):
     if isinstance(controller, IDAPBC):
         return controller.voltage(x, t), jnp.zeros((0,))
@@ -470,7 +476,7 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
     ts = jnp.arange(n) * dt
     xs = zs[:, :N] * s[None, :]
     us = jax.vmap(lambda z, t: volt(z[:N] * s, z[N:], t)[0])(zs, ts)
-    Hd = (jax.vmap(controller.closed_loop_hamiltonian)(xs, ts) if isinstance(controller, IDAPBC)
+    Hd = (jax.vmap(controller.closed_loop_hamiltonian)(xs, ts) if _same_state(controller, plant)
           else jnp.full(ts.shape, jnp.nan))
     return ClosedLoopRun(ts=ts, states=xs, radius=jax.vmap(plant.radius)(xs),
                          reference=jax.vmap(controller.reference)(ts), voltage=us,
@@ -492,7 +498,9 @@ class SampledController(AbstractController):
             x_start = jnp.zeros_like(self.observer.x_op).at[0].set(y0.radius - self.observer.r0)
             z = self.observer.deviation(x_start)
         aux = self.law.aux0(y0.radius) if isinstance(self.law, PID) else jnp.zeros((0,))
-        return z, aux, y0.true_state
+        # the estimate lives in the controller's model, which may have fewer creep branches than the plant
+        x_hat = self.observer.state(z) if self.observer is not None else y0.true_state
+        return z, aux, x_hat
 
     def __call__(self, state, y: Measurement, rig: VirtualRig):
         z_pred, aux, _ = state
@@ -522,7 +530,7 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
     run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0)
     law = controller.law
     xs_hat = run.controller_states[2]
-    Hd = (jax.vmap(law.closed_loop_hamiltonian)(run.states, run.ts) if isinstance(law, IDAPBC)
+    Hd = (jax.vmap(law.closed_loop_hamiltonian)(run.states, run.ts) if _same_state(law, rig.tube)
           else jnp.full(run.ts.shape, jnp.nan))
     return ClosedLoopRun(ts=run.ts, states=run.states, radius=run.true_radius,
                          reference=jax.vmap(law.reference)(run.ts), voltage=run.voltage,

@@ -61,9 +61,68 @@ class Experiment(eqx.Module):
     zoh: bool = eqx.field(static=True)
 
 
-def experiment_from_record(record: Record, *, rho_window: float = 1.0) -> Experiment:
+def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: float = 101_325.0) -> np.ndarray:
+    """The pressure of a blocked-syringe record from its gas law instead of the noisy
+    pressure sensor: with the syringe blocked, the trapped air obeys
+    $(P + P_{atm})(V_a + \\Delta V(R)) = $ const, so $1/(P + P_{atm})$ is *linear* in
+    the volume $\\Delta V(R)$ the wall sweeps (closed form, `Tube.swept_volume`, from the
+    geometry only). A least-squares line through the measured $(\\Delta V(R_k),
+    1/(P_k + P_{atm}))$ — thousands of samples, the laser 100× quieter than the pressure
+    sensor in its effect — gives the pressure at every sample.
+
+    Why: replayed with the measured pressure, the sensor's noise (0.1 mmHg on the rig)
+    enters the model as an input and moves the simulated radius by a few µm, which
+    biases Θ2 and makes its residuals ~3σ (errors in variables). Returns Pa."""
+    geometry = Tube().geometry if geometry is None else geometry
+    tube = Tube(geometry=geometry)
+    R = np.asarray(record.radius, float)
+    P = np.asarray(record.pressure, float)
+    dV = np.asarray(jax.vmap(tube.swept_volume)(jnp.asarray(R - geometry.r0)))
+    dV = dV - dV[0]
+    y = 1.0 / (P + atmospheric_pressure)
+    A = np.stack([np.ones_like(dV), dV], axis=1)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    fit = A @ coef
+    if not (np.all(np.isfinite(fit)) and np.all(fit > 0)):
+        raise RecordError(f"{record.path or 'record'}: the blocked-syringe pressure fit failed (coefficients {coef})")
+    return 1.0 / fit - atmospheric_pressure
+
+
+def smoothed_pressure(record: Record, window: float = 1.0) -> np.ndarray:
+    """The measured pressure of a slow, prescribed ramp (the Θ1 campaign) smoothed by a
+    Savitzky–Golay filter (quadratic, `window` seconds): exact for a ramp, and it divides
+    the sensor's noise by ~√(samples per window). On the quick Θ1 ramp (100 Hz) the
+    rig's 0.1 mmHg noise would otherwise move the replayed radius by ~5 µm, five times
+    the laser's noise."""
+    import scipy.signal
+
+    P = np.asarray(record.pressure, float)
+    dt = float(np.median(np.diff(np.asarray(record.time, float))))
+    n = int(round(window / dt)) | 1
+    if n < 5 or P.size <= n:
+        return P
+    return scipy.signal.savgol_filter(P, n, 2, mode="interp")
+
+
+def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure: str = "auto",
+                           geometry=None) -> Experiment:
     """Turn a record into an `Experiment`. The current (when present) is used over
-    `rho_window` seconds from the first sample where the voltage is on."""
+    `rho_window` seconds from the first sample where the voltage is on.
+
+    `pressure`: `"measured"` drives the replay with the pressure sensor's samples;
+    `"syringe"` with `syringe_pressure` (the gas law of the blocked syringe fitted to
+    the record); `"smoothed"` with `smoothed_pressure` (slow prescribed ramps); `"auto"`
+    (default) chooses `"syringe"` for records whose metadata say `syringe: blocked`,
+    `"smoothed"` for Θ1 ramps (`campaign: theta1...`) and `"measured"` otherwise."""
+    if pressure not in ("auto", "measured", "syringe", "smoothed"):
+        raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe' or 'smoothed'")
+    if pressure == "auto":
+        if record.metadata.get("syringe") == "blocked":
+            pressure = "syringe"
+        elif str(record.metadata.get("campaign", "")).startswith("theta1"):
+            pressure = "smoothed"
+        else:
+            pressure = "measured"
     t = np.asarray(record.time, float)
     u = np.asarray(record.voltage, float)
     has_i = record.has("current_A")
@@ -72,9 +131,25 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0) -> Experi
     cmask = np.zeros_like(t, bool)
     if has_i and on.size:
         cmask = (t >= t[on[0]]) & (t <= t[on[0]] + rho_window)
-    return Experiment(jnp.asarray(t), jnp.asarray(record.pressure, float), jnp.asarray(u),
+    if pressure == "syringe":
+        P = syringe_pressure(record, geometry)
+    elif pressure == "smoothed":
+        P = smoothed_pressure(record)
+    else:
+        P = np.asarray(record.pressure, float)
+    return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
                       jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh")
+
+
+def _sample_interval(e: Experiment) -> float:
+    return float(np.median(np.diff(np.asarray(e.ts))))
+
+
+def _truncate(e: Experiment, n: int) -> Experiment:
+    """The first `n` samples of an experiment."""
+    n = min(n, e.ts.shape[0])
+    return jax.tree_util.tree_map(lambda a: a[:n], e)
 
 
 def substeps_for(ts, max_step: float = 1e-3) -> int:
@@ -123,7 +198,7 @@ class Layout:
     def labels(self) -> list[str]:
         out = []
         for nm in self.names:
-            if nm in ("k", "eta"):
+            if nm in ("k", "eta", "tau"):
                 out += [f"{nm}{j + 1}" for j in range(self.n_branches)]
             else:
                 out.append(nm)
@@ -135,7 +210,7 @@ class Layout:
     def to_theta(self, params: TubeParams) -> jax.Array:
         Ca, Cb, Cg = yeoh_to_abc(params.C1, params.C2, params.C3)
         vals = {"K1": params.K1, "Ca": Ca, "Cb": Cb, "Cg": Cg, "eta0": params.eta0, "k": params.k,
-                "eta": params.eta, "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
+                "eta": params.eta, "tau": jnp.asarray(params.eta) / jnp.asarray(params.k), "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
         parts = [jnp.atleast_1d(jnp.log(vals[nm])) for nm in self.names]
         return jnp.concatenate(parts)
 
@@ -143,12 +218,14 @@ class Layout:
         vals = {}
         i = 0
         for nm in self.names:
-            m = self.n_branches if nm in ("k", "eta") else 1
+            m = self.n_branches if nm in ("k", "eta", "tau") else 1
             v = jnp.exp(theta[i:i + m])
-            vals[nm] = v if m > 1 or nm in ("k", "eta") else v[0]
+            vals[nm] = v if m > 1 or nm in ("k", "eta", "tau") else v[0]
             i += m
         Ca0, Cb0, Cg0 = yeoh_to_abc(base.C1, base.C2, base.C3)
         C1, C2, C3 = abc_to_yeoh(vals.get("Ca", Ca0), vals.get("Cb", Cb0), vals.get("Cg", Cg0))
+        if "tau" in vals:  # branches as (stiffness, time constant): eta = k * tau
+            vals["eta"] = vals.get("k", base.k) * vals.pop("tau")
         return TubeParams(vals.get("K1", base.K1), C1, C2, C3, vals.get("eta0", base.eta0), vals.get("k", base.k),
                           vals.get("eta", base.eta), vals.get("eps_r", base.eps_r), vals.get("rho_s", base.rho_s),
                           vals.get("rho_p", base.rho_p))
@@ -170,7 +247,10 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3) -> Callable:
     """θ ↦ the weighted residual vector over all experiments (masked samples are 0)."""
     stacked, members = _groups(exps)
-    subs = [max(substeps_for(e.ts, max_step) for e in m) for m in members]
+    # slow records (sampled at 100 Hz or slower: the Θ1 ramp) one L-stable step per sample, at
+    # most 10 ms; the others at most `max_step` per step
+    subs = [max(substeps_for(e.ts, max(max_step, 1e-2) if _sample_interval(e) > 5e-3 else max_step) for e in m)
+            for m in members]
 
     def residuals(theta, _=None):
         tube = Tube(layout.from_theta(theta, base.params), base.geometry)
@@ -304,6 +384,9 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if stage == "joint":
         signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
     exps = [experiment_from_record(r) for r in chosen]
+    if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
+        exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
+                else e for e in exps]
     layout = Layout(STAGE_PARAMS[stage], start.n_branches)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step)
@@ -358,7 +441,7 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
         return r
 
     out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
-                                       method=method, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                                       method=method, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,
                                        max_nfev=4 * max_steps)
     return jnp.asarray(out.x), int(out.njev or 0)
 
@@ -452,17 +535,85 @@ def _lbfgs_step(opt, vg_state, loss, theta, state):
 def default_start(n_branches: int = 4) -> Tube:
     """A start that is not the truth: Table 1 with every parameter scaled by a fixed,
     documented factor (×1.2 or ×0.8; the Yeoh constants so that the start stays inside
-    the cone $C_\\alpha, C_\\beta, C_\\gamma > 0$), and for n < 4 branches the n slowest
-    Table 1 branches. The virtual tubes of the tests are drawn within ±10 % of Table 1,
+    the cone $C_\\alpha, C_\\beta, C_\\gamma > 0$), and for n < 4 branches the Table 1
+    branches of the most distinct time scales (4.4 s, 0.21 s, 0.67 ms; as `fit_creep_order`). The virtual tubes of the tests are drawn within ±10 % of Table 1,
     so this start is 10–30 % off every true parameter."""
     p = TubeParams()
-    order = np.argsort(-(np.asarray(p.eta) / np.asarray(p.k)))[:n_branches]  # slowest first
-    keep = np.sort(order)
+    if not 1 <= n_branches <= len(_BRANCH_LADDER):
+        raise JaxdeaError(f"n_branches = {n_branches} must lie in 1..{len(_BRANCH_LADDER)}")
+    keep = np.sort(np.asarray(_BRANCH_LADDER[:n_branches]))  # the most distinct time scales first
     f = [1.2, 0.8]
     return Tube(TubeParams(p.K1 * 1.2, p.C1 * 1.2, p.C2 * 0.8, p.C3 * 1.2, p.eta0 * 0.8,
                            np.asarray(p.k)[keep] * np.array([f[j % 2] for j in range(len(keep))]),
                            np.asarray(p.eta)[keep] * np.array([f[(j + 1) % 2] for j in range(len(keep))]),
                            p.eps_r * 0.8, p.rho_s * 1.2, p.rho_p * 0.8))
+
+
+# Table 1's branches in the order a growing model adds them: the most distinct time
+# scales first (4.4 s, 0.21 s, 0.67 ms, then the second slow one, 4.2 s)
+_BRANCH_LADDER = (2, 1, 3, 0)
+
+
+def _with_branches(params: TubeParams, k, eta) -> TubeParams:
+    return dataclasses.replace(params, k=jnp.asarray(k, jnp.float64), eta=jnp.asarray(eta, jnp.float64))
+
+
+@dataclasses.dataclass
+class OrderResult:
+    """The model-order loop of stage Θ2: one fit per number of creep branches, the
+    information criteria of each, and the chosen order."""
+
+    fits: dict  # n -> FitResult
+    criteria: dict  # n -> {"aic", "bic"}
+    chosen: int
+    criterion: str
+
+    @property
+    def best(self) -> FitResult:
+        return self.fits[self.chosen]
+
+    def summary(self) -> dict:
+        return {"criterion": self.criterion, "chosen": self.chosen,
+                "orders": {str(n): {"loss": f.loss, "rms_weighted_residual": f.summary()["rms_weighted_residual"],
+                                    "seconds": f.seconds, **self.criteria[n], "unidentifiable": f.unidentifiable}
+                           for n, f in self.fits.items()}}
+
+
+def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[int] = (1, 2, 3, 4),
+                    criterion: str = "bic", progress: Callable[[str], None] | None = None, **kw) -> OrderResult:
+    """Stage Θ2 for n = 1, 2, ... creep branches (the paper tests up to n = 4), each fit
+    warm-started from the previous one plus one new branch (Table 1's next most distinct
+    time scale, scaled ×1.2 in k and ×0.8 in η like `default_start`; never the truth),
+    and the order chosen by the information criterion (`"bic"` or `"aic"`).
+
+    Measured on 10 s steps of a ±10 % tube (noise-free): one branch misses the 0.2 s
+    creep; two (0.2 s and one at ~4 s) fit to 0.5 σ and determine ε_r to 1e-4; the two
+    ~4 s branches of Table 1 cannot be told apart from 10 s of data."""
+    if criterion not in ("aic", "bic"):
+        raise JaxdeaError(f"unknown criterion {criterion!r}; choose 'aic' or 'bic'")
+    orders = sorted(set(int(n) for n in orders))
+    if not orders or orders[0] < 1 or orders[-1] > len(_BRANCH_LADDER):
+        raise JaxdeaError(f"orders {orders} must lie in 1..{len(_BRANCH_LADDER)}")
+    table = TubeParams()
+    k_t, eta_t = np.asarray(table.k), np.asarray(table.eta)
+    fits, crit = {}, {}
+    k, eta = [], []
+    params = start.params
+    for n in range(1, orders[-1] + 1):
+        j = _BRANCH_LADDER[n - 1]
+        k, eta = list(k) + [k_t[j] * 1.2], list(eta) + [eta_t[j] * 0.8]
+        if n not in orders:
+            continue
+        tube_n = Tube(_with_branches(params, k, eta), start.geometry)
+        fit = fit_stage("theta2", records, tube_n, progress=progress, **kw)
+        fits[n], crit[n] = fit, information_criteria(fit)
+        params = fit.params
+        k, eta = list(np.asarray(fit.params.k)), list(np.asarray(fit.params.eta))
+        if progress:
+            progress(f"theta2 with {n} branch(es): loss {fit.loss:.6g}, AIC {crit[n]['aic']:.1f}, "
+                     f"BIC {crit[n]['bic']:.1f}")
+    chosen = min(fits, key=lambda n: crit[n][criterion])
+    return OrderResult(fits, crit, chosen, criterion)
 
 
 def information_criteria(fit: FitResult) -> dict:

@@ -67,6 +67,16 @@ def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=
     return cost30(run.ts, run.radius, run.reference, run.voltage)
 
 
+_cost_jit = eqx.filter_jit(loop_cost)
+
+
+@eqx.filter_jit
+def _cost_and_grad_jit(log_gains, plant, model, scenario):
+    # two gains: forward mode (one pass carrying both tangents) compiles several times
+    # faster than reverse mode through the scan and gives the same exact gradient
+    return loop_cost(log_gains, plant, model, scenario), jax.jacfwd(loop_cost)(log_gains, plant, model, scenario)
+
+
 @dataclasses.dataclass
 class TuneResult:
     method: str
@@ -93,10 +103,10 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
     if not (start[0] > 0 and start[1] > 0):
         raise ParameterError(f"start C_Q = {start[0]}, delta = {start[1]} must both be > 0")
     x0 = jnp.log(jnp.asarray(start, jnp.float64))
-    f = jax.jit(lambda lg: loop_cost(lg, plant, model, scenario))
-    # two gains: forward mode (one pass carrying both tangents) compiles several times
-    # faster than reverse mode through the scan and gives the same exact gradient
-    vg = jax.jit(lambda lg: (f(lg), jax.jacfwd(lambda l: loop_cost(l, plant, model, scenario))(lg)))
+    # module-level compiled functions: a second tuning of the same scenario (the other
+    # method, another start) reuses the compilation
+    f = lambda lg: _cost_jit(lg, plant, model, scenario)  # noqa: E731
+    vg = lambda lg: _cost_and_grad_jit(lg, plant, model, scenario)  # noqa: E731
     # measured cost of a gradient in forward runs (after compilation)
     f(x0).block_until_ready()
     vg(x0)[0].block_until_ready()

@@ -13,6 +13,7 @@ from ._errors import JaxdeaError
 
 EPILOG_MAIN = """\
 examples:
+  jaxdea reproduce --quick --out first-look
   jaxdea simulate --pressure 107.4mmHg --voltage 5kV --rise 20ms --duration 10s --out run.csv
   jaxdea simulate --inputs run.csv --params tube.json --out replay.csv
   jaxdea statics --pressure 107.4mmHg
@@ -490,6 +491,22 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from ._reproduce import reproduce
+
+    res = reproduce(args.out, quick=args.quick, seed=args.seed, overwrite=args.force, progress=_progress)
+    idn = res["identification"]["parameters"]
+    print(f"identified eps_r {idn['eps_r']['relative_error'] * 100:+.3f} %, C1 {idn['C1']['relative_error'] * 100:+.3f} %, "
+          f"rho_s {idn['rho_s']['relative_error'] * 100:+.3f} % from the truth; "
+          f"{res['identification']['creep']['chosen_branches']} creep branch(es) chosen")
+    worst = max(r["rmse_radius_m"] for r in res["table2"]["rows"])
+    print(f"validation radius RMSE <= {worst:.3g} m; certificates: "
+          + ", ".join(f"{k} {'strict minimum' if v['certificate']['strict_minimum'] else 'FAILS'}"
+                      for k, v in res["idapbc"].items()))
+    print(f"wrote {os.path.join(args.out, 'report.md')} (and report.html, results.json, figures) in {res['seconds']:.0f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxdea",
@@ -501,6 +518,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"jaxdea {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "reproduce",
+        help="the paper's whole workflow on the virtual rig: campaigns, identification, control, tuning, robustness, report",
+        description="Run the paper's workflow end to end on the built-in virtual rig (Table 1 tube, default sensor "
+        "noise): Θ1/Θ2/validation campaigns → staged identification → Table 2 → IDA-PBC certificates → tuning of "
+        "C_Q, δ (gradient and Nelder–Mead) → PID comparison → ±10 %% robustness → observer loop on a second tube. "
+        "Writes DIR/report.md, DIR/report.html (figures inline), DIR/results.json, one PNG per paper figure, "
+        "DIR/identified.json and DIR/records/. Refuses to overwrite an earlier run unless --force; other files "
+        "in DIR are left alone.",
+        epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (~10 min on 2 cores)\n"
+        "  jaxdea reproduce --quick --out first-look   # short horizons (~2 min)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", default="jaxdea-reproduce", metavar="DIR", help="output folder (default jaxdea-reproduce)")
+    p.add_argument("--quick", action="store_true", help="short records and horizons, fewer gain sets (CI, first look)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rig's sensor noise and of the second tube (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite the files of an earlier run in DIR")
+    p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser(
         "simulate",

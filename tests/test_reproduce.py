@@ -1,0 +1,119 @@
+"""End to end: `jaxdea reproduce --quick` on the virtual rig, and the numbers of its report.
+
+One run per module (a few minutes on 2 cores); every test below reads its outputs.
+"""
+
+import json
+import math
+import os
+import re
+
+import pytest
+
+from jaxdea import cli
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "study"
+    out.mkdir()
+    (out / "my-notes.txt").write_text("a user's file that the run must leave alone\n")
+    rc = cli.main(["reproduce", "--quick", "--out", str(out), "--seed", "0"])
+    assert rc == 0
+    with open(out / "results.json") as f:
+        res = json.load(f)
+    return out, res
+
+
+def test_writes_the_report_figures_records_and_leaves_other_files(run):
+    out, res = run
+    from jaxdea._reproduce import FIGURES
+
+    for name in ("report.md", "report.html", "results.json", "identified.json", *FIGURES.values()):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "records" / "manifest.json").exists()
+    assert len(list((out / "records").glob("*.csv"))) == 8
+    assert (out / "my-notes.txt").read_text().startswith("a user's file")
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(FIGURES)  # figures inline
+
+
+def test_refuses_to_overwrite_without_force(run, capsys):
+    out, _ = run
+    before = (out / "report.md").read_text()
+    rc = cli.main(["reproduce", "--quick", "--out", str(out)])
+    assert rc == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert (out / "report.md").read_text() == before
+
+
+def test_identification_recovers_the_rig_tube(run):
+    """Noisy rig (Table 1 tube), start 20 % off: the determined parameters within 0.5 %
+    and within 4 reported standard errors; the undetermined ones are named."""
+    _, res = run
+    p = res["identification"]["parameters"]
+    for k in ("C1", "eps_r", "rho_s"):
+        assert p[k]["determined"], k
+        assert abs(p[k]["relative_error"]) < 5e-3, (k, p[k])
+        assert abs(p[k]["relative_error"]) < 4 * p[k]["relative_std_error"] + 1e-4, (k, p[k])
+    assert not p["K1"]["determined"] and not p["rho_p"]["determined"]
+    assert "K1" in res["identification"]["undetermined"]
+    taus = res["identification"]["creep"]["time_constants_estimated_s"]
+    assert any(0.15 < t < 0.3 for t in taus) and any(3.0 < t < 6.0 for t in taus)  # 0.21 s and the ~4 s pair
+
+
+def test_validation_rmse_at_the_noise_floor(run):
+    _, res = run
+    rows = res["table2"]["rows"]
+    assert len(rows) == 5
+    for r in rows:
+        # the true model's RMSE on the same noisy records is the floor
+        assert r["rmse_radius_m"] < 1.5 * r["rmse_radius_true_model_m"], r
+        assert r["rmse_radius_true_model_m"] < 1.5 * res["table2"]["radius_noise_m"]
+
+
+def test_certificates_and_loops(run):
+    _, res = run
+    for name in ("1.88cm", "1.95cm"):
+        v = res["idapbc"][name]
+        assert v["certificate"]["strict_minimum"]
+        assert min(v["certificate"]["hessian_eigenvalues_scaled"]) > 0
+        assert abs(v["certificate"]["H_d_at_target_J"]) < 1e-12
+        assert v["metrics"]["stable"] and v["H_d_decreasing_after_reference"]
+        obs = res["pid"]["idapbc_observer"][name]
+        assert obs["stable"] and not obs["tripped"]
+    assert res["cq_delta"]["larger_C_Q_lower_peak"] and res["cq_delta"]["larger_C_Q_slower"]
+
+
+def test_tuning_lowers_the_cost_and_the_tuned_loop_is_stable(run):
+    _, res = run
+    t = res["tuning"]
+    start_cost = t["gradient"]["history"][0]["cost"]
+    for m in ("gradient", "nelder-mead"):
+        assert math.isfinite(t[m]["cost"]) and t[m]["cost"] < start_cost
+    assert t["gradient_cost_ratio"] > 1
+    g = res["pid"]["tuned_gains_on_rig_1.95cm"]["gradient"]
+    assert g["stable"] and not g["tripped"]
+
+
+def test_sweep_and_observer(run):
+    _, res = run
+    sw = res["sweep"]
+    assert sw["most_sensitive"] == "eps_r"  # the paper's Fig. 14 finding
+    assert sw["all_stable"] and sw["all_below_breakdown"]
+    ob = res["observer"]
+    assert ob["all_stable"] and ob["no_trips"]
+    for v in ob["runs"].values():
+        assert abs(v["observer"]["static_error_m"]) < 2e-4
+
+
+def test_report_states_the_measured_numbers(run):
+    out, res = run
+    md = (out / "report.md").read_text()
+    p = res["identification"]["parameters"]
+    assert f"{p['eps_r']['relative_error'] * 100:+.3f} %" in md
+    assert "## Paper vs jaxdea" in md
+    # the paper-vs-jaxdea table says which claims hold
+    assert re.search(r"most sensitive parameter \(Fig\. 14\) \| ε_r \| eps_r", md)
+    assert f"{res['sweep']['most_sensitive']}" in md
+    assert os.path.basename(str(out / "fig14_robustness.png")) in md
