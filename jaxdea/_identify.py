@@ -367,7 +367,7 @@ def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
 def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
               sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
-              prior_sigma: float | None = 1.0, prior: Tube | None = None) -> FitResult:
+              prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = ()) -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -376,6 +376,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     curvature is orders of magnitude larger); one they cannot determine — K1, whose
     longitudinal spring carries ~0.1 % of the load, or ρ_p — stays near the prior
     instead of drifting off to exp(−700), and the uncertainty report names it.
+
+    `fixed`: parameter names of the stage to hold at their start values (e.g. `("K1",)`,
+    which the paper's experiments cannot determine and which otherwise trades against
+    the Yeoh constants).
     """
     if stage not in STAGES:
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
@@ -387,7 +391,13 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
-    layout = Layout(STAGE_PARAMS[stage], start.n_branches)
+    unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
+    if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
+        raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
+    names = tuple(nm for nm in STAGE_PARAMS[stage] if nm not in fixed)
+    if not names:
+        raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
+    layout = Layout(names, start.n_branches)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step)
     theta0 = layout.to_theta(start.params)

@@ -79,10 +79,11 @@ class Settings:
     """How much of each study to run; `Settings.quick()` for CI and a first look."""
 
     quick_campaigns: bool = False
-    orders: tuple[int, ...] = (1, 2, 3)
-    max_steps: int = 30
-    joint_steps: int = 30
+    orders: tuple[int, ...] = (1, 2)
+    max_steps: int = 15
+    joint_steps: int = 10
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
+    hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
     loop_duration: float = 3.0  # Figs. 10, 11
     tune_duration: float = 3.0
     tune_steps: int = 40
@@ -143,9 +144,13 @@ def _identification(recs, truth: TubeParams, s, say):
     fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
     start = default_start()
     kw = dict(max_steps=s.max_steps, progress=None)
+    # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
+    # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
+    fix_k1 = ("K1",) if s.hold_k1 else ()
     t0 = time.perf_counter()
-    say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ)")
-    f1 = fit_stage("theta1", fit_recs, start, max_step=1e-2, **kw)
+    say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
+        + ("; K1 held at its start value)" if s.hold_k1 else ")"))
+    f1 = fit_stage("theta1", fit_recs, start, max_step=1e-2, fixed=fix_k1, **kw)
     tube = Tube(f1.params, start.geometry)
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
@@ -155,21 +160,23 @@ def _identification(recs, truth: TubeParams, s, say):
         f3 = fit_stage("rho", fit_recs, tube, **kw)
         tube = Tube(f3.params, start.geometry)
     say("joint refinement of all parameters on all records (radius and current)")
-    f4 = fit_stage("joint", fit_recs, tube, **{**kw, "max_steps": s.joint_steps})
+    f4 = fit_stage("joint", fit_recs, tube, fixed=fix_k1, **{**kw, "max_steps": s.joint_steps})
     tube = Tube(f4.params, start.geometry)
     est = params_to_dict(tube.params)
     true = params_to_dict(truth)
     scalar = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p", "eta0")
-    stds = f4.summary()["relative_std_error"]
-    undetermined = sorted(f4.unidentifiable)
+    stds = dict(f4.summary()["relative_std_error"])
+    stds.update(_yeoh_relative_std(f4))
+    undetermined = sorted(set(f4.unidentifiable) - {"Ca", "Cb", "Cg"}
+                          | {k for k in ("C1", "C2", "C3") if not stds.get(k, np.inf) < 0.1})
     rows = {}
     for k in scalar:
         rel = float(est[k] / true[k] - 1)
-        lab = {"C1": "Ca", "C2": "Cb", "C3": "Cg"}.get(k, k)
-        std = stds.get(lab)
+        lab = k
+        std = stds.get(k)
         rows[k] = {"truth": true[k], "estimate": est[k], "relative_error": rel, "table1": true[k],
-                   "relative_std_error": std,
-                   "determined": lab not in undetermined}
+                   "relative_std_error": std, "held": k in fix_k1,
+                   "determined": lab not in undetermined and k not in fix_k1}
     tau_true = np.asarray(truth.eta) / np.asarray(truth.k)
     tau_est = np.asarray(tube.params.eta) / np.asarray(tube.params.k)
     return tube, {
@@ -184,6 +191,26 @@ def _identification(recs, truth: TubeParams, s, say):
         "undetermined": undetermined,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _yeoh_relative_std(fit) -> dict:
+    """Relative standard errors of C1, C2, C3 from the covariance of log Cα, log Cβ, log Cγ
+    (delta method through C1 = Cβ² + Cγ, C2 = −2CαCβ, C3 = Cα²)."""
+    from ._params import abc_to_yeoh
+
+    labs = list(fit.labels)
+    if not all(n in labs for n in ("Ca", "Cb", "Cg")):
+        return {}
+    idx = [labs.index(n) for n in ("Ca", "Cb", "Cg")]
+    std = np.asarray(fit.std_log)[idx]
+    if not np.all(np.isfinite(std)):
+        return {k: float("inf") for k in ("C1", "C2", "C3")}
+    cov = np.asarray(fit.correlation)[np.ix_(idx, idx)] * np.outer(std, std)
+    logs = jnp.asarray(np.asarray(fit.theta)[idx])
+    J = np.asarray(jax.jacfwd(lambda lg: jnp.stack(abc_to_yeoh(*jnp.exp(lg))))(logs))
+    C = np.asarray(jnp.stack(abc_to_yeoh(*jnp.exp(logs))))
+    cov_c = J @ cov @ J.T
+    return {k: float(np.sqrt(max(cov_c[i, i], 0.0)) / abs(C[i])) for i, k in enumerate(("C1", "C2", "C3"))}
 
 
 def _table2(tube, truth_tube, recs, rig):
@@ -493,7 +520,9 @@ def _report(res: dict) -> str:
     for k in ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p"):
         p = idn["parameters"][k]
         rows.append([f"Table 1 {k}", _fmt(p["table1"]), _fmt(p["estimate"]),
-                     f"{p['relative_error'] * 100:+.2f} %" + ("" if p["determined"] else " (not determined by the records)")])
+                     f"{p['relative_error'] * 100:+.2f} %" + (" (held at the start value: not determined by these experiments)"
+                                                              if p.get("held") else "" if p["determined"]
+                                                              else " (not determined by the records)")])
     cr = idn["creep"]
     rows.append(["creep branches", "4 (time constants 0.67 ms, 0.21 s, 4.2 s, 4.4 s)",
                  f"{cr['chosen_branches']} chosen by BIC: " + ", ".join(f"{t:.3g} s" for t in cr["time_constants_estimated_s"]),
@@ -528,7 +557,7 @@ def _report(res: dict) -> str:
           f"Jacobians, MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
           "the pressure of their fitted gas law, the Θ1 ramp with its smoothed pressure (the sensor noise would "
           "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage. "
-          "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors are those of the Cα, Cβ, Cγ logs.", ""]
+          "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]
     rows = [[k, _fmt(p["truth"]), _fmt(p["estimate"]), f"{p['relative_error'] * 100:+.3f} %",
              _fmt(p["relative_std_error"]),
              _fmt(p["determined"])] for k, p in idn["parameters"].items()]

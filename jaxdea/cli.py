@@ -261,7 +261,7 @@ def cmd_identify(args) -> int:
     val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
-                          max_steps=args.max_steps, progress=_progress)
+                          max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix))
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -659,6 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")
     p.add_argument("--start", metavar="FILE", help="starting parameters (default: Table 1 scaled by 1.2/0.8)")
     p.add_argument("--max-steps", type=int, default=60)
+    p.add_argument("--fix", action="append", default=[], metavar="NAME",
+                   help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
+                   "paper's experiments)")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_identify)
 

@@ -56,8 +56,8 @@ def test_identification_recovers_the_rig_tube(run):
         assert p[k]["determined"], k
         assert abs(p[k]["relative_error"]) < 5e-3, (k, p[k])
         assert abs(p[k]["relative_error"]) < 4 * p[k]["relative_std_error"] + 1e-4, (k, p[k])
-    assert not p["K1"]["determined"] and not p["rho_p"]["determined"]
-    assert "K1" in res["identification"]["undetermined"]
+    assert not p["K1"]["determined"] and "K1" in res["identification"]["undetermined"]
+    assert not p["rho_p"]["determined"] and "rho_p" in res["identification"]["undetermined"]
     taus = res["identification"]["creep"]["time_constants_estimated_s"]
     assert any(0.15 < t < 0.3 for t in taus) and any(3.0 < t < 6.0 for t in taus)  # 0.21 s and the ~4 s pair
 
