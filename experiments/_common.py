@@ -39,29 +39,6 @@ def save_runs_csv(path, runs: dict):
 
 
 def plot_runs(path, runs: dict, title: str, energy: bool = False):
-    import numpy as np
+    from jaxdea._plot import plot_runs as _plot_runs
 
-    from jaxdea._plot import _plt
-
-    plt = _plt()
-    rows = 3 if energy else 2
-    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.4 * rows), sharex=True)
-    for i, (name, run) in enumerate(runs.items()):
-        c = f"C{i}"
-        axes[0].plot(run.ts, np.asarray(run.radius) * 100, c, label=name)
-        axes[0].plot(run.ts, np.asarray(run.reference) * 100, c + "--", lw=0.8)
-        axes[1].plot(run.ts, np.asarray(run.voltage) / 1e3, c)
-        if energy:
-            axes[2].semilogy(run.ts, np.maximum(np.asarray(run.H_d), 1e-12), c)
-    axes[0].set_ylabel("radius R [cm]")
-    axes[1].set_ylabel("voltage u [kV]")
-    if energy:
-        axes[2].set_ylabel("H_d [J]")
-    axes[-1].set_xlabel("time t [s]")
-    axes[0].set_title(title)
-    axes[0].legend(fontsize=7, loc="best")
-    for a in axes:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _plot_runs(path, runs, title, energy=energy)

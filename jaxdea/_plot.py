@@ -45,3 +45,32 @@ def plot_record(record, path: str, title: str | None = None, *, overwrite: bool 
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_runs(path, runs: dict, title: str, energy: bool = False) -> None:
+    """Closed-loop runs (`ClosedLoopRun`s by name) in one figure: radius with its
+    reference, voltage, and optionally the shaped energy H_d (cf. Figs. 10-17)."""
+    import numpy as np
+
+    plt = _plt()
+    rows = 3 if energy else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.3 * rows), sharex=True)
+    for i, (name, run) in enumerate(runs.items()):
+        c = f"C{i % 10}"
+        axes[0].plot(run.ts, np.asarray(run.radius) * 100, c, lw=1, label=name)
+        axes[0].plot(run.ts, np.asarray(run.reference) * 100, c + "--", lw=0.7)
+        axes[1].plot(run.ts, np.asarray(run.voltage) / 1e3, c, lw=1)
+        if energy:
+            axes[2].semilogy(run.ts, np.maximum(np.asarray(run.H_d), 1e-14), c, lw=1)
+    axes[0].set_ylabel("radius R [cm]")
+    axes[1].set_ylabel("voltage u [kV]")
+    if energy:
+        axes[2].set_ylabel("H_d [J]")
+    axes[-1].set_xlabel("time t [s]")
+    axes[0].set_title(title, fontsize=10)
+    axes[0].legend(fontsize=7, loc="best")
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -52,6 +52,7 @@ from ._identify import (
 from ._misc import write_text
 from ._model import Tube
 from ._params import TubeParams, params_to_dict, save_params
+from ._plot import plot_runs
 from ._rig import VirtualRig
 from ._statics import prestretch_pressure
 from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, tune
@@ -420,31 +421,6 @@ def _fit_figure(path, tube, recs, title, current=False, window=None):
     plt.close(fig)
 
 
-def _runs_figure(path, runs: dict, title, energy=False):
-    plt = _plt()
-    rows = 3 if energy else 2
-    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.3 * rows), sharex=True)
-    for i, (name, run) in enumerate(runs.items()):
-        c = f"C{i % 10}"
-        axes[0].plot(run.ts, np.asarray(run.radius) * 100, c, lw=1, label=name)
-        axes[0].plot(run.ts, np.asarray(run.reference) * 100, c + "--", lw=0.7)
-        axes[1].plot(run.ts, np.asarray(run.voltage) / 1e3, c, lw=1)
-        if energy:
-            axes[2].semilogy(run.ts, np.maximum(np.asarray(run.H_d), 1e-14), c, lw=1)
-    axes[0].set_ylabel("radius R [cm]")
-    axes[1].set_ylabel("voltage u [kV]")
-    if energy:
-        axes[2].set_ylabel("H_d [J]")
-    axes[-1].set_xlabel("time t [s]")
-    axes[0].set_title(title, fontsize=10)
-    axes[0].legend(fontsize=7, loc="best")
-    for a in axes:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def _tuning_figure(path, tuning):
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -749,9 +725,9 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     P_plant = float(prestretch_pressure(truth, PRESTRETCH))
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
     ida, ida_runs, cq, cq_runs = _design_loops(model, P_model, s)
-    _runs_figure(os.path.join(out_dir, FIGURES["fig10"]), ida_runs, "IDA-PBC, paper gains, 0.3 s references (cf. Fig. 10)",
+    plot_runs(os.path.join(out_dir, FIGURES["fig10"]), ida_runs, "IDA-PBC, paper gains, 0.3 s references (cf. Fig. 10)",
                  energy=True)
-    _runs_figure(os.path.join(out_dir, FIGURES["fig11"]), cq_runs, "C_Q and δ at 1.95 cm (cf. Fig. 11)")
+    plot_runs(os.path.join(out_dir, FIGURES["fig11"]), cq_runs, "C_Q and δ at 1.95 cm (cf. Fig. 11)")
     step("tuning C_Q, δ")
     tuning = _tuning(model, s, say)
     _tuning_figure(os.path.join(out_dir, FIGURES["fig12"]), tuning)
@@ -760,13 +736,13 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
     pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned)
-    _runs_figure(os.path.join(out_dir, FIGURES["fig13"]), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
+    plot_runs(os.path.join(out_dir, FIGURES["fig13"]), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
     step("robustness sweep (Fig. 14)")
     sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
     _sweep_figure(os.path.join(out_dir, FIGURES["fig14"]), sweep)
     step("observer loop on a second tube (Fig. 17)")
     obs, obs_curves = _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)
-    _runs_figure(os.path.join(out_dir, FIGURES["fig17"]), obs_curves,
+    plot_runs(os.path.join(out_dir, FIGURES["fig17"]), obs_curves,
                  "observer-based IDA-PBC on a second tube, 1 s references (cf. Fig. 17)")
     step("report")
     res = {
