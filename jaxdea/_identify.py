@@ -67,8 +67,9 @@ def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: flo
     $(P + P_{atm})(V_a + \\Delta V(R)) = $ const, so $1/(P + P_{atm})$ is *linear* in
     the volume $\\Delta V(R)$ the wall sweeps (closed form, `Tube.swept_volume`, from the
     geometry only). A least-squares line through the measured $(\\Delta V(R_k),
-    1/(P_k + P_{atm}))$ — thousands of samples, the laser 100× quieter than the pressure
-    sensor in its effect — gives the pressure at every sample.
+    1/(P_k + P_{atm}))$ gives the pressure at every sample. Measured on a noisy 5 kV step
+    of the rig: 1.3 Pa rms from the true pressure against the sensor's 13.3 Pa (the floor
+    is the laser's 1 µm noise through dP/dR, ~1 Pa/µm; tests/test_identify.py).
 
     Why: replayed with the measured pressure, the sensor's noise (0.1 mmHg on the rig)
     enters the model as an input and moves the simulated radius by a few µm, which

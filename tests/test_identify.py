@@ -79,3 +79,31 @@ def test_stage_needs_the_right_records(records, tmp_path):
     path = tmp_path / "nocurrent.csv"
     jaxdea.write_record(path, rec)
     assert main(["identify", str(path), "--stage", "rho", "--out", str(tmp_path / "p.json")]) == 2
+
+
+def test_syringe_pressure_removes_the_sensor_noise():
+    """A noisy blocked-syringe record: the gas-law pressure the replay uses is far closer
+    to the true pressure than the sensor, whose noise would enter the replay as input."""
+    from jaxdea._identify import syringe_pressure
+
+    rig = VirtualRig(tube=TRUE)
+    step = Condition("theta2-5kV", "theta2", float("nan"), 5e3, 1.2, blocked=True, t_on_s=0.2)
+    cr = run_condition(rig, step, jax.random.key(3))
+    true_P = np.asarray(cr.run.true_pressure)
+    sensor = float(np.std(cr.record.pressure - true_P))
+    fitted = float(np.sqrt(np.mean((syringe_pressure(cr.record) - true_P) ** 2)))
+    assert sensor == pytest.approx(float(rig.pressure_sensor.noise), rel=0.1)
+    # the floor is the laser's 1 µm noise through dP/dR (~1 Pa/µm on this step): ~10x below the sensor
+    assert fitted < 0.15 * sensor
+    assert float(np.ptp(true_P)) > 20 * sensor  # the step really moves the pressure
+    e = experiment_from_record(cr.record)  # "auto": blocked records take the gas-law pressure
+    np.testing.assert_allclose(np.asarray(e.pressure), syringe_pressure(cr.record))
+    with pytest.raises(jaxdea.JaxdeaError, match="pressure="):
+        experiment_from_record(cr.record, pressure="filtered")
+
+
+def test_fixed_names_are_checked(records):
+    with pytest.raises(jaxdea.JaxdeaError, match="not parameter names"):
+        fit_stage("theta1", [records["theta1"]], TRUE, fixed=("K2",))
+    with pytest.raises(jaxdea.JaxdeaError, match="every parameter is fixed"):
+        fit_stage("rho", [records["theta2"]], TRUE, fixed=("rho_s", "rho_p"))
