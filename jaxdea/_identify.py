@@ -143,8 +143,12 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh")
 
 
-def _sample_interval(e: Experiment) -> float:
-    return float(np.median(np.diff(np.asarray(e.ts))))
+def replay_substeps(ts, max_step: float = 1e-3) -> int:
+    """RODAS4 steps per sample interval for replaying a record: at most `max_step` per
+    step, except that slow records (sampled at 200 Hz or slower: the Θ1 ramp) take one
+    L-stable step per sample, at most 10 ms."""
+    slow = float(np.median(np.diff(np.asarray(ts)))) > 5e-3
+    return substeps_for(ts, max(max_step, 1e-2) if slow else max_step)
 
 
 def _truncate(e: Experiment, n: int) -> Experiment:
@@ -199,7 +203,7 @@ class Layout:
     def labels(self) -> list[str]:
         out = []
         for nm in self.names:
-            if nm in ("k", "eta", "tau"):
+            if nm in ("k", "eta"):
                 out += [f"{nm}{j + 1}" for j in range(self.n_branches)]
             else:
                 out.append(nm)
@@ -211,7 +215,7 @@ class Layout:
     def to_theta(self, params: TubeParams) -> jax.Array:
         Ca, Cb, Cg = yeoh_to_abc(params.C1, params.C2, params.C3)
         vals = {"K1": params.K1, "Ca": Ca, "Cb": Cb, "Cg": Cg, "eta0": params.eta0, "k": params.k,
-                "eta": params.eta, "tau": jnp.asarray(params.eta) / jnp.asarray(params.k), "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
+                "eta": params.eta, "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
         parts = [jnp.atleast_1d(jnp.log(vals[nm])) for nm in self.names]
         return jnp.concatenate(parts)
 
@@ -219,14 +223,12 @@ class Layout:
         vals = {}
         i = 0
         for nm in self.names:
-            m = self.n_branches if nm in ("k", "eta", "tau") else 1
+            m = self.n_branches if nm in ("k", "eta") else 1
             v = jnp.exp(theta[i:i + m])
-            vals[nm] = v if m > 1 or nm in ("k", "eta", "tau") else v[0]
+            vals[nm] = v if m > 1 or nm in ("k", "eta") else v[0]
             i += m
         Ca0, Cb0, Cg0 = yeoh_to_abc(base.C1, base.C2, base.C3)
         C1, C2, C3 = abc_to_yeoh(vals.get("Ca", Ca0), vals.get("Cb", Cb0), vals.get("Cg", Cg0))
-        if "tau" in vals:  # branches as (stiffness, time constant): eta = k * tau
-            vals["eta"] = vals.get("k", base.k) * vals.pop("tau")
         return TubeParams(vals.get("K1", base.K1), C1, C2, C3, vals.get("eta0", base.eta0), vals.get("k", base.k),
                           vals.get("eta", base.eta), vals.get("eps_r", base.eps_r), vals.get("rho_s", base.rho_s),
                           vals.get("rho_p", base.rho_p))
@@ -248,10 +250,7 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3) -> Callable:
     """θ ↦ the weighted residual vector over all experiments (masked samples are 0)."""
     stacked, members = _groups(exps)
-    # slow records (sampled at 100 Hz or slower: the Θ1 ramp) one L-stable step per sample, at
-    # most 10 ms; the others at most `max_step` per step
-    subs = [max(substeps_for(e.ts, max(max_step, 1e-2) if _sample_interval(e) > 5e-3 else max_step) for e in m)
-            for m in members]
+    subs = [max(replay_substeps(e.ts, max_step) for e in m) for m in members]
 
     def residuals(theta, _=None):
         tube = Tube(layout.from_theta(theta, base.params), base.geometry)
@@ -384,6 +383,12 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     """
     if stage not in STAGES:
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
+    unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
+    if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
+        raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
+    names = tuple(nm for nm in STAGE_PARAMS[stage] if nm not in fixed)
+    if not names:
+        raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
     chosen = _records_for_stage(stage, records)
     signals = STAGE_SIGNALS[stage]
     if stage == "joint":
@@ -392,12 +397,6 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
-    unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
-    if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
-        raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
-    names = tuple(nm for nm in STAGE_PARAMS[stage] if nm not in fixed)
-    if not names:
-        raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
     layout = Layout(names, start.n_branches)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step)
@@ -638,7 +637,7 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
     out = []
     for rec in records:
         e = experiment_from_record(rec)
-        R, i = eqx.filter_jit(replay)(tube, e, substeps_for(e.ts, max_step))
+        R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts, max_step))
         row = {"record": rec.metadata.get("condition") or rec.path or "record", "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
         if rec.has("current_A"):
             row["rmse_current_A"] = float(jnp.sqrt(jnp.mean((i - e.current) ** 2)))
@@ -659,7 +658,7 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     max_step = kw.pop("max_step", None)
     for stage in stages:
         fit = fit_stage(stage, records, tube, optimizer=optimizer, max_steps=max_steps, progress=progress,
-                        max_step=max_step or (1e-2 if stage == "theta1" else 1e-3), **kw)
+                        max_step=max_step or 1e-3, **kw)
         tube = Tube(fit.params, tube.geometry)
         fits.append(fit)
         if progress:
@@ -676,8 +675,7 @@ def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) 
 
     check_overwrite(path, overwrite)
     e = experiment_from_record(record)
-    R, i = eqx.filter_jit(replay)(tube, e, substeps_for(e.ts, 1e-2 if np.median(np.diff(record.time)) > 5e-3
-                                                        else 1e-3))
+    R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
     plt = _plt()
     rows = 2 if record.has("current_A") else 1
     fig, axes = plt.subplots(rows, 1, figsize=(7, 2.6 * rows), sharex=True, squeeze=False)

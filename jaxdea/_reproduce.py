@@ -46,7 +46,7 @@ from ._identify import (
     fit_creep_order,
     fit_stage,
     replay,
-    substeps_for,
+    replay_substeps,
     validation_rmse,
 )
 from ._misc import write_text
@@ -124,10 +124,6 @@ def _member(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i] if isinstance(a, jax.Array) and a.ndim > 0 else a, tree)
 
 
-def _rel(est, true):
-    return (np.asarray(est, float) / np.asarray(true, float) - 1).tolist()
-
-
 # --- the steps ---------------------------------------------------------------------------
 
 
@@ -151,7 +147,7 @@ def _identification(recs, truth: TubeParams, s, say):
     t0 = time.perf_counter()
     say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
         + ("; K1 held at its start value)" if s.hold_k1 else ")"))
-    f1 = fit_stage("theta1", fit_recs, start, max_step=1e-2, fixed=fix_k1, **kw)
+    f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, **kw)
     tube = Tube(f1.params, start.geometry)
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
@@ -402,8 +398,7 @@ def _fit_figure(path, tube, recs, title, current=False, window=None):
     fig, axes = plt.subplots(len(recs), 1, figsize=(7, 2.4 * len(recs)), squeeze=False)
     for ax, rec in zip(axes[:, 0], recs):
         e = experiment_from_record(rec)
-        dt = float(np.median(np.diff(rec.time)))
-        R, i = eqx.filter_jit(replay)(tube, e, substeps_for(e.ts, 1e-2 if dt > 5e-3 else 1e-3))
+        R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
         y, sim, unit, sc = ((rec.current, i, "current i [mA]", 1e3) if current else
                             (rec.radius, R, "radius R [cm]", 1e2))
         t = np.asarray(rec.time)
@@ -722,7 +717,6 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     _fit_figure(os.path.join(out_dir, FIGURES["fig09"]), model, val, "validation records (cf. Fig. 9)")
     step("IDA-PBC design and certificates")
     P_model = float(prestretch_pressure(model, PRESTRETCH))
-    P_plant = float(prestretch_pressure(truth, PRESTRETCH))
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
     ida, ida_runs, cq, cq_runs = _design_loops(model, P_model, s)
     plot_runs(os.path.join(out_dir, FIGURES["fig10"]), ida_runs, "IDA-PBC, paper gains, 0.3 s references (cf. Fig. 10)",
@@ -732,7 +726,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     tuning = _tuning(model, s, say)
     _tuning_figure(os.path.join(out_dir, FIGURES["fig12"]), tuning)
     step("PID vs IDA-PBC on the rig")
-    P_rig = P_plant  # the rig sets the pre-stretch by the measured radius
+    P_rig = float(prestretch_pressure(truth, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
     pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned)
