@@ -31,6 +31,12 @@ from ._errors import ParameterError as ParameterError
 from ._errors import RecordError as RecordError
 from ._errors import SimulationError as SimulationError
 from ._errors import StaticsError as StaticsError
+from ._heart import Activation as Activation  # noqa: E402
+from ._heart import Heart as Heart
+from ._heart import Windkessel as Windkessel
+from ._heart import beat_metrics as beat_metrics
+from ._heart import optimise_timing as optimise_timing
+from ._heart import simulate_heartbeat as simulate_heartbeat
 from ._identify import default_start as default_start  # noqa: E402
 from ._identify import fit_creep_order as fit_creep_order
 from ._identify import fit_stage as fit_stage
@@ -45,6 +51,7 @@ from ._inputs import Sum as Sum
 from ._inputs import ZeroOrderHold as ZeroOrderHold
 from ._model import Kinematics as Kinematics  # noqa: E402
 from ._model import Tube as Tube
+from ._observe import EKF as EKF
 from ._params import DEFAULT_PARAMS as DEFAULT_PARAMS  # noqa: E402
 from ._params import Geometry as Geometry
 from ._params import LogParams as LogParams

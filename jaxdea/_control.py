@@ -35,6 +35,7 @@ from ._inputs import AbstractInput, as_input
 from ._integrate import rosenbrock_integrate, rosenbrock_step
 from ._misc import is_traced
 from ._model import Tube
+from ._observe import EKF
 from ._rig import AbstractController, Measurement, VirtualRig
 from ._statics import equilibrium, static_voltage
 
@@ -131,19 +132,51 @@ class IDAPBC(eqx.Module):
     pressure: AbstractInput
     C_Q: Float[Array, ""]
     delta: Float[Array, ""]
+    k_i: Float[Array, ""]
+    integral: bool = eqx.field(static=True)
+    compensate_creep: bool = eqx.field(static=True)
 
-    def __init__(self, tube: Tube, reference, pressure, C_Q=PAPER_CQ, delta=PAPER_DELTA):
+    def __init__(self, tube: Tube, reference, pressure, C_Q=PAPER_CQ, delta=PAPER_DELTA, k_i=None,
+                 compensate_creep: bool = False):
         self.tube = tube
+        self.compensate_creep = compensate_creep
         self.reference = as_input(reference)
         self.pressure = as_input(pressure)
         self.C_Q = jnp.asarray(C_Q, jnp.float64)
         self.delta = jnp.asarray(delta, jnp.float64)
+        self.integral = k_i is not None
+        self.k_i = jnp.asarray(0.0 if k_i is None else k_i, jnp.float64)
 
     def __check_init__(self):
         for name in ("C_Q", "delta"):
             v = getattr(self, name)
             if not is_traced(v) and not float(v) > 0:
                 raise ControlError(f"IDA-PBC {name} = {float(v)} must be > 0")
+        if self.integral and not is_traced(self.k_i) and not float(self.k_i) > 0:
+            raise ControlError(f"IDA-PBC integral gain k_i = {float(self.k_i)} V/C must be > 0 (or None: no integral)")
+
+    @staticmethod
+    def integral_gain(tube: Tube, radius, C_Q=PAPER_CQ, bandwidth: float = 10.0):
+        """A k_i [V/C] that puts the integral loop's natural frequency at `bandwidth`
+        [rad/s] at `radius`: the charge error obeys $\\ddot e + \\dot e/(\\delta C_Q) +
+        k_i e/(C_Q R_s^2) = 0$ near the target, so $k_i = \\omega^2 C_Q R_s(r)^2$."""
+        r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+        return float(bandwidth**2 * C_Q * tube.series_resistance(r) ** 2)
+
+    # --- integral action (Remark 8) -------------------------------------------------
+    def aux0(self, R0=None):
+        """The integrator's state $\\xi$ [C] (empty without integral action)."""
+        return jnp.zeros((1,)) if self.integral else jnp.zeros((0,))
+
+    def passive_output(self, x, t, pressure=None):
+        """$y_d = g_u^T \\nabla H_d = (Q - Q^*)/(C_Q R_s(r))$ [A]: the closed loop's passive
+        output at the voltage port, which the integral action integrates."""
+        return (x[-1] - self.q_star(t, pressure)) / (self.C_Q * self.tube.series_resistance(x[0]))
+
+    def aux_rhs(self, x, aux, t, pressure=None):
+        if not self.integral:
+            return jnp.zeros((0,))
+        return self.passive_output(x, t, pressure)[None]
 
     def check_reachable(self, ts) -> None:
         """Raise `ControlError` if the reference's targets on `ts` (its end, and its
@@ -154,8 +187,25 @@ class IDAPBC(eqx.Module):
         for Ri, Pi in {(float(R[-1]), float(P[-1])), (float(R.max()), float(P[np.argmax(R)]))}:
             target_charge(self.tube, Ri, Pi)
 
-    def q_star(self, t):
-        return target_charge(self.tube, self.reference(t), self.pressure(t), check=False, clamp=True)
+    def q_star(self, t, pressure=None):
+        """$Q^*$ at time `t`, at the controller's `pressure(t)` or at a given `pressure`
+        (the measured one, for pressure feed-forward)."""
+        P = self.pressure(t) if pressure is None else pressure
+        return target_charge(self.tube, self.reference(t), P, check=False, clamp=True)
+
+    def creep_pressure(self, x, t, pressure=None):
+        """The pressure at which $Q^*$ also balances the creep branches' present force
+        $\\sum_j k_j d_j$ at the target: $P - \\sum_j k_j d_j / S(r^*)$
+        (`compensate_creep=True`). The paper's law leaves a creep residue that decays
+        with the branches' own time constants (Remark 6, ~4 s); with this $Q^*$ the
+        charge follows the branches' relaxation instead, so the radius holds its target
+        while they relax ($\\dot d_j = -d_j k_j/\\eta_j$ at rest: a stable cascade). It
+        needs the creep states, i.e. an observer that estimates them."""
+        P = self.pressure(t) if pressure is None else pressure
+        tube = self.tube
+        _, _, d, _ = tube.split(x)
+        r_star = self.reference(t) - tube.geometry.r0
+        return P - jnp.sum(tube.params.k * d) / tube.surface(r_star)
 
     def alpha(self, x, Q_star):
         tube = self.tube
@@ -163,14 +213,26 @@ class IDAPBC(eqx.Module):
         C = tube.capacitance(r)
         return jax.grad(tube.capacitance)(r) / (2 * C**2) * self.C_Q * (Q + Q_star)
 
-    def voltage(self, x, t):
-        """The control law (26) at state `x` and time `t`."""
-        tube, Qs = self.tube, self.q_star(t)
+    def voltage(self, x, t, pressure=None, aux=None):
+        """The control law (26) at state `x` and time `t`; `pressure` overrides the
+        assumed pressure (feed-forward of a measured one), and with integral action
+        (`k_i`, Remark 8) the integrator state `aux` = $[\\xi]$ adds $-k_i \\xi$.
+
+        Integral action: $\\dot\\xi = y_d$ (`passive_output`), $u \\mathrel{+}= -k_i\\xi$.
+        Then $W = H_d + k_i \\xi^2/2$ has $\\dot W = -\\nabla H_d^T R_d \\nabla H_d \\le 0$,
+        and a constant voltage (matched) disturbance $d$ moves only $\\xi$'s equilibrium
+        ($k_i\\xi = d$): at rest $y_d = 0$, so $Q = Q^*$ and the radius error vanishes."""
+        if self.compensate_creep:
+            pressure = self.creep_pressure(x, t, pressure)
+        tube, Qs = self.tube, self.q_star(t, pressure)
         r, p, Q = x[0], x[1], x[-1]
         C = tube.capacitance(r)
         a = self.alpha(x, Qs)
-        return tube.series_resistance(r) * (
+        u = tube.series_resistance(r) * (
             -a * p / tube.geometry.m - (Q - Qs) / (self.delta * self.C_Q) + Q / (tube.equivalent_resistance(r) * C))
+        if self.integral and aux is not None:
+            u = u - self.k_i * aux[0]
+        return u
 
     def target_state(self, t):
         """$x^* = [r^*, 0, 0, Q^*]$."""
@@ -393,6 +455,25 @@ class Luenberger(eqx.Module):
     def deviation(self, x):
         return (x - self.x_op) / self.scale
 
+    # --- the observer protocol of SampledController (shared with `EKF`) -------------
+    def start(self, y0: Measurement):
+        """The loop starts at rest with the voltage off: p = d = Q = 0, r from the laser."""
+        return self.deviation(jnp.zeros_like(self.x_op).at[0].set(y0.radius - self.r0))
+
+    def update(self, z, y: Measurement):
+        return self.correct(z, y)
+
+    def estimate(self, z):
+        return self.state(z)
+
+    def pressure_offset(self, z):
+        """No disturbance estimate: 0 Pa."""
+        return jnp.zeros(())
+
+    def advance(self, z, u, pressure):
+        """Predict (at the design pressure: the linearisation's operating point)."""
+        return self.predict(z, u)
+
 
 # --- the loops ----------------------------------------------------------------------
 
@@ -423,7 +504,7 @@ def _same_state(controller, plant: Tube) -> bool:
 
 def _voltage_and_aux(controller, x, aux, t, tube_plant):
     if isinstance(controller, IDAPBC):
-        return controller.voltage(x, t), jnp.zeros((0,))
+        return controller.voltage(x, t, aux=aux), controller.aux_rhs(x, aux, t)
     if isinstance(controller, PID):
         R = tube_plant.radius(x)
         u, _ = controller.output(R, aux, t)
@@ -432,34 +513,39 @@ def _voltage_and_aux(controller, x, aux, t, tube_plant):
 
 
 def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, rate: float = 1000.0,
-                         substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4") -> ClosedLoopRun:
+                         substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4",
+                         voltage_disturbance=None) -> ClosedLoopRun:
     """Continuous-time closed loop (the controller inside the vector field; the paper's
     simulations, Figs. 10–14), integrated by fixed-step RODAS4 (`substeps` per output
     sample at `rate`), differentiable and vmappable.
 
     `x0` defaults to the plant's equilibrium at `pressure(0)` with u = 0; `u_limits`
-    optionally clips the voltage, e.g. `(0, 10e3)`.
+    optionally clips the voltage, e.g. `(0, 10e3)`. `voltage_disturbance` [V] (number
+    or input) is added to the controller's voltage before the plant — a matched
+    disturbance such as an amplifier offset (Remark 8); `voltage` reports what the
+    plant receives.
     """
     pressure = as_input(pressure)
     n = int(round(duration * rate)) + 1
     if isinstance(controller, IDAPBC) and not is_traced(controller):
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
-    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method)
+    dist = None if voltage_disturbance is None else as_input(voltage_disturbance)
+    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist)
 
 
 @eqx.filter_jit
-def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method):
+def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method, dist=None):
     if x0 is None:
         x0 = equilibrium(plant, pressure(0.0), 0.0)
     s = plant.state_scale()
     N = plant.n_state
-    aux0 = controller.aux0(plant.radius(x0)) if isinstance(controller, PID) else jnp.zeros((0,))
+    aux0 = controller.aux0(plant.radius(x0))
 
     def volt(x, aux, t):
         u, daux = _voltage_and_aux(controller, x, aux, t, plant)
         if u_limits is not None:
             u = jnp.clip(u, u_limits[0], u_limits[1])
-        return u, daux
+        return (u if dist is None else u + dist(t)), daux
 
     def rhs(t, z, _):
         x, aux = z[:N] * s, z[N:]
@@ -485,40 +571,63 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
 
 class SampledController(AbstractController):
     """A controller on the rig at its sample rate: IDA-PBC or PID, fed by an observer
-    (`Luenberger`) or, with `observer=None`, by the true state (an ideal observer, which
-    no real rig has; for comparison)."""
+    (`Luenberger`, or the nonlinear `EKF`) or, with `observer=None`, by the true state
+    (an ideal observer, which no real rig has; for comparison).
+
+    **Arguments:**
+
+    - `law`: an `IDAPBC` or `PID`.
+    - `observer`: `Luenberger`, `EKF` or None.
+    - `pressure_feedforward`: IDA-PBC only — use the *measured* pressure, low-passed
+      with time constant `pressure_filter` [s] (the sensor's 13 Pa noise), in
+      $Q^*(r^*, P(t))$ and in the observer's prediction, instead of the law's assumed
+      pressure. An observer's pressure-offset estimate (`EKF`) is always added.
+    """
 
     law: IDAPBC | PID
-    observer: Luenberger | None
+    observer: Luenberger | EKF | None
+    pressure_feedforward: bool = eqx.field(static=True, default=False)
+    pressure_filter: float = eqx.field(static=True, default=0.02)
+
+    def __check_init__(self):
+        if self.pressure_feedforward and not isinstance(self.law, IDAPBC):
+            raise ControlError("pressure feed-forward is implemented for IDA-PBC only (its Q*(r*, P)); "
+                               "the PID's feed-forward is its static voltage (PID(feedforward=True))")
+        if not self.pressure_filter > 0:
+            raise ControlError(f"pressure_filter = {self.pressure_filter} s must be > 0")
 
     def init(self, rig: VirtualRig, y0: Measurement):
-        z = jnp.zeros(0)
-        if self.observer is not None:
-            # the loop starts at rest with the voltage off: p = d = Q = 0, r from the laser
-            x_start = jnp.zeros_like(self.observer.x_op).at[0].set(y0.radius - self.observer.r0)
-            z = self.observer.deviation(x_start)
-        aux = self.law.aux0(y0.radius) if isinstance(self.law, PID) else jnp.zeros((0,))
+        ostate = self.observer.start(y0) if self.observer is not None else jnp.zeros(0)
+        aux = self.law.aux0(y0.radius)
         # the estimate lives in the controller's model, which may have fewer creep branches than the plant
-        x_hat = self.observer.state(z) if self.observer is not None else y0.true_state
-        return z, aux, x_hat
+        x_hat = self.observer.estimate(ostate) if self.observer is not None else y0.true_state
+        return ostate, aux, x_hat, jnp.asarray(y0.pressure, jnp.float64)
+
+    def _pressure(self, P_f, t):
+        return P_f if self.pressure_feedforward else self.law.pressure(t)
 
     def __call__(self, state, y: Measurement, rig: VirtualRig):
-        z_pred, aux, _ = state
+        ostate, aux, _, P_f = state
+        if self.pressure_feedforward:
+            P_f = P_f + rig.dt / (self.pressure_filter + rig.dt) * (y.pressure - P_f)
+        P_assumed = self._pressure(P_f, y.t)
         if self.observer is not None:
-            z = self.observer.correct(z_pred, y)
-            x_hat = self.observer.state(z)
+            ostate = self.observer.update(ostate, y)
+            x_hat = self.observer.estimate(ostate)
+            P_ctrl = P_assumed + self.observer.pressure_offset(ostate)
         else:
-            z, x_hat = z_pred, y.true_state
+            x_hat, P_ctrl = y.true_state, P_assumed
         if isinstance(self.law, IDAPBC):
-            u = self.law.voltage(x_hat, y.t)
+            u = self.law.voltage(x_hat, y.t, pressure=P_ctrl, aux=aux)
+            aux = aux + rig.dt * self.law.aux_rhs(x_hat, aux, y.t, P_ctrl)
         else:
             u, _ = self.law.output(y.radius, aux, y.t)
             aux = aux + rig.dt * self.law.aux_rhs(y.radius, aux, y.t)
         command = u / rig.amplifier.gain
         if self.observer is not None:
             u_applied = rig.amplifier(command, y.voltage_prev, rig.dt)
-            z = self.observer.predict(z, u_applied)
-        return (z, aux, x_hat), command
+            ostate = self.observer.advance(ostate, u_applied, P_assumed)
+        return (ostate, aux, x_hat, P_f), command
 
 
 def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duration: float, *, key=None,

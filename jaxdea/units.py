@@ -59,6 +59,9 @@ _UNITS: dict[str, tuple[str, float]] = {
     "MΩ": ("resistance", 1e6),
     # fraction
     "%": ("fraction", 1e-2),
+    # volume
+    "mL": ("volume", 1e-6),
+    "L": ("volume", 1e-3),
 }
 
 _DISPLAY = {
@@ -71,6 +74,7 @@ _DISPLAY = {
     "capacitance": "nF",
     "resistance": "kOhm",
     "fraction": "%",
+    "volume": "mL",
 }
 
 _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"

@@ -1,0 +1,456 @@
+"""The heartbeat: the tube as a piece of the aorta in a circulation (issue 8).
+
+Model. A ventricle ejects a prescribed flow $Q_v(t)$ into the aortic root, where the
+tube sits; behind it a three-element Windkessel (Westerhof): characteristic impedance
+$Z_c$ in series with a compliance $C$ that drains through the peripheral resistance
+$R_p$ to the venous pressure $P_v$. The tube's own volume is an extra, active
+compliance at the root: with $V(r)$ its swept volume (`Tube.swept_volume`, whose
+derivative is the pressure area $S(r)$, so that $P\\,\\dot V$ is exactly the power of
+the tube's pressure port) the flow into the tube is $S(r)\\dot r = S(r)\\,p/m$, and
+
+$$P_{ao} = P_c + Z_c\\,(Q_v - S(r)\\,p/m), \\qquad
+C\\,\\dot P_c = Q_v - S(r)\\,p/m - (P_c - P_v)/R_p,$$
+
+with the tube's port-Hamiltonian dynamics driven by $P_{ao}$ and the voltage. The
+aortic pressure is therefore a state the tube itself changes. The coupled system keeps
+a power balance (tested): $\\frac{d}{dt}(H + \\tfrac12 C P_c^2) = P_{ao} Q_v + u\\,i -
+(\\text{tube losses}) - Z_c Q_z^2 - P_c (P_c - P_v)/R_p$ with $Q_z = Q_v - S\\dot r$.
+Blood inertia in the tube is neglected (its mass is the elastomer's).
+
+The ventricle: $Q_v = 2\\,SV/T_{ej} \\cdot \\sin^2(\\pi\\tau/T_{ej})$ for the time $\\tau$
+since the start of ejection, $\\tau < T_{ej}$, else 0 (a closed aortic valve), with the
+ejection time of Weissler's regression, $T_{ej} = 0.413 - 0.0017\\,HR$ [s, HR in bpm].
+Defaults (adult, Westerhof et al., Med. Biol. Eng. Comput. 47, 2009): $Z_c$ = 0.05,
+$R_p$ = 1.1 mmHg·s/mL, $C$ = 1.0 mL/mmHg, $P_v$ = 5 mmHg, SV = 70 mL, 75 bpm; the
+default tube adds ~0.7 mL/mmHg of its own, so the pulse pressure is ~40 mmHg around a
+mean of ~100 mmHg (the rig's 107 mmHg pre-stretch).
+
+Actuation, as the published DEA aortas do it: voltage on `lead` seconds before the start
+of ejection (the tube softens and expands, taking up blood from the root, which lowers
+end-diastolic and systolic pressure), off `lag` seconds after its end (it recoils and
+returns that volume in early diastole); quintic ramps of `rise` and `fall` seconds to
+and from `amplitude` volts. The run is sampled as on the rig: 1 kHz, the amplifier's
+zero-order hold, range and gain, the breakdown guard, fixed-step RODAS4 between samples.
+
+Per beat (`beat_metrics`): the volume the tube displaces (peak of its volume over the
+inactive tube's), the electrical energy delivered ($\\int \\max(u i, 0)\\,dt$: an
+amplifier that does not recover charge), systolic, end-diastolic (at the start of
+ejection) and early-diastolic (mean over the first 100 ms after ejection) aortic
+pressures, and the heart's external work $\\int P_{ao} Q_v\\,dt$ — each against the
+same circulation with the tube inactive (u = 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._errors import ParameterError
+from ._integrate import rosenbrock_integrate
+from ._misc import is_traced
+from ._model import Tube
+from ._rig import VirtualRig
+from ._statics import equilibrium
+
+MMHG = 133.322387415
+ML = 1e-6
+
+# published figures the report sets beside ours
+PUBLISHED = {
+    "in_vitro_heart_energy_saved_percent": 5.5,  # Almanza et al., Adv. Sci. 2021
+    "in_vitro_energy_saved_mJ_per_cycle": 47.0,
+    "in_vivo_end_diastolic_change_percent": -5.0,  # porcine study of the same device
+    "in_vivo_lv_pressure_change_percent": -1.0,
+    "in_vivo_early_diastolic_change_percent": 2.0,
+}
+
+
+class HeartError(ParameterError):
+    """A circulation or an actuation that cannot work (e.g. a pulse longer than a beat)."""
+
+
+def _f64(x):
+    return jnp.asarray(x, jnp.float64)
+
+
+def _positive(obj, names):
+    for n in names:
+        v = getattr(obj, n)
+        if not is_traced(v) and not float(v) > 0:
+            raise HeartError(f"{type(obj).__name__}.{n} = {float(v)} must be > 0")
+
+
+class Windkessel(eqx.Module):
+    """Three-element Windkessel, SI units: `Z_c` [Pa·s/m³], `compliance` [m³/Pa],
+    `R_p` [Pa·s/m³], `P_venous` [Pa]. Defaults: 0.05 mmHg·s/mL, 1.0 mL/mmHg,
+    1.1 mmHg·s/mL, 5 mmHg."""
+
+    Z_c: Float[Array, ""] = eqx.field(default=0.05 * MMHG / ML, converter=_f64)
+    compliance: Float[Array, ""] = eqx.field(default=1.0 * ML / MMHG, converter=_f64)
+    R_p: Float[Array, ""] = eqx.field(default=1.1 * MMHG / ML, converter=_f64)
+    P_venous: Float[Array, ""] = eqx.field(default=5.0 * MMHG, converter=_f64)
+
+    def __check_init__(self):
+        _positive(self, ("Z_c", "compliance", "R_p"))
+
+
+class Heart(eqx.Module):
+    """The ventricle as a flow source: `rate` [Hz] (default 75 bpm), `stroke_volume`
+    [m³] (None: the `cardiac_output` [m³/s], default 5.25 L/min, divided by the rate —
+    70 mL at 75 bpm, so the mean pressure stays ~100 mmHg at any rate), `ejection_time`
+    [s] (None: Weissler, 0.413 − 0.0017·HR)."""
+
+    rate: Float[Array, ""]
+    stroke_volume: Float[Array, ""]
+    ejection_time: Float[Array, ""] | None
+
+    def __init__(self, rate=75.0 / 60.0, stroke_volume=None, ejection_time=None, cardiac_output=5.25e-3 / 60.0):
+        self.rate = _f64(rate)
+        self.stroke_volume = _f64(cardiac_output) / self.rate if stroke_volume is None else _f64(stroke_volume)
+        self.ejection_time = None if ejection_time is None else _f64(ejection_time)
+
+    def __check_init__(self):
+        _positive(self, ("rate", "stroke_volume"))
+        if not is_traced((self.rate, self.ejection_time)) and not self.t_ej < self.period:
+            raise HeartError(f"ejection time {float(self.t_ej):.3g} s must be shorter than the beat "
+                             f"({float(self.period):.3g} s at {float(self.rate) * 60:.4g} bpm)")
+
+    @property
+    def period(self):
+        return 1.0 / self.rate
+
+    @property
+    def t_ej(self):
+        if self.ejection_time is not None:
+            return _f64(self.ejection_time)
+        return 0.413 - 0.0017 * self.rate * 60.0
+
+    def flow(self, t):
+        """$Q_v(t)$ [m³/s]; ejection starts at $t = 0, T, 2T, \\dots$"""
+        tau = jnp.mod(t, self.period)
+        on = tau < self.t_ej
+        return jnp.where(on, 2 * self.stroke_volume / self.t_ej * jnp.sin(jnp.pi * tau / self.t_ej) ** 2, 0.0)
+
+
+def _smooth(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+
+
+class Activation(eqx.Module):
+    """The voltage of one beat (see the module docstring): on `lead` [s] before the
+    start of ejection, off `lag` [s] after its end, ramps `rise`, `fall` [s], peak
+    `amplitude` [V]. `Activation.off()` is the inactive tube."""
+
+    amplitude: Float[Array, ""] = eqx.field(default=4.5e3, converter=_f64)
+    lead: Float[Array, ""] = eqx.field(default=0.03, converter=_f64)
+    lag: Float[Array, ""] = eqx.field(default=0.0, converter=_f64)
+    rise: Float[Array, ""] = eqx.field(default=0.02, converter=_f64)
+    fall: Float[Array, ""] = eqx.field(default=0.02, converter=_f64)
+
+    @staticmethod
+    def off() -> Activation:
+        return Activation(amplitude=0.0)
+
+    def __check_init__(self):
+        if is_traced(self):
+            return
+        if not float(self.amplitude) >= 0:
+            raise HeartError(f"activation amplitude {float(self.amplitude)} V must be >= 0")
+        for n in ("rise", "fall"):
+            if not float(getattr(self, n)) > 0:
+                raise HeartError(f"activation {n} = {float(getattr(self, n))} s must be > 0")
+
+    def check(self, heart: Heart) -> None:
+        """The pulse (lead + ejection + lag + fall) must fit in one beat."""
+        if is_traced((self, heart)):
+            return
+        on = float(self.lead + heart.t_ej + self.lag)
+        if not on > float(self.rise):
+            raise HeartError(f"the pulse is on for {on * 1e3:.0f} ms, shorter than its rise "
+                             f"{float(self.rise) * 1e3:.0f} ms; raise lead or lag")
+        if not on + float(self.fall) < float(heart.period):
+            raise HeartError(f"the pulse (lead {float(self.lead) * 1e3:.0f} ms + ejection "
+                             f"{float(heart.t_ej) * 1e3:.0f} ms + lag {float(self.lag) * 1e3:.0f} ms + fall "
+                             f"{float(self.fall) * 1e3:.0f} ms) is longer than a beat "
+                             f"({float(heart.period) * 1e3:.0f} ms)")
+
+    def __call__(self, t, heart: Heart):
+        T = heart.period
+        phi = jnp.mod(t + self.lead, T)  # time since the voltage was switched on
+        on = self.lead + heart.t_ej + self.lag
+        return self.amplitude * (_smooth(phi / self.rise) - _smooth((phi - on) / self.fall))
+
+
+class HeartRun(eqx.Module):
+    """A run of the tube in the circulation, one row per sample: `ts`, tube `states`,
+    `P_c`, aortic pressure `P_ao`, ventricular `flow`, tube `volume` (swept volume),
+    `voltage`, amplifier `current`, electric `field`, and `tripped` (breakdown guard)."""
+
+    ts: Float[Array, " n"]
+    states: Float[Array, "n state"]
+    P_c: Float[Array, " n"]
+    P_ao: Float[Array, " n"]
+    flow: Float[Array, " n"]
+    volume: Float[Array, " n"]
+    radius: Float[Array, " n"]
+    voltage: Float[Array, " n"]
+    current: Float[Array, " n"]
+    field: Float[Array, " n"]
+    tripped: Array
+
+
+def aortic_pressure(tube: Tube, wk: Windkessel, x, P_c, Q_v):
+    """$P_{ao} = P_c + Z_c (Q_v - S(r) p/m)$."""
+    return P_c + wk.Z_c * (Q_v - tube.surface(x[0]) * x[1] / tube.geometry.m)
+
+
+def coupled_vector_field(tube: Tube, wk: Windkessel, heart: Heart, t, x, P_c, u):
+    """$(\\dot x, \\dot P_c)$ of the tube in the circulation (module docstring)."""
+    Qv = heart.flow(t)
+    Q_tube = tube.surface(x[0]) * x[1] / tube.geometry.m
+    P_ao = P_c + wk.Z_c * (Qv - Q_tube)
+    dPc = (Qv - Q_tube - (P_c - wk.P_venous) / wk.R_p) / wk.compliance
+    return tube.vector_field(x, P_ao, u), dPc
+
+
+def initial_state(tube: Tube, wk: Windkessel, heart: Heart):
+    """Start at the mean: $P_c$ = mean arterial pressure ($P_v$ + SV·rate·$R_p$) and the
+    tube at rest there, u = 0 (its creep branches unloaded, as at any equilibrium)."""
+    P_mean = wk.P_venous + heart.stroke_volume * heart.rate * wk.R_p
+    return equilibrium(tube, P_mean, 0.0), P_mean
+
+
+def simulate_heartbeat(rig: VirtualRig, activation: Activation, n_beats: int, *, heart: Heart | None = None,
+                       windkessel: Windkessel | None = None, substeps: int = 1, x0=None) -> HeartRun:
+    """`n_beats` beats of the tube in the circulation, sampled at the rig's rate (the
+    amplifier's range, gain and zero-order hold; the breakdown guard on $u/h_a$).
+    Pure and differentiable in every parameter (tube, circulation, activation).
+    `x0` = (tube state, P_c) defaults to `initial_state`. One RODAS4 step per sample
+    (`substeps`): against 8 the beat's figures agree to 0.002 % (measured at 75 bpm,
+    4.5 kV); the fast mode $Z_c S^2/m$ (~20 µs) is damped by the L-stable method."""
+    heart = Heart() if heart is None else heart
+    wk = Windkessel() if windkessel is None else windkessel
+    if not (isinstance(n_beats, int) and n_beats >= 1):
+        raise HeartError(f"n_beats = {n_beats!r} must be an integer >= 1")
+    activation.check(heart)
+    n = int(round(n_beats * float(heart.period) * rig.sample_rate)) if not is_traced(heart.rate) else None
+    if n is None:
+        raise HeartError("the heart rate sets the number of samples: it cannot be traced (vmap over "
+                         "activations or tubes instead)")
+    return _heartbeat(rig, activation, heart, wk, n, substeps, x0)
+
+
+@eqx.filter_jit
+def _heartbeat(rig, activation, heart, wk, n, substeps, x0):
+    tube = rig.tube
+    dt = rig.dt
+    s = tube.state_scale()
+    Ps = 1e4
+    N = tube.n_state
+    if x0 is None:
+        x0 = initial_state(tube, wk, heart)
+    x_init, Pc_init = x0
+
+    def rhs(t, z, u):
+        dx, dPc = coupled_vector_field(tube, wk, heart, t, z[:N] * s, z[N] * Ps, u)
+        return jnp.concatenate([dx / s, (dPc / Ps)[None]])
+
+    def sample(carry, k):
+        z, tripped = carry
+        t = k * dt
+        x = z[:N] * s
+        u = rig.amplifier(activation(t, heart) / rig.amplifier.gain, 0.0, dt)
+        field = u / tube.kinematics(x[0]).ha
+        tripped = tripped | (field > rig.breakdown_field)
+        u = jnp.where(tripped, 0.0, u)
+        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, u)
+        return (z_next, tripped), (z, u, field, tripped)
+
+    z0 = jnp.concatenate([x_init / s, jnp.asarray(Pc_init / Ps)[None]])
+    _, (zs, us, fields, tripped) = jax.lax.scan(sample, (z0, jnp.zeros((), bool)), jnp.arange(n))
+    ts = jnp.arange(n) * dt
+    xs, Pc = zs[:, :N] * s[None, :], zs[:, N] * Ps
+    Qv = jax.vmap(heart.flow)(ts)
+    P_ao = jax.vmap(lambda x, p, q: aortic_pressure(tube, wk, x, p, q))(xs, Pc, Qv)
+    return HeartRun(ts=ts, states=xs, P_c=Pc, P_ao=P_ao, flow=Qv, volume=jax.vmap(tube.swept_volume)(xs[:, 0]),
+                    radius=jax.vmap(tube.radius)(xs), voltage=us, current=jax.vmap(tube.current)(xs, us),
+                    field=fields, tripped=tripped)
+
+
+# --- per-beat figures -------------------------------------------------------------------------
+
+
+def _layout(heart: Heart, dt: float, early: float = 0.1):
+    """Samples per beat, samples to the end of ejection and to the end of early diastole
+    (Python ints: the heart's timing is concrete)."""
+    spb = int(round(float(heart.period) / dt))
+    k_ej = int(round(float(heart.t_ej) / dt))
+    return spb, k_ej, k_ej + max(1, int(round(early / dt)))
+
+
+def beat_quantities(run: HeartRun, heart: Heart, dt: float, early: float = 0.1, *, layout=None):
+    """Per-beat arrays (jnp, differentiable): heart work [J], electrical energy
+    delivered [J], systolic, end-diastolic and early-diastolic pressure [Pa], tube
+    volume range [m³]. Beat $k$ covers $[kT, (k+1)T)$ and starts with ejection."""
+    spb, k_ej, k_early = _layout(heart, dt, early) if layout is None else layout
+    nb = run.ts.shape[0] // spb
+
+    def per_beat(a):
+        return a[: nb * spb].reshape(nb, spb)
+
+    P, Q, u, i, V = (per_beat(a) for a in (run.P_ao, run.flow, run.voltage, run.current, run.volume))
+    work = jnp.sum(P * Q, axis=1) * dt
+    energy = jnp.sum(jnp.maximum(u * i, 0.0), axis=1) * dt
+    return {"heart_work_J": work, "electrical_energy_J": energy, "systolic_Pa": jnp.max(P, axis=1),
+            "end_diastolic_Pa": P[:, 0], "early_diastolic_Pa": jnp.mean(P[:, k_ej:k_early], axis=1),
+            "tube_volume_range_m3": jnp.max(V, axis=1) - jnp.min(V, axis=1)}
+
+
+def beat_metrics(active: HeartRun, inactive: HeartRun, heart: Heart, dt: float) -> dict:
+    """Per beat: the quantities of `beat_quantities` for both runs, the volume the tube
+    displaces against the inactive tube, the heart work saved [J and %], the pressure
+    changes [%], and the work saved per joule of electrical energy."""
+    a = {k: np.asarray(v) for k, v in beat_quantities(active, heart, dt).items()}
+    b = {k: np.asarray(v) for k, v in beat_quantities(inactive, heart, dt).items()}
+    spb = _layout(heart, dt)[0]
+    nb = active.ts.shape[0] // spb
+    dV = np.asarray(active.volume[: nb * spb] - inactive.volume[: nb * spb]).reshape(nb, spb)
+    saved = b["heart_work_J"] - a["heart_work_J"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per_joule = np.where(a["electrical_energy_J"] > 0, saved / a["electrical_energy_J"], np.nan)
+    out = {
+        "heart_work_J": a["heart_work_J"], "heart_work_inactive_J": b["heart_work_J"],
+        "heart_work_saved_J": saved, "heart_work_saved_percent": 100 * saved / b["heart_work_J"],
+        "electrical_energy_J": a["electrical_energy_J"], "work_saved_per_joule": per_joule,
+        "displaced_volume_m3": dV.max(axis=1) - dV.min(axis=1),
+        "tube_volume_range_m3": a["tube_volume_range_m3"],
+    }
+    for k in ("systolic_Pa", "end_diastolic_Pa", "early_diastolic_Pa"):
+        out[k] = a[k]
+        out[k.replace("_Pa", "_inactive_Pa")] = b[k]
+        out[k.replace("_Pa", "_change_percent")] = 100 * (a[k] - b[k]) / b[k]
+    return out
+
+
+# --- gradient-optimised timing ----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TimingBounds:
+    """Box of the optimised activation, as fractions of the beat for the times and
+    volts for the amplitude (the bounds keep the pulse inside one beat)."""
+
+    lead: tuple[float, float] = (0.0, 0.2)  # × period
+    lag: tuple[float, float] = (-0.1, 0.1)  # × period
+    rise: tuple[float, float] = (0.005, 0.1)  # s
+    fall: tuple[float, float] = (0.005, 0.1)  # s
+    amplitude: tuple[float, float] = (1e3, 6e3)  # V
+
+
+def _to_activation(theta, heart: Heart, b: TimingBounds) -> Activation:
+    sig = jax.nn.sigmoid
+    T = heart.period
+
+    def box(v, lo_hi, scale=1.0):
+        lo, hi = lo_hi
+        return scale * (lo + (hi - lo) * sig(v))
+
+    return Activation(amplitude=box(theta[4], b.amplitude), lead=box(theta[0], b.lead, T),
+                      lag=box(theta[1], b.lag, T), rise=box(theta[2], b.rise), fall=box(theta[3], b.fall))
+
+
+def _from_activation(act: Activation, heart: Heart, b: TimingBounds):
+    T = float(heart.period)
+
+    def unbox(v, lo_hi, scale=1.0):
+        lo, hi = lo_hi
+        f = np.clip((float(v) / scale - lo) / (hi - lo), 1e-4, 1 - 1e-4)
+        return np.log(f / (1 - f))
+
+    return jnp.asarray([unbox(act.lead, b.lead, T), unbox(act.lag, b.lag, T), unbox(act.rise, b.rise),
+                        unbox(act.fall, b.fall), unbox(act.amplitude, b.amplitude)])
+
+
+def _timing_objective(theta, x0, W0, rig, heart, wk, bounds, limit, layout):
+    """−(work saved per joule) of the last of two beats from `x0`, plus the field penalty."""
+    act = _to_activation(theta, heart, bounds)
+    run = _heartbeat(rig, act, heart, wk, 2 * layout[0], 1, x0)
+    q = beat_quantities(run, heart, rig.dt, layout=layout)
+    saved, E = W0 - q["heart_work_J"][-1], q["electrical_energy_J"][-1]
+    over = jax.nn.softplus((run.field - limit) / (0.01 * limit))
+    return -(saved / E) + 1e2 * jnp.mean(over**2), (saved, E, jnp.max(run.field))
+
+
+# one compiled objective and gradient for every call (the bounds and the layout are static)
+_timing_value_and_grad = eqx.filter_jit(jax.value_and_grad(_timing_objective, has_aux=True))
+_timing_value = eqx.filter_jit(_timing_objective)
+
+
+def optimise_timing(rig: VirtualRig, start: Activation, *, heart: Heart | None = None,
+                    windkessel: Windkessel | None = None, steps: int = 30, learning_rate: float = 0.1,
+                    warm_beats: int = 8, rewarm: int = 5, field_margin: float = 0.9,
+                    bounds: TimingBounds | None = None, progress=None) -> dict:
+    """Maximise the heart work saved per joule of electrical energy over lead, lag,
+    rise, fall and amplitude, by Adam on box-bounded (sigmoid) parameters with exact
+    gradients through the coupled model.
+
+    The objective is one beat at the periodic state of the current activation, against
+    the inactive tube's periodic beat: every `rewarm` steps a forward run of
+    `warm_beats` beats with the current activation gives the starting state (the slow
+    creep branch needs several beats to settle), and the gradient runs through the last
+    two beats from there. The peak field is kept below `field_margin` × the breakdown
+    field by a smooth penalty. Returns the best activation seen (below the breakdown
+    field), the history per step, and `objective(theta, x0)` / `value_and_grad` for
+    checks (unconstrained `theta` = `to_theta(activation)`)."""
+    import optax
+
+    heart = Heart() if heart is None else heart
+    wk = Windkessel() if windkessel is None else windkessel
+    b = TimingBounds() if bounds is None else bounds
+    if not (isinstance(steps, int) and steps >= 1):
+        raise HeartError(f"steps = {steps!r} must be an integer >= 1")
+    start.check(heart)
+    dt = rig.dt
+    layout = _layout(heart, dt)
+    spb = layout[0]
+    base = simulate_heartbeat(rig, Activation.off(), warm_beats + 2, heart=heart, windkessel=wk)
+    W0 = beat_quantities(base, heart, dt, layout=layout)["heart_work_J"][-1]
+    limit = field_margin * rig.breakdown_field
+    args = (W0, rig, heart, wk, b, limit, layout)
+
+    def warm_state(theta):
+        warm = _heartbeat(rig, _to_activation(theta, heart, b), heart, wk, warm_beats * spb, 1, None)
+        return warm.states[-spb], warm.P_c[-spb]
+
+    theta = _from_activation(start, heart, b)
+    opt = optax.adam(learning_rate)
+    state = opt.init(theta)
+    hist, best = [], (np.inf, theta)
+    x0 = None
+    for k in range(steps):
+        if k % rewarm == 0:
+            x0 = warm_state(theta)
+        (f, (saved, E, fmax)), g = _timing_value_and_grad(theta, x0, *args)
+        f = float(f)
+        if not np.isfinite(f):
+            raise HeartError(f"the timing objective became {f} at step {k}; lower the learning rate")
+        act = _to_activation(theta, heart, b)
+        hist.append({"step": k, "objective": f, "saved_per_joule": float(saved / E), "saved_J": float(saved),
+                     "energy_J": float(E), "peak_field_V_per_m": float(fmax),
+                     **{n_: float(getattr(act, n_)) for n_ in ("lead", "lag", "rise", "fall", "amplitude")}})
+        if f < best[0] and fmax < rig.breakdown_field:
+            best = (f, theta)
+        if progress:
+            progress(k, hist[-1])
+        upd, state = opt.update(g, state, theta)
+        theta = optax.apply_updates(theta, upd)
+    return {"activation": _to_activation(best[1], heart, b), "history": hist,
+            "objective": lambda th, x: _timing_value(th, x, *args)[0],
+            "value_and_grad": lambda th, x: _timing_value_and_grad(th, x, *args),
+            "to_theta": lambda a: _from_activation(a, heart, b), "warm_state": warm_state}
