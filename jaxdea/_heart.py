@@ -454,3 +454,130 @@ def optimise_timing(rig: VirtualRig, start: Activation, *, heart: Heart | None =
             "objective": lambda th, x: _timing_value(th, x, *args)[0],
             "value_and_grad": lambda th, x: _timing_value_and_grad(th, x, *args),
             "to_theta": lambda a: _from_activation(a, heart, b), "warm_state": warm_state}
+
+
+# --- the study: inactive, hand-picked and optimised, as the CLI and the report run it ------------
+
+
+def _last(m: dict) -> dict:
+    return {k: float(v[-1]) for k, v in m.items()}
+
+
+def _act_dict(a: Activation) -> dict:
+    return {"amplitude_V": float(a.amplitude), "lead_s": float(a.lead), "lag_s": float(a.lag),
+            "rise_s": float(a.rise), "fall_s": float(a.fall)}
+
+
+def heartbeat_study(rig: VirtualRig, *, heart: Heart | None = None, windkessel: Windkessel | None = None,
+                    hand: Activation | None = None, beats: int = 10, optimise_steps: int = 30,
+                    learning_rate: float = 0.2, progress=None) -> dict:
+    """The inactive tube, a hand-picked activation and (with `optimise_steps` > 0) the
+    gradient-optimised one, each over `beats` beats from the mean state. Returns the
+    runs, the per-beat metrics of the last beat, the history of the optimisation and
+    the published figures beside them."""
+    heart = Heart() if heart is None else heart
+    wk = Windkessel() if windkessel is None else windkessel
+    hand = Activation() if hand is None else hand
+    say = progress or (lambda msg: None)
+    say(f"heartbeat: {beats} beats at {float(heart.rate) * 60:.4g} bpm, stroke volume "
+        f"{float(heart.stroke_volume) / ML:.3g} mL, ejection {float(heart.t_ej) * 1e3:.0f} ms; inactive and hand-picked")
+    runs = {"inactive": simulate_heartbeat(rig, Activation.off(), beats, heart=heart, windkessel=wk),
+            "hand-picked": simulate_heartbeat(rig, hand, beats, heart=heart, windkessel=wk)}
+    acts = {"hand-picked": hand}
+    hist = []
+    if optimise_steps > 0:
+        say(f"heartbeat: optimising lead, lag, rise, fall and amplitude by gradient ({optimise_steps} Adam steps)")
+
+        def step(k, h):
+            if k % 5 == 0 or k == optimise_steps - 1:
+                say(f"  step {k:3d}: {h['saved_per_joule']:.4f} J saved per J, lead {h['lead'] * 1e3:.1f} ms, "
+                    f"lag {h['lag'] * 1e3:.1f} ms, rise {h['rise'] * 1e3:.1f} ms, fall {h['fall'] * 1e3:.1f} ms, "
+                    f"{h['amplitude'] / 1e3:.2f} kV")
+
+        res = optimise_timing(rig, hand, heart=heart, windkessel=wk, steps=optimise_steps,
+                              learning_rate=learning_rate, progress=step)
+        acts["optimised"] = res["activation"]
+        hist = res["history"]
+        runs["optimised"] = simulate_heartbeat(rig, acts["optimised"], beats, heart=heart, windkessel=wk)
+    metrics = {name: beat_metrics(runs[name], runs["inactive"], heart, rig.dt) for name in acts}
+    spb = _layout(heart, rig.dt)[0]
+    inactive = {k: float(v[-1]) for k, v in beat_quantities(runs["inactive"], heart, rig.dt).items()}
+    out = {
+        "heart": {"rate_bpm": float(heart.rate) * 60, "stroke_volume_mL": float(heart.stroke_volume) / ML,
+                  "ejection_time_s": float(heart.t_ej)},
+        "windkessel": {"Z_c_mmHg_s_per_mL": float(wk.Z_c) * ML / MMHG,
+                       "compliance_mL_per_mmHg": float(wk.compliance) * MMHG / ML,
+                       "R_p_mmHg_s_per_mL": float(wk.R_p) * ML / MMHG, "P_venous_mmHg": float(wk.P_venous) / MMHG},
+        "beats": beats,
+        "inactive_last_beat": inactive,
+        "activations": {k: _act_dict(a) for k, a in acts.items()},
+        "last_beat": {k: _last(m) for k, m in metrics.items()},
+        "per_beat": {k: {q: np.asarray(v).tolist() for q, v in m.items()} for k, m in metrics.items()},
+        "tripped": {k: bool(np.any(np.asarray(r.tripped))) for k, r in runs.items()},
+        "peak_field_V_per_m": {k: float(np.max(np.asarray(r.field))) for k, r in runs.items()},
+        "breakdown_field_V_per_m": float(rig.breakdown_field),
+        "periodic_change_percent": {k: float(100 * abs(m["heart_work_J"][-1] - m["heart_work_J"][-2])
+                                             / m["heart_work_J"][-1]) for k, m in metrics.items()},
+        "history": hist,
+        "published": PUBLISHED,
+        "samples_per_beat": spb,
+    }
+    return {"summary": out, "runs": runs}
+
+
+def plot_heartbeat(path: str, study: dict, *, overwrite: bool = False) -> None:
+    """Aortic pressure, voltage and the tube's extra volume over the last two beats for
+    each activation, and the optimisation's history."""
+    from ._misc import check_overwrite
+    from ._plot import _plt
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    runs, s = study["runs"], study["summary"]
+    k = 2 * s["samples_per_beat"]
+    hist = s["history"]
+    fig, axes = plt.subplots(4 if hist else 3, 1, figsize=(7.5, 10 if hist else 7.8))
+    t = np.asarray(runs["inactive"].ts[-k:])
+    t = t - t[0]
+    V0 = np.asarray(runs["inactive"].volume[-k:])
+    for name, run in runs.items():
+        axes[0].plot(t, np.asarray(run.P_ao[-k:]) / MMHG, label=name)
+        axes[1].plot(t, np.asarray(run.voltage[-k:]) / 1e3, label=name)
+        axes[2].plot(t, (np.asarray(run.volume[-k:]) - V0) / ML, label=name)
+    ax2 = axes[0].twinx()
+    ax2.plot(t, np.asarray(runs["inactive"].flow[-k:]) / ML, "k:", lw=0.8)
+    ax2.set_ylabel("ventricular flow [mL/s] (dotted)")
+    axes[0].set_ylabel("aortic pressure [mmHg]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[1].set_ylabel("voltage [kV]")
+    axes[2].set_ylabel("tube volume − inactive [mL]")
+    axes[2].set_xlabel("time over the last two beats [s]")
+    lb = s["last_beat"]
+    title = ", ".join(f"{n}: {lb[n]['heart_work_saved_percent']:.2f} % heart work, "
+                      f"{lb[n]['work_saved_per_joule']:.3f} J/J" for n in lb)
+    axes[0].set_title(f"{s['heart']['rate_bpm']:.0f} bpm — " + title, fontsize=8)
+    if hist:
+        axes[3].plot([h["step"] for h in hist], [h["saved_per_joule"] for h in hist], "o-", ms=3)
+        axes[3].set_xlabel("Adam step")
+        axes[3].set_ylabel("heart work saved per J")
+        axes[3].set_title("gradient optimisation of the timing (objective: periodic beat)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_heartbeat_csv(path: str, study: dict, *, overwrite: bool = False) -> None:
+    """Time, ventricular flow and, per activation, aortic pressure, voltage, current,
+    radius and tube volume — every sample of every beat."""
+    from ._misc import write_text
+
+    runs = study["runs"]
+    first = runs["inactive"]
+    cols = {"time_s": first.ts, "flow_m3_per_s": first.flow}
+    for name, r in runs.items():
+        tag = name.replace("-", "_")
+        cols.update({f"{tag}_P_ao_Pa": r.P_ao, f"{tag}_voltage_V": r.voltage, f"{tag}_current_A": r.current,
+                     f"{tag}_radius_m": r.radius, f"{tag}_volume_m3": r.volume})
+    arr = np.column_stack([np.asarray(v) for v in cols.values()])
+    lines = [",".join(cols)] + [",".join(f"{v:.10g}" for v in row) for row in arr]
+    write_text(path, "\n".join(lines) + "\n", overwrite=overwrite)

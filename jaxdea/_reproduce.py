@@ -40,6 +40,7 @@ from ._control import (
     step_metrics,
 )
 from ._errors import OverwriteError
+from ._heart import heartbeat_study, plot_heartbeat
 from ._identify import (
     default_start,
     experiment_from_record,
@@ -51,6 +52,7 @@ from ._identify import (
 )
 from ._misc import write_text
 from ._model import Tube
+from ._observe import EKF
 from ._params import TubeParams, params_to_dict, save_params
 from ._plot import plot_runs
 from ._rig import VirtualRig
@@ -70,7 +72,8 @@ FIGURES = {
     "fig05": "fig05_theta1.png", "fig06": "fig06_theta2.png", "fig07": "fig07_current.png",
     "fig09": "fig09_validation.png", "fig10": "fig10_idapbc.png", "fig11": "fig11_cq_delta.png",
     "fig12": "fig12_tuning.png", "fig13": "fig13_pid.png", "fig14": "fig14_robustness.png",
-    "fig17": "fig17_observer.png",
+    "fig17": "fig17_observer.png", "fig17b": "fig17b_nonlinear_observer.png",
+    "pressure": "pressure_step.png", "heartbeat": "heartbeat.png",
 }
 OUTPUTS = ("report.md", "report.html", "results.json", "identified.json", *FIGURES.values())
 
@@ -94,12 +97,16 @@ class Settings:
     sweep_duration: float = 1.0  # Fig. 14 (the paper's horizon)
     observer_steps: tuple[float, ...] = (0.2e-3, 0.3e-3, 0.4e-3, 0.5e-3)
     observer_duration: float = 4.0
+    pressure_duration: float = 3.0  # the +10 mmHg step at 1.5 s
+    heart_beats: int = 10
+    heart_steps: int = 30
 
     @staticmethod
     def quick() -> Settings:
         return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=10, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
                         tune_steps=12, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
-                        rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=2.0)
+                        rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
+                        pressure_duration=2.5, heart_steps=8)
 
 
 def check_outputs(out_dir: str, overwrite: bool) -> None:
@@ -363,14 +370,18 @@ def _observer(model, seed, C_Q, delta, s, key):
     plant = perturbed_tube(jax.random.key(seed + 17), 0.10)
     P = float(prestretch_pressure(plant, SECOND_TUBE_RADIUS))  # set by the measured radius
     rig = VirtualRig(tube=plant)
-    out, curves = {}, {}
+    out, curves, curves_nl = {}, {}, {}
     for dR in s.observer_steps:
         R = SECOND_TUBE_RADIUS + dR
         ref = SmoothStep(SECOND_TUBE_RADIUS, R, 0.0, 1.0)
         row = {}
-        for vname, obs in (("observer", Luenberger.design(model, R, P, rig.dt)), ("true state", None)):
-            run = run_on_rig(rig, SampledController(IDAPBC(model, ref, P, C_Q=C_Q, delta=delta), obs), P,
-                             s.observer_duration, key=key)
+        variants = (("observer", IDAPBC(model, ref, P, C_Q=C_Q, delta=delta), Luenberger.design(model, R, P, rig.dt)),
+                    ("true state", IDAPBC(model, ref, P, C_Q=C_Q, delta=delta), None),
+                    # beyond the paper: EKF with a pressure-offset state + creep-compensating IDA-PBC
+                    ("nonlinear", IDAPBC(model, ref, P, C_Q=C_Q, delta=delta, compensate_creep=True),
+                     EKF.design(model, rig.dt)))
+        for vname, law, obs in variants:
+            run = run_on_rig(rig, SampledController(law, obs), P, s.observer_duration, key=key)
             m = step_metrics(run)
             k = max(2, len(run.ts) // 10)
             row[vname] = {"static_error_m": float(np.mean(np.asarray(run.radius[-k:]) - R)),
@@ -378,10 +389,50 @@ def _observer(model, seed, C_Q, delta, s, key):
                           "tripped": bool(np.any(np.asarray(run.tripped)))}
             if vname == "observer":
                 curves[f"+{dR * 1e3:.1f}mm"] = run
+            if vname == "nonlinear":
+                curves_nl[f"+{dR * 1e3:.1f}mm"] = run
         out[f"+{dR * 1e3:.1f}mm"] = row
+    ratios = [abs(r["observer"]["static_error_m"]) / max(abs(r["nonlinear"]["static_error_m"]), 1e-12)
+              for r in out.values()]
     return {"plant": params_to_dict(plant.params), "pressure_Pa": P, "prestretch_m": SECOND_TUBE_RADIUS,
             "runs": out, "all_stable": bool(all(r["observer"]["stable"] for r in out.values())),
-            "no_trips": bool(not any(r["observer"]["tripped"] for r in out.values()))}, curves
+            "no_trips": bool(not any(r["observer"]["tripped"] for r in out.values())),
+            "nonlinear_all_stable": bool(all(r["nonlinear"]["stable"] and not r["nonlinear"]["tripped"]
+                                             for r in out.values())),
+            "static_error_ratio_linear_over_nonlinear": ratios,
+            "min_static_error_ratio": float(min(ratios))}, (curves, curves_nl)
+
+
+def _pressure_step(model, rig, C_Q, delta, s, key):
+    """+10 mmHg in 20 ms at 1.5 s, the identified model on the rig's Table 1 tube at 1.95 cm:
+    without feed-forward, with the measured pressure fed into Q*(r*, P), and the whole
+    nonlinear loop (EKF + creep compensation + feed-forward)."""
+    P0 = float(prestretch_pressure(rig.tube, PRESTRETCH))
+    t_step, dP = 1.5, 10 * 133.322387415
+    P = SmoothStep(P0, P0 + dP, t_step, 0.02)
+    ref = SmoothStep(PRESTRETCH, TARGETS[1], 0.0, 0.3)
+    variants = {"true state, no feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, False),
+                "true state, feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, True),
+                "EKF + creep compensation + feed-forward": (
+                    IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta, compensate_creep=True), EKF.design(model, rig.dt), True)}
+    out, curves = {}, {}
+    for name, (law, obs, ff) in variants.items():
+        run = run_on_rig(rig, SampledController(law, obs, pressure_feedforward=ff), P, s.pressure_duration, key=key)
+        ts, R = np.asarray(run.ts), np.asarray(run.radius)
+        before = R[(ts > t_step - 0.3) & (ts < t_step)].mean()
+        after = R[ts > t_step + 0.5 * (s.pressure_duration - t_step)].mean()
+        out[name] = {"shift_m": float(after - before), "peak_move_m": float(np.max(np.abs(R[ts >= t_step] - before))),
+                     "tripped": bool(np.any(np.asarray(run.tripped)))}
+        curves[name] = run
+    a, b = out["true state, no feed-forward"], out["true state, feed-forward"]
+    return {"step_Pa": dP, "at_s": t_step, "rise_s": 0.02, "target_m": TARGETS[1], "runs": out,
+            "shift_ratio": abs(a["shift_m"]) / max(abs(b["shift_m"]), 1e-12),
+            "peak_ratio": a["peak_move_m"] / max(b["peak_move_m"], 1e-12)}, curves
+
+
+def _heartbeat(rig, s, say):
+    study = heartbeat_study(rig, beats=s.heart_beats, optimise_steps=s.heart_steps, progress=say)
+    return study
 
 
 # --- figures -------------------------------------------------------------------------------
@@ -601,12 +652,65 @@ def _report(res: dict) -> str:
           f"A second tube (every parameter within ±10 % of Table 1, seed {res['seed']} + 17), pre-stretched to "
           f"{ob['prestretch_m'] * 100:.3f} cm at {ob['pressure_Pa'] / 133.322:.1f} mmHg; IDA-PBC and the Luenberger observer "
           "on the identified model, 1 s references.", ""]
-    L += _table(["step", "static error, observer [µm]", "static error, true state [µm]", "peak [kV]", "stable", "breakdown guard"],
+    L += _table(["step", "static error, observer [µm]", "static error, true state [µm]", "peak [kV]", "stable",
+                 "breakdown guard"],
                 [[k, v["observer"]["static_error_m"] * 1e6, v["true state"]["static_error_m"] * 1e6,
                   v["observer"]["peak_voltage_V"] / 1e3, v["observer"]["stable"], v["observer"]["tripped"]]
                  for k, v in ob["runs"].items()])
     L += ["", "The static error is the model mismatch of the second tube (the loop fed the true state shows it too), "
           "as the paper attributes it to its linear observer.", "", f"![Fig. 17]({FIGURES['fig17']})", ""]
+    # beyond the paper
+    L += ["## Beyond the paper: a nonlinear observer", "",
+          "An extended Kalman filter on the PH model (radius and current, 1 kHz) with one more state, a pressure offset "
+          "that lumps whatever the model gets wrong as a force on the pressure port; IDA-PBC uses "
+          "Q*(r*, P + ΔP̂) and also balances the estimated creep forces (the creep residue of Remark 6). Same tube, "
+          "noise and references as above; static error over the last 10 % of the run.", ""]
+    L += _table(["step", "linear observer [µm]", "EKF + creep compensation [µm]", "ratio", "peak [kV]", "stable",
+                 "breakdown guard"],
+                [[k, v["observer"]["static_error_m"] * 1e6, v["nonlinear"]["static_error_m"] * 1e6, ratio,
+                  v["nonlinear"]["peak_voltage_V"] / 1e3, v["nonlinear"]["stable"], v["nonlinear"]["tripped"]]
+                 for (k, v), ratio in zip(ob["runs"].items(), ob["static_error_ratio_linear_over_nonlinear"])])
+    L += ["", f"Smallest ratio: **{ob['min_static_error_ratio']:.3g}×**; the nonlinear loop is stable without trips at "
+          f"every step: {_fmt(ob['nonlinear_all_stable'])}.", "", f"![Fig. 17b]({FIGURES['fig17b']})", ""]
+    ps = res["pressure_step"]
+    L += ["## Beyond the paper: pressure feed-forward", "",
+          f"The pressure rises by {ps['step_Pa'] / 133.322:.0f} mmHg in {ps['rise_s'] * 1e3:.0f} ms at {ps['at_s']:g} s "
+          f"while IDA-PBC (identified model) holds {ps['target_m'] * 100:.2f} cm on the rig. Feed-forward: the "
+          "measured pressure (low-passed, 20 ms) in Q*(r*, P(t)).", ""]
+    L += _table(["loop", "radius shift [µm]", "peak move [µm]", "breakdown guard"],
+                [[k, v["shift_m"] * 1e6, v["peak_move_m"] * 1e6, v["tripped"]] for k, v in ps["runs"].items()])
+    L += ["", f"Feed-forward moves the regulated radius **{ps['shift_ratio']:.3g}× less** (steady shift) and its peak "
+          f"{ps['peak_ratio']:.3g}× less: the step is faster than the charge loop (δ C_Q = 28 ms).", "",
+          f"![pressure step]({FIGURES['pressure']})", ""]
+    hb = res["heartbeat"]
+    h, w = hb["heart"], hb["windkessel"]
+    ina = hb["inactive_last_beat"]
+    L += ["## Beyond the paper: the heartbeat", "",
+          f"The Table 1 tube at the aortic root of a three-element Windkessel (Z_c {w['Z_c_mmHg_s_per_mL']:.3g}, "
+          f"R_p {w['R_p_mmHg_s_per_mL']:.3g} mmHg·s/mL, C {w['compliance_mL_per_mmHg']:.3g} mL/mmHg), ventricle at "
+          f"{h['rate_bpm']:.0f} bpm, stroke volume {h['stroke_volume_mL']:.0f} mL, ejection {h['ejection_time_s'] * 1e3:.0f} ms; "
+          f"{hb['beats']} beats on the rig (1 kHz, amplifier, breakdown guard), last beat against the inactive tube "
+          f"(heart work {ina['heart_work_J'] * 1e3:.0f} mJ, systolic {ina['systolic_Pa'] / 133.322:.1f}, end-diastolic "
+          f"{ina['end_diastolic_Pa'] / 133.322:.1f} mmHg). The optimised activation comes from "
+          f"{len(hb['history'])} Adam steps on heart work saved per joule, gradients through the coupled model.", ""]
+    rows = []
+    for name, m in hb["last_beat"].items():
+        a = hb["activations"][name]
+        rows.append([name, a["amplitude_V"] / 1e3, a["lead_s"] * 1e3, a["lag_s"] * 1e3, m["displaced_volume_m3"] * 1e6,
+                     m["electrical_energy_J"] * 1e3, m["heart_work_saved_J"] * 1e3, m["heart_work_saved_percent"],
+                     m["work_saved_per_joule"], m["systolic_change_percent"], m["end_diastolic_change_percent"],
+                     m["early_diastolic_change_percent"], hb["tripped"][name]])
+    pub = hb["published"]
+    rows.append(["published", "", "", "", "", "", pub["in_vitro_energy_saved_mJ_per_cycle"],
+                 pub["in_vitro_heart_energy_saved_percent"], "", f"{pub['in_vivo_lv_pressure_change_percent']} (LV)",
+                 pub["in_vivo_end_diastolic_change_percent"], pub["in_vivo_early_diastolic_change_percent"], ""])
+    L += _table(["activation", "peak [kV]", "on before systole [ms]", "off after ejection [ms]", "displaced [mL]",
+                 "electrical [mJ]", "heart work saved [mJ]", "[%]", "saved per J", "systolic [%]", "end-diastolic [%]",
+                 "early diastolic [%]", "breakdown guard"], rows)
+    L += ["", "Published: in vitro 5.5 % of the heart's energy (47 mJ per cycle; Almanza et al., Adv. Sci. 2021); in "
+          "vivo end-diastolic −5 %, left-ventricular pressure −1 %, early diastolic +2 % (porcine study). Our heart is "
+          "a flow source, so its work changes only through the aortic pressure; the published in-vitro energy is of a "
+          "mock loop.", "", f"![heartbeat]({FIGURES['heartbeat']})", ""]
     L += ["## Timing", ""] + _table(["step", "seconds"], [[k, v] for k, v in res["timing_s"].items()]) + [""]
     return "\n".join(L) + "\n"
 
@@ -682,7 +786,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     os.makedirs(out_dir, exist_ok=True)
     t_start = time.perf_counter()
     timing = {}
-    steps = 9
+    steps = 11
     state = {"i": 0, "t": t_start}
 
     def say(msg):
@@ -734,17 +838,25 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     step("robustness sweep (Fig. 14)")
     sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
     _sweep_figure(os.path.join(out_dir, FIGURES["fig14"]), sweep)
-    step("observer loop on a second tube (Fig. 17)")
-    obs, obs_curves = _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)
+    step("observer loop on a second tube (Fig. 17), linear and nonlinear")
+    obs, (obs_curves, nl_curves) = _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(os.path.join(out_dir, FIGURES["fig17"]), obs_curves,
                  "observer-based IDA-PBC on a second tube, 1 s references (cf. Fig. 17)")
+    plot_runs(os.path.join(out_dir, FIGURES["fig17b"]), nl_curves,
+              "the same with the EKF (pressure offset) and creep compensation")
+    step("pressure step, with and without feed-forward")
+    pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
+    plot_runs(os.path.join(out_dir, FIGURES["pressure"]), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
+    step("heartbeat: the tube in a Windkessel circulation")
+    heart = _heartbeat(rig, s, say)
+    plot_heartbeat(os.path.join(out_dir, FIGURES["heartbeat"]), heart, overwrite=overwrite)
     step("report")
     res = {
         "jaxdea_reproduce": 1, "version": __version__, "mode": "quick" if quick else "full", "seed": seed,
         "machine": f"{os.cpu_count()} CPU core(s), JAX {jax.__version__} on {jax.default_backend()}",
         "settings": dataclasses.asdict(s), "truth": params_to_dict(truth.params),
         "identification": idn, "table2": table2, "idapbc": ida, "cq_delta": cq, "tuning": tuning, "pid": pid,
-        "sweep": sweep, "observer": obs, "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA, "table2_radius_m": PAPER_TABLE2,
+        "sweep": sweep, "observer": obs, "pressure_step": pstep, "heartbeat": heart["summary"], "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA, "table2_radius_m": PAPER_TABLE2,
                                                     "table2_current_A": PAPER_TABLE2_CURRENT},
         "timing_s": timing,
     }

@@ -19,6 +19,7 @@ examples:
   jaxdea statics --pressure 107.4mmHg
   jaxdea rig all --out rig-data --seed 0
   jaxdea control --controller idapbc --target 1.95cm --prestretch 1.85cm --rise 0.3s --out run.csv
+  jaxdea heartbeat --rate 75bpm --voltage 4.5kV --lead 30ms --optimize --out heart
 
 Run 'jaxdea COMMAND --help' for the options of one command.
 """
@@ -174,7 +175,9 @@ def cmd_control(args) -> int:
         simulate_closed_loop,
         step_metrics,
     )
+    from ._inputs import Constant
     from ._model import Tube
+    from ._observe import EKF
     from ._params import TubeParams, load_params
     from ._plot import plot_record
     from ._records import Record, write_record
@@ -191,8 +194,21 @@ def cmd_control(args) -> int:
         raise JaxdeaError(f"--target {args.target * 100:.4g}cm is at or beyond the pull-in radius "
                           f"{float(pi.radius) * 100:.4g} cm at {P / units.MMHG:.4g} mmHg")
     ref = SmoothStep(args.prestretch, args.target, args.step_at, args.rise)
+    P_plant = P
+    if args.pressure_step != 0.0:
+        P_plant = Constant(P) + SmoothStep(0.0, args.pressure_step, args.pressure_step_at, args.pressure_step_rise)
+    if args.controller == "pid" and (args.integral or args.compensate_creep or args.pressure_feedforward):
+        raise JaxdeaError("--integral, --compensate-creep and --pressure-feedforward are IDA-PBC options")
+    if args.voltage_offset != 0.0 and args.mode != "continuous":
+        raise JaxdeaError("--voltage-offset is a continuous-mode disturbance (the rig's amplifier has none)")
+    if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
+        raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
     if args.controller == "idapbc":
-        law = IDAPBC(model, ref, P, C_Q=args.cq, delta=args.delta)
+        k_i = IDAPBC.integral_gain(model, args.target, args.cq, args.integral_bandwidth) if args.integral else None
+        # in continuous mode the feed-forward reads the plant's (noise-free) pressure directly
+        P_law = P_plant if (args.pressure_feedforward and args.mode == "continuous") else P
+        law = IDAPBC(model, ref, P_law, C_Q=args.cq, delta=args.delta, k_i=k_i,
+                     compensate_creep=args.compensate_creep)
         law.check_reachable(np.linspace(0.0, args.duration, 64))
     else:
         law = PID(args.kp, args.ki, args.kd, ref, u_max=args.u_max, feedforward=args.feedforward,
@@ -203,16 +219,19 @@ def cmd_control(args) -> int:
     meta = {"campaign": f"closed-loop-{args.controller}", "mode": args.mode, "sample_rate_hz": "1000",
             "controller": args.controller, "pressure_Pa": repr(P)}
     if args.mode == "continuous":
-        run = simulate_closed_loop(plant, law, P, args.duration, u_limits=(0.0, args.u_max))
+        run = simulate_closed_loop(plant, law, P_plant, args.duration, u_limits=(0.0, args.u_max),
+                                   voltage_disturbance=args.voltage_offset or None)
         cols = {}
     else:
         observer = None
         if args.observer in ("luenberger", "extended"):
             observer = Luenberger.design(model, args.target, P, 1e-3, use_current=args.use_current,
                                          nonlinear_prediction=args.observer == "extended")
+        elif args.observer == "ekf":
+            observer = EKF.design(model, 1e-3)
         rig = VirtualRig(tube=plant)
-        run = run_on_rig(rig, SampledController(law, observer), P, args.duration,
-                         key=jax.random.key(args.seed))
+        run = run_on_rig(rig, SampledController(law, observer, pressure_feedforward=args.pressure_feedforward),
+                         P_plant, args.duration, key=jax.random.key(args.seed))
         meta.update(seed=str(args.seed), observer=args.observer, voltage_hold="zoh")
         cols = {"true_radius_m": np.asarray(run.radius)}
     run = jax.tree_util.tree_map(lambda a: np.asarray(a) if hasattr(a, "shape") else a, run)
@@ -228,6 +247,15 @@ def cmd_control(args) -> int:
     m = step_metrics(run)
     if run.tripped is not None:
         m["breakdown_guard_tripped"] = bool(np.any(run.tripped))
+    if args.pressure_step != 0.0:
+        ts = np.asarray(run.ts)
+        before = (ts > args.pressure_step_at - 0.2) & (ts < args.pressure_step_at)
+        end = args.pressure_step_at + args.pressure_step_rise
+        after = ts > end + 0.5 * (args.duration - end)
+        if before.any() and after.any():
+            m["radius_shift_after_pressure_step_m"] = float(run.radius[after].mean() - run.radius[before].mean())
+            m["peak_radius_move_after_pressure_step_m"] = float(
+                np.max(np.abs(run.radius[ts >= args.pressure_step_at] - run.radius[before].mean())))
     _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target, "controller": args.controller,
                            "mode": args.mode}, args.force)
     settle = (f"{m['settling_time_s']:.3f} s" if np.isfinite(m["settling_time_s"])
@@ -236,6 +264,10 @@ def cmd_control(args) -> int:
           f"{m['steady_state_error_m'] * 1e6:.2f} µm; peak voltage {m['peak_voltage_V'] / 1e3:.3f} kV; "
           f"{'stable' if m['stable'] else 'NOT STABLE'}"
           + ("; BREAKDOWN GUARD TRIPPED" if m.get("breakdown_guard_tripped") else ""))
+    if "radius_shift_after_pressure_step_m" in m:
+        print(f"pressure change {args.pressure_step / units.MMHG:+.4g} mmHg at {args.pressure_step_at:g} s: radius "
+              f"moved {m['radius_shift_after_pressure_step_m'] * 1e6:+.1f} µm (peak "
+              f"{m['peak_radius_move_after_pressure_step_m'] * 1e6:.1f} µm)")
     print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -507,6 +539,59 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_heartbeat(args) -> int:
+    from ._heart import (
+        ML,
+        MMHG,
+        Activation,
+        Heart,
+        heartbeat_study,
+        plot_heartbeat,
+        save_heartbeat_csv,
+    )
+    from ._model import Tube
+    from ._params import TubeParams, load_params
+    from ._rig import VirtualRig
+
+    names = ("heartbeat.json", "heartbeat.csv", "heartbeat.png")
+    paths = [os.path.join(args.out, n) for n in names]
+    existing = [p for p in paths if os.path.exists(p)]
+    if existing and not args.force:
+        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    if args.beats < 2:
+        raise JaxdeaError(f"--beats {args.beats} must be >= 2 (the last two beats show whether the run is periodic)")
+    if args.steps < 0:
+        raise JaxdeaError(f"--steps {args.steps} must be >= 0")
+    heart = Heart(rate=args.rate, stroke_volume=args.stroke_volume)
+    hand = Activation(amplitude=args.voltage, lead=args.lead, lag=args.lag, rise=args.rise, fall=args.fall)
+    hand.check(heart)
+    rig = VirtualRig(tube=Tube(load_params(args.tube) if args.tube else TubeParams()))
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    study = heartbeat_study(rig, heart=heart, hand=hand, beats=args.beats,
+                            optimise_steps=args.steps if args.optimize else 0, progress=_progress)
+    s = study["summary"]
+    _write_json(paths[0], s, args.force)
+    save_heartbeat_csv(paths[1], study, overwrite=args.force)
+    plot_heartbeat(paths[2], study, overwrite=args.force)
+    ina = s["inactive_last_beat"]
+    print(f"inactive tube: heart work {ina['heart_work_J'] * 1e3:.1f} mJ per beat, systolic "
+          f"{ina['systolic_Pa'] / MMHG:.1f}, end-diastolic {ina['end_diastolic_Pa'] / MMHG:.1f} mmHg")
+    for name, m in s["last_beat"].items():
+        a = s["activations"][name]
+        print(f"{name} ({a['amplitude_V'] / 1e3:.2f} kV, on {a['lead_s'] * 1e3:.0f} ms before systole, off "
+              f"{a['lag_s'] * 1e3:+.0f} ms after its end): heart work {m['heart_work_saved_J'] * 1e3:+.1f} mJ saved "
+              f"({m['heart_work_saved_percent']:.2f} %), {m['electrical_energy_J'] * 1e3:.0f} mJ electrical, "
+              f"{m['work_saved_per_joule']:.3f} J/J; displaced {m['displaced_volume_m3'] / ML:.2f} mL; systolic "
+              f"{m['systolic_change_percent']:+.2f} %, end-diastolic {m['end_diastolic_change_percent']:+.2f} %, "
+              f"early-diastolic {m['early_diastolic_change_percent']:+.2f} %"
+              + ("; BREAKDOWN GUARD TRIPPED" if s["tripped"][name] else ""))
+    print("published: in vitro 5.5 % of heart energy (47 mJ per cycle); in vivo end-diastolic -5 %, "
+          "LV pressure -1 %, early diastolic +2 %")
+    print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxdea",
@@ -631,16 +716,68 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
     p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
     p.add_argument("--mode", choices=["continuous", "rig"], default="continuous")
-    p.add_argument("--observer", choices=["luenberger", "extended", "none"], default="luenberger",
+    p.add_argument("--observer", choices=["luenberger", "extended", "ekf", "none"], default="luenberger",
                    help="rig mode: estimate p, d, Q from the radius — luenberger: the paper's linear observer; "
-                   "extended: the same gain with the nonlinear model's prediction; none: the true state")
-    p.add_argument("--use-current", action="store_true", help="observer also uses the measured current")
+                   "extended: the same gain with the nonlinear model's prediction; ekf: extended Kalman filter on "
+                   "the PH model with a pressure-offset state (radius and current; removes the model-error static "
+                   "error); none: the true state")
+    p.add_argument("--use-current", action="store_true", help="Luenberger observer also uses the measured current")
+    p.add_argument("--compensate-creep", action="store_true",
+                   help="IDA-PBC: Q* also balances the creep branches' present force (removes the creep residue "
+                   "of Remark 6; needs their estimates: --observer ekf or none)")
+    p.add_argument("--integral", action="store_true",
+                   help="IDA-PBC: integral action on the passive output (Remark 8; rejects voltage disturbances)")
+    p.add_argument("--integral-bandwidth", type=float, default=10.0,
+                   help="natural frequency of the integral loop [rad/s] (default 10)")
+    p.add_argument("--pressure-feedforward", action="store_true",
+                   help="IDA-PBC: Q*(r*, P) from the measured (low-passed) pressure instead of the pre-stretch one")
+    p.add_argument("--pressure-step", type=_quantity("pressure"), default=0.0,
+                   help="disturbance: change the plant's pressure by this much (e.g. 10mmHg)")
+    p.add_argument("--pressure-step-at", type=_quantity("time"), default=units.parse("1.5s"),
+                   help="start of the pressure change (default 1.5s)")
+    p.add_argument("--pressure-step-rise", type=_quantity("time"), default=units.parse("20ms"),
+                   help="its duration (default 20ms; e.g. 10s for a slow drift)")
+    p.add_argument("--voltage-offset", type=_quantity("voltage"), default=0.0,
+                   help="continuous mode: a matched disturbance added to the voltage (e.g. 200V)")
     p.add_argument("--params", metavar="FILE", help="the controller's model (JSON); default Table 1")
     p.add_argument("--tube", metavar="FILE", help="the plant, if not the model (e.g. a second tube)")
     p.add_argument("--seed", type=int, default=0, help="rig mode: seed of the sensor noise")
     p.add_argument("--out", required=True, metavar="RUN.csv", help="record; PNG and JSON go next to it")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_control)
+
+    p = sub.add_parser(
+        "heartbeat",
+        help="the tube in a circulation (3-element Windkessel + ventricle), actuated in synchrony with the beat",
+        description="Couple the tube to an arterial load — a three-element Windkessel driven by a ventricular "
+        "ejection flow at --rate, the tube's volume as an extra, active compliance at the aortic root — and "
+        "actuate it as the published DEA aortas do: voltage on --lead before systole, off --lag after its end. "
+        "Runs --beats beats inactive and active on the virtual rig (1 kHz, amplifier, breakdown guard) and "
+        "reports per beat the displaced volume, electrical energy, systolic, end-diastolic and early-diastolic "
+        "pressure and the heart's external work against the inactive tube, beside the published figures. "
+        "--optimize tunes the timing and amplitude by gradient through the coupled model (objective: heart "
+        "work saved per joule). Writes DIR/heartbeat.json, .csv and .png.",
+        epilog="examples:\n  jaxdea heartbeat --rate 75bpm --voltage 4.5kV --lead 30ms --out heart\n"
+        "  jaxdea heartbeat --rate 100bpm --beats 10 --optimize --steps 30 --out heart100",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--rate", type=_quantity("frequency"), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
+    p.add_argument("--stroke-volume", type=_quantity("volume"), default=None,
+                   help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
+    p.add_argument("--beats", type=int, default=10, help="number of beats (default 10)")
+    p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("4.5kV"), help="peak voltage")
+    p.add_argument("--lead", type=_quantity("time"), default=units.parse("30ms"),
+                   help="voltage on this long before the start of ejection (default 30ms)")
+    p.add_argument("--lag", type=_quantity("time"), default=0.0,
+                   help="voltage off this long after the end of ejection (default 0ms)")
+    p.add_argument("--rise", type=_quantity("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
+    p.add_argument("--fall", type=_quantity("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
+    p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
+    p.add_argument("--steps", type=int, default=30, help="Adam steps of --optimize (default 30)")
+    p.add_argument("--tube", metavar="FILE", help="the tube's parameters (JSON); default Table 1")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--force", action="store_true", help="overwrite earlier heartbeat outputs in DIR")
+    p.set_defaults(func=cmd_heartbeat)
 
     p = sub.add_parser(
         "identify",

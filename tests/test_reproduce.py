@@ -107,6 +107,28 @@ def test_sweep_and_observer(run):
         assert abs(v["observer"]["static_error_m"]) < 2e-4
 
 
+def test_beyond_the_paper_sections(run):
+    """Issue 8 in the report: the nonlinear observer's static error >= 10x below the
+    linear one's, feed-forward >= 5x less radius shift on +10 mmHg, ten beats without
+    trips and the gradient-optimised timing above the hand-picked one per joule."""
+    out, res = run
+    ob = res["observer"]
+    assert ob["nonlinear_all_stable"]
+    assert ob["min_static_error_ratio"] >= 10
+    ps = res["pressure_step"]
+    assert ps["shift_ratio"] >= 5
+    assert not any(v["tripped"] for v in ps["runs"].values())
+    hb = res["heartbeat"]
+    assert hb["beats"] == 10 and not any(hb["tripped"].values())
+    lb = hb["last_beat"]
+    assert lb["optimised"]["work_saved_per_joule"] > lb["hand-picked"]["work_saved_per_joule"] > 0
+    md = (out / "report.md").read_text()
+    for title in ("a nonlinear observer", "pressure feed-forward", "the heartbeat"):
+        assert f"## Beyond the paper: {title}" in md
+    for name in ("fig17b_nonlinear_observer.png", "pressure_step.png", "heartbeat.png"):
+        assert (out / name).stat().st_size > 10_000
+
+
 def test_report_states_the_measured_numbers(run):
     out, res = run
     md = (out / "report.md").read_text()
