@@ -99,14 +99,15 @@ class Settings:
     observer_duration: float = 4.0
     pressure_duration: float = 3.0  # the +10 mmHg step at 1.5 s
     heart_beats: int = 10
-    heart_steps: int = 30
+    heart_steps: int = 30  # 0: the hand-picked activation only (the quick run; tests/test_heart.py optimises)
+    pressure_ekf: bool = True  # the pressure step also with the whole nonlinear loop
 
     @staticmethod
     def quick() -> Settings:
         return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=10, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
                         tune_steps=12, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
                         rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
-                        pressure_duration=2.5, heart_steps=8)
+                        pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
 
 
 def check_outputs(out_dir: str, overwrite: bool) -> None:
@@ -412,9 +413,10 @@ def _pressure_step(model, rig, C_Q, delta, s, key):
     P = SmoothStep(P0, P0 + dP, t_step, 0.02)
     ref = SmoothStep(PRESTRETCH, TARGETS[1], 0.0, 0.3)
     variants = {"true state, no feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, False),
-                "true state, feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, True),
-                "EKF + creep compensation + feed-forward": (
-                    IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta, compensate_creep=True), EKF.design(model, rig.dt), True)}
+                "true state, feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, True)}
+    if s.pressure_ekf:
+        variants["EKF + creep compensation + feed-forward"] = (
+            IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta, compensate_creep=True), EKF.design(model, rig.dt), True)
     out, curves = {}, {}
     for name, (law, obs, ff) in variants.items():
         run = run_on_rig(rig, SampledController(law, obs, pressure_feedforward=ff), P, s.pressure_duration, key=key)
@@ -691,8 +693,11 @@ def _report(res: dict) -> str:
           f"{h['rate_bpm']:.0f} bpm, stroke volume {h['stroke_volume_mL']:.0f} mL, ejection {h['ejection_time_s'] * 1e3:.0f} ms; "
           f"{hb['beats']} beats on the rig (1 kHz, amplifier, breakdown guard), last beat against the inactive tube "
           f"(heart work {ina['heart_work_J'] * 1e3:.0f} mJ, systolic {ina['systolic_Pa'] / 133.322:.1f}, end-diastolic "
-          f"{ina['end_diastolic_Pa'] / 133.322:.1f} mmHg). The optimised activation comes from "
-          f"{len(hb['history'])} Adam steps on heart work saved per joule, gradients through the coupled model.", ""]
+          f"{ina['end_diastolic_Pa'] / 133.322:.1f} mmHg). "
+          + (f"The optimised activation comes from {len(hb['history'])} Adam steps on heart work saved per joule, "
+             "gradients through the coupled model." if hb["history"] else
+             "This run has the hand-picked activation only (the full run also optimises the timing by gradient; "
+             "so does `jaxdea heartbeat --optimize`)."), ""]
     rows = []
     for name, m in hb["last_beat"].items():
         a = hb["activations"][name]

@@ -137,9 +137,10 @@ def test_integral_action_rejects_a_matched_voltage_disturbance():
     P0 = float(jaxdea.prestretch_pressure(MODEL, R0))
     ref = SmoothStep(R0, R, 0.0, 0.3)
     k_i = IDAPBC.integral_gain(MODEL, R)
-    plain = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0), P0, 2.0, voltage_disturbance=200.0)
-    integ = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0, k_i=k_i), P0, 2.0, voltage_disturbance=200.0)
-    clean = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0, k_i=k_i), P0, 2.0, voltage_disturbance=0.0)
+    kw = dict(u_limits=(0.0, 10e3))  # as the CLI runs it
+    plain = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0), P0, 2.0, voltage_disturbance=200.0, **kw)
+    integ = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0, k_i=k_i), P0, 2.0, voltage_disturbance=200.0, **kw)
+    clean = simulate_closed_loop(MODEL, IDAPBC(MODEL, ref, P0, k_i=k_i), P0, 2.0, voltage_disturbance=0.0, **kw)
     e = {k: float(v.radius[-1] - R) for k, v in (("plain", plain), ("integral", integ), ("clean", clean))}
     assert e["plain"] > 100e-6
     assert abs(e["integral"] - e["clean"]) < 3e-6, e
@@ -150,3 +151,21 @@ def test_observer_and_integral_settings_are_checked():
         IDAPBC(MODEL, 0.0188, 14000.0, k_i=-1.0)
     with pytest.raises(jaxdea.ParameterError, match="offset_noise"):
         EKF.design(MODEL, offset_noise=0.0)
+
+
+def test_cli_control_with_integral_action_and_a_voltage_offset(tmp_path, capsys):
+    import json
+
+    from jaxdea.cli import main
+
+    out = tmp_path / "ki.csv"
+    # the same loop as test_integral_action_rejects_a_matched_voltage_disturbance (one compilation)
+    assert main(["control", "--target", "1.88cm", "--integral", "--voltage-offset", "200V", "--duration", "2s",
+                 "--out", str(out)]) == 0
+    m = json.loads((tmp_path / "ki.json").read_text())["metrics"]
+    assert m["stable"] and abs(m["steady_state_error_m"]) < 20e-6
+    for argv, msg in ((["--mode", "rig", "--observer", "luenberger", "--compensate-creep"], "needs estimates"),
+                      (["--mode", "rig", "--voltage-offset", "200V"], "continuous-mode disturbance"),
+                      (["--controller", "pid", "--pressure-feedforward"], "IDA-PBC options")):
+        assert main(["control", *argv, "--out", str(tmp_path / "x.csv")]) == 2
+        assert msg in capsys.readouterr().err

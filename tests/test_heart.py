@@ -122,3 +122,25 @@ def test_optimised_timing_beats_the_hand_picked_one(runs, optimised):
     m_hand, m_best = beat_metrics(on, off, h, RIG.dt), beat_metrics(run, off, h, RIG.dt)
     assert m_best["work_saved_per_joule"][-1] > 1.1 * m_hand["work_saved_per_joule"][-1]
     assert m_best["heart_work_saved_J"][-1] > 0
+
+
+def test_cli_heartbeat_writes_and_refuses_to_overwrite(tmp_path, capsys):
+    import json
+
+    from jaxdea.cli import main
+
+    out = tmp_path / "heart"
+    assert main(["heartbeat", "--rate", "75bpm", "--beats", "3", "--voltage", "4kV", "--lead", "30ms",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "heart work" in text and "published" in text
+    s = json.loads((out / "heartbeat.json").read_text())
+    assert s["beats"] == 3 and s["activations"]["hand-picked"]["amplitude_V"] == 4000.0
+    assert (out / "heartbeat.png").stat().st_size > 10_000
+    header = (out / "heartbeat.csv").read_text().splitlines()[0]
+    assert "hand_picked_P_ao_Pa" in header and "inactive_volume_m3" in header
+    assert main(["heartbeat", "--beats", "3", "--out", str(out)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert main(["heartbeat", "--rate", "100bpm", "--lead", "200ms", "--lag", "200ms", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "longer than a beat" in capsys.readouterr().err

@@ -120,8 +120,8 @@ def test_beyond_the_paper_sections(run):
     assert not any(v["tripped"] for v in ps["runs"].values())
     hb = res["heartbeat"]
     assert hb["beats"] == 10 and not any(hb["tripped"].values())
-    lb = hb["last_beat"]
-    assert lb["optimised"]["work_saved_per_joule"] > lb["hand-picked"]["work_saved_per_joule"] > 0
+    lb = hb["last_beat"]["hand-picked"]  # the quick run does not optimise (tests/test_heart.py does)
+    assert lb["heart_work_saved_J"] > 0 and lb["end_diastolic_change_percent"] < 0
     md = (out / "report.md").read_text()
     for title in ("a nonlinear observer", "pressure feed-forward", "the heartbeat"):
         assert f"## Beyond the paper: {title}" in md
