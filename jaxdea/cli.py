@@ -184,6 +184,12 @@ def cmd_control(args) -> int:
     from ._rig import VirtualRig
     from ._statics import prestretch_pressure, pull_in
 
+    if args.controller == "pid" and (args.integral or args.compensate_creep or args.pressure_feedforward):
+        raise JaxdeaError("--integral, --compensate-creep and --pressure-feedforward are IDA-PBC options")
+    if args.voltage_offset != 0.0 and args.mode != "continuous":
+        raise JaxdeaError("--voltage-offset is a continuous-mode disturbance (the rig's amplifier has none)")
+    if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
+        raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
     paths = _out_paths(args.out, args.force, (".png", ".json"))
     model = Tube(load_params(args.params) if args.params else TubeParams())
     plant = Tube(load_params(args.tube) if args.tube else model.params)
@@ -197,12 +203,6 @@ def cmd_control(args) -> int:
     P_plant = P
     if args.pressure_step != 0.0:
         P_plant = Constant(P) + SmoothStep(0.0, args.pressure_step, args.pressure_step_at, args.pressure_step_rise)
-    if args.controller == "pid" and (args.integral or args.compensate_creep or args.pressure_feedforward):
-        raise JaxdeaError("--integral, --compensate-creep and --pressure-feedforward are IDA-PBC options")
-    if args.voltage_offset != 0.0 and args.mode != "continuous":
-        raise JaxdeaError("--voltage-offset is a continuous-mode disturbance (the rig's amplifier has none)")
-    if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
-        raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
     if args.controller == "idapbc":
         k_i = IDAPBC.integral_gain(model, args.target, args.cq, args.integral_bandwidth) if args.integral else None
         # in continuous mode the feed-forward reads the plant's (noise-free) pressure directly

@@ -20,3 +20,10 @@ def getkey():
         return sub
 
     return _get
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest file first: with `--dist loadfile` the end-to-end `reproduce --quick` run
+    (a few minutes) then starts at once on one worker while the other takes the rest,
+    instead of starting late and finishing alone."""
+    items.sort(key=lambda item: 0 if item.nodeid.startswith("tests/test_reproduce.py") else 1)

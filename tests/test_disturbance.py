@@ -153,17 +153,9 @@ def test_observer_and_integral_settings_are_checked():
         EKF.design(MODEL, offset_noise=0.0)
 
 
-def test_cli_control_with_integral_action_and_a_voltage_offset(tmp_path, capsys):
-    import json
-
+def test_cli_control_refuses_options_that_cannot_work(tmp_path, capsys):
     from jaxdea.cli import main
 
-    out = tmp_path / "ki.csv"
-    # the same loop as test_integral_action_rejects_a_matched_voltage_disturbance (one compilation)
-    assert main(["control", "--target", "1.88cm", "--integral", "--voltage-offset", "200V", "--duration", "2s",
-                 "--out", str(out)]) == 0
-    m = json.loads((tmp_path / "ki.json").read_text())["metrics"]
-    assert m["stable"] and abs(m["steady_state_error_m"]) < 20e-6
     for argv, msg in ((["--mode", "rig", "--observer", "luenberger", "--compensate-creep"], "needs estimates"),
                       (["--mode", "rig", "--voltage-offset", "200V"], "continuous-mode disturbance"),
                       (["--controller", "pid", "--pressure-feedforward"], "IDA-PBC options")):
