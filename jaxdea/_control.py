@@ -579,15 +579,22 @@ class SampledController(AbstractController):
     - `law`: an `IDAPBC` or `PID`.
     - `observer`: `Luenberger`, `EKF` or None.
     - `pressure_feedforward`: IDA-PBC only — use the *measured* pressure, low-passed
-      with time constant `pressure_filter` [s] (the sensor's 13 Pa noise), in
+      with time constant `pressure_filter` [s] (default 5 ms: the sensor's 13 Pa noise
+      against the lag; measured on the rig at 1.95 cm, 20 ms: 181 µm peak move on a
+      10 mmHg step, 5 ms: 107 µm, 2 ms: 66 µm, with the EKF's radius jitter 0.9, 1.4,
+      1.8 µm), in
       $Q^*(r^*, P(t))$ and in the observer's prediction, instead of the law's assumed
-      pressure. An observer's pressure-offset estimate (`EKF`) is always added.
+      pressure; with `pressure_rate` (default) also the rate at which that moves the
+      target charge, $u \\mathrel{+}= R_s(r)\\,\\partial Q^*/\\partial P\\,\\dot P_f$ (the
+      law alone lets the charge lag $Q^*$ by about $\\delta C_Q$ = 28 ms). An
+      observer's pressure-offset estimate (`EKF`) is always added.
     """
 
     law: IDAPBC | PID
     observer: Luenberger | EKF | None
     pressure_feedforward: bool = eqx.field(static=True, default=False)
-    pressure_filter: float = eqx.field(static=True, default=0.02)
+    pressure_filter: float = eqx.field(static=True, default=0.005)
+    pressure_rate: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if self.pressure_feedforward and not isinstance(self.law, IDAPBC):
@@ -608,8 +615,10 @@ class SampledController(AbstractController):
 
     def __call__(self, state, y: Measurement, rig: VirtualRig):
         ostate, aux, _, P_f = state
+        dP_dt = jnp.zeros(())
         if self.pressure_feedforward:
-            P_f = P_f + rig.dt / (self.pressure_filter + rig.dt) * (y.pressure - P_f)
+            dP_dt = (y.pressure - P_f) / (self.pressure_filter + rig.dt)  # the filter's own rate
+            P_f = P_f + rig.dt * dP_dt
         P_assumed = self._pressure(P_f, y.t)
         if self.observer is not None:
             ostate = self.observer.update(ostate, y)
@@ -619,6 +628,10 @@ class SampledController(AbstractController):
             x_hat, P_ctrl = y.true_state, P_assumed
         if isinstance(self.law, IDAPBC):
             u = self.law.voltage(x_hat, y.t, pressure=P_ctrl, aux=aux)
+            if self.pressure_feedforward and self.pressure_rate:
+                # the charge Q*(P(t)) moves with the pressure: supply its rate through R_s
+                _, dQs = jax.jvp(lambda P: self.law.q_star(y.t, P), (P_ctrl,), (dP_dt,))
+                u = u + self.law.tube.series_resistance(x_hat[0]) * dQs
             aux = aux + rig.dt * self.law.aux_rhs(x_hat, aux, y.t, P_ctrl)
         else:
             u, _ = self.law.output(y.radius, aux, y.t)

@@ -678,11 +678,11 @@ def _report(res: dict) -> str:
     L += ["## Beyond the paper: pressure feed-forward", "",
           f"The pressure rises by {ps['step_Pa'] / 133.322:.0f} mmHg in {ps['rise_s'] * 1e3:.0f} ms at {ps['at_s']:g} s "
           f"while IDA-PBC (identified model) holds {ps['target_m'] * 100:.2f} cm on the rig. Feed-forward: the "
-          "measured pressure (low-passed, 20 ms) in Q*(r*, P(t)).", ""]
+          "measured pressure (low-passed, 5 ms) in Q*(r*, P(t)) and its rate through R_s ∂Q*/∂P Ṗ.", ""]
     L += _table(["loop", "radius shift [µm]", "peak move [µm]", "breakdown guard"],
                 [[k, v["shift_m"] * 1e6, v["peak_move_m"] * 1e6, v["tripped"]] for k, v in ps["runs"].items()])
     L += ["", f"Feed-forward moves the regulated radius **{ps['shift_ratio']:.3g}× less** (steady shift) and its peak "
-          f"{ps['peak_ratio']:.3g}× less: the step is faster than the charge loop (δ C_Q = 28 ms).", "",
+          f"**{ps['peak_ratio']:.3g}× less**.", "",
           f"![pressure step]({FIGURES['pressure']})", ""]
     hb = res["heartbeat"]
     h, w = hb["heart"], hb["windkessel"]

@@ -116,7 +116,7 @@ def test_beyond_the_paper_sections(run):
     assert ob["nonlinear_all_stable"]
     assert ob["min_static_error_ratio"] >= 10
     ps = res["pressure_step"]
-    assert ps["shift_ratio"] >= 5
+    assert ps["shift_ratio"] >= 5 and ps["peak_ratio"] >= 5
     assert not any(v["tripped"] for v in ps["runs"].values())
     hb = res["heartbeat"]
     assert hb["beats"] == 10 and not any(hb["tripped"].values())

@@ -87,8 +87,10 @@ def test_gradient_matches_finite_differences():
     flat, unravel = jax.flatten_util.ravel_pytree(lp0)
     g_flat, _ = jax.flatten_util.ravel_pytree(grad)
     h = 1e-4
-    fd = np.array([(f(unravel(flat.at[i].add(h))) - f(unravel(flat.at[i].add(-h)))) / (2 * h)
-                   for i in range(flat.size)])
+    # all 2n perturbed runs in one vmapped call (one compilation)
+    shifts = jnp.concatenate([jnp.eye(flat.size), -jnp.eye(flat.size)]) * h
+    vals = np.asarray(jax.jit(jax.vmap(lambda v: _scalar(jaxdea.from_log(unravel(v)), ts, opts)))(flat[None, :] + shifts))
+    fd = (vals[: flat.size] - vals[flat.size:]) / (2 * h)
     scale = np.abs(fd).max()
     names = [f"{k}" for k in ("K1", "Ca", "Cb", "Cg", "eta0")] + [f"k{j}" for j in range(4)] + \
         [f"eta{j}" for j in range(4)] + ["eps_r", "rho_s", "rho_p"]
