@@ -484,6 +484,10 @@ def heartbeat_study(rig: VirtualRig, *, heart: Heart | None = None, windkessel: 
     runs = {"inactive": simulate_heartbeat(rig, Activation.off(), beats, heart=heart, windkessel=wk),
             "hand-picked": simulate_heartbeat(rig, hand, beats, heart=heart, windkessel=wk)}
     acts = {"hand-picked": hand}
+    for name, run in runs.items():
+        if not bool(jnp.all(jnp.isfinite(run.states))):
+            raise HeartError(f"the {name} run diverged (non-finite state): at {float(hand.amplitude) / 1e3:.3g} kV the "
+                             "tube passes its pull-in point during the beat; lower the voltage")
     hist = []
     if optimise_steps > 0:
         say(f"heartbeat: optimising lead, lag, rise, fall and amplitude by gradient ({optimise_steps} Adam steps)")

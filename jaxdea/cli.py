@@ -582,7 +582,8 @@ def cmd_heartbeat(args) -> int:
         print(f"{name} ({a['amplitude_V'] / 1e3:.2f} kV, on {a['lead_s'] * 1e3:.0f} ms before systole, off "
               f"{a['lag_s'] * 1e3:+.0f} ms after its end): heart work {m['heart_work_saved_J'] * 1e3:+.1f} mJ saved "
               f"({m['heart_work_saved_percent']:.2f} %), {m['electrical_energy_J'] * 1e3:.0f} mJ electrical, "
-              f"{m['work_saved_per_joule']:.3f} J/J; displaced {m['displaced_volume_m3'] / ML:.2f} mL; systolic "
+              + (f"{m['work_saved_per_joule']:.3f} J/J" if m["electrical_energy_J"] > 0 else "no energy delivered")
+              + f"; displaced {m['displaced_volume_m3'] / ML:.2f} mL; systolic "
               f"{m['systolic_change_percent']:+.2f} %, end-diastolic {m['end_diastolic_change_percent']:+.2f} %, "
               f"early-diastolic {m['early_diastolic_change_percent']:+.2f} %"
               + ("; BREAKDOWN GUARD TRIPPED" if s["tripped"][name] else ""))
