@@ -121,8 +121,8 @@ class EKF(eqx.Module):
         if self.use_current:
             ymeas.append(y.current / jnp.sqrt(self.V[1]))
         ymeas = jnp.stack(ymeas)
-        H = jax.jacfwd(self._measure)(a, y.voltage_prev)
-        innov = ymeas - self._measure(a, y.voltage_prev)
+        H, ypred = jax.jacfwd(lambda aa: (self._measure(aa, y.voltage_prev),) * 2, has_aux=True)(a)
+        innov = ymeas - ypred
         S = H @ P @ H.T + jnp.eye(H.shape[0])  # measurements normalised by their noise
         K = jnp.linalg.solve(S, H @ P).T
         IKH = jnp.eye(a.shape[0]) - K @ H
