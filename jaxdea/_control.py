@@ -171,7 +171,7 @@ class IDAPBC(eqx.Module):
     def passive_output(self, x, t, pressure=None):
         """$y_d = g_u^T \\nabla H_d = (Q - Q^*)/(C_Q R_s(r))$ [A]: the closed loop's passive
         output at the voltage port, which the integral action integrates."""
-        return (x[-1] - self.q_star(t, pressure)) / (self.C_Q * self.tube.series_resistance(x[0]))
+        return (x[-1] - self.charge_target(x, t, pressure)) / (self.C_Q * self.tube.series_resistance(x[0]))
 
     def aux_rhs(self, x, aux, t, pressure=None):
         if not self.integral:
@@ -192,6 +192,13 @@ class IDAPBC(eqx.Module):
         (the measured one, for pressure feed-forward)."""
         P = self.pressure(t) if pressure is None else pressure
         return target_charge(self.tube, self.reference(t), P, check=False, clamp=True)
+
+    def charge_target(self, x, t, pressure=None):
+        """The $Q^*$ the law steers to at state `x`: `q_star`, at the creep-compensated
+        pressure when `compensate_creep`."""
+        if self.compensate_creep:
+            pressure = self.creep_pressure(x, t, pressure)
+        return self.q_star(t, pressure)
 
     def creep_pressure(self, x, t, pressure=None):
         """The pressure at which $Q^*$ also balances the creep branches' present force
@@ -222,9 +229,7 @@ class IDAPBC(eqx.Module):
         Then $W = H_d + k_i \\xi^2/2$ has $\\dot W = -\\nabla H_d^T R_d \\nabla H_d \\le 0$,
         and a constant voltage (matched) disturbance $d$ moves only $\\xi$'s equilibrium
         ($k_i\\xi = d$): at rest $y_d = 0$, so $Q = Q^*$ and the radius error vanishes."""
-        if self.compensate_creep:
-            pressure = self.creep_pressure(x, t, pressure)
-        tube, Qs = self.tube, self.q_star(t, pressure)
+        tube, Qs = self.tube, self.charge_target(x, t, pressure)
         r, p, Q = x[0], x[1], x[-1]
         C = tube.capacitance(r)
         a = self.alpha(x, Qs)
@@ -630,7 +635,7 @@ class SampledController(AbstractController):
             u = self.law.voltage(x_hat, y.t, pressure=P_ctrl, aux=aux)
             if self.pressure_feedforward and self.pressure_rate:
                 # the charge Q*(P(t)) moves with the pressure: supply its rate through R_s
-                _, dQs = jax.jvp(lambda P: self.law.q_star(y.t, P), (P_ctrl,), (dP_dt,))
+                _, dQs = jax.jvp(lambda P: self.law.charge_target(x_hat, y.t, P), (P_ctrl,), (dP_dt,))
                 u = u + self.law.tube.series_resistance(x_hat[0]) * dQs
             aux = aux + rig.dt * self.law.aux_rhs(x_hat, aux, y.t, P_ctrl)
         else:
