@@ -432,11 +432,6 @@ def _pressure_step(model, rig, C_Q, delta, s, key):
             "peak_ratio": a["peak_move_m"] / max(b["peak_move_m"], 1e-12)}, curves
 
 
-def _heartbeat(rig, s, say):
-    study = heartbeat_study(rig, beats=s.heart_beats, optimise_steps=s.heart_steps, progress=say)
-    return study
-
-
 # --- figures -------------------------------------------------------------------------------
 
 
@@ -853,7 +848,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(os.path.join(out_dir, FIGURES["pressure"]), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
     step("heartbeat: the tube in a Windkessel circulation")
-    heart = _heartbeat(rig, s, say)
+    heart = heartbeat_study(rig, beats=s.heart_beats, optimise_steps=s.heart_steps, progress=say)
     plot_heartbeat(os.path.join(out_dir, FIGURES["heartbeat"]), heart, overwrite=overwrite)
     step("report")
     res = {
