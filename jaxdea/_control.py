@@ -539,7 +539,8 @@ def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, 
 
 
 @eqx.filter_jit
-def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method, dist=None):
+def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method, dist=None,
+                 freeze_jacobian=False):
     if x0 is None:
         x0 = equilibrium(plant, pressure(0.0), 0.0)
     s = plant.state_scale()
@@ -559,7 +560,7 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
 
     def step(z, k):
         t = k * dt
-        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, None, method)
+        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, None, method, freeze_jacobian)
         return z_next, z
 
     z0 = jnp.concatenate([x0 / s, aux0])

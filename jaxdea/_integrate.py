@@ -72,8 +72,22 @@ TABLEAUS = {
 }
 
 
-def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4"):
-    """One Rosenbrock step of $\\dot z = f(t, z, \\text{args})$ from `t` with step `h`."""
+def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_jacobian: bool = False):
+    """One Rosenbrock step of $\\dot z = f(t, z, \\text{args})$ from `t` with step `h`.
+
+    With `freeze_jacobian`, derivatives *through* the step treat the Jacobian as a
+    constant — in the iteration matrix, in $f_t$, and in the stages, whose tangents
+    are taken through the step-start $J$ ($\\delta F_i = J\\,\\delta Y_i +
+    \\partial_p F\\,\\delta p$): the values are unchanged (to round-off), and a
+    forward-mode tangent becomes a linearly implicit (W-method) discretisation of
+    the sensitivity equations that needs no second derivatives of `f` and traces only
+    the parameters' path through it. On the tube's closed loop a two-parameter
+    gradient then costs ~2 forward runs instead of ~9, with a bias of 5e-5 (3 s
+    horizon) to 1 % (0.4 s) relative far from a stationary point
+    (`tests/test_tuning.py`); near one the bias is of
+    the size of the gradient itself, so an optimiser must correct it
+    (`jaxdea._tuning._quasi_newton` does so by central differences).
+    """
     tab = TABLEAUS[method]
     n_stages = tab.M.shape[0]
     t = jnp.asarray(t, z.dtype)
@@ -81,6 +95,8 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4"):
     J = jax.vmap(jvp_z, out_axes=-1)(jnp.eye(z.shape[0], dtype=z.dtype))
     # the right derivative in t: inputs may kink at the step start (a ramp begins)
     ft = jax.jvp(lambda tt: f(tt, z, args), (t + 1e-9 * h,), (jnp.ones_like(t),))[1]
+    if freeze_jacobian:
+        J, ft = jax.lax.stop_gradient(J), jax.lax.stop_gradient(ft)
     lu = jsl.lu_factor(jnp.eye(z.shape[0], dtype=z.dtype) / (h * tab.gamma) - J)
     ks = []
     for i in range(n_stages):
@@ -88,7 +104,13 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4"):
             fi = f0
         elif np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1]:
             zi = z + sum(tab.A[i, j] * ks[j] for j in range(i) if tab.A[i, j] != 0.0)
-            fi = f(t + tab.alpha[i] * h, zi, args)
+            if freeze_jacobian:
+                # the stage's tangent through the step-start Jacobian (the value is
+                # unchanged: the added term is J·0); only the parameters' path is traced
+                zc = jax.lax.stop_gradient(zi)
+                fi = f(t + tab.alpha[i] * h, zc, args) + J @ (zi - zc)
+            else:
+                fi = f(t + tab.alpha[i] * h, zi, args)
         # else: the stage point equals the previous one; reuse its evaluation
         rhs = fi + sum(tab.C[i, j] / h * ks[j] for j in range(i) if tab.C[i, j] != 0.0)
         if tab.gamma_i[i] != 0.0:
@@ -97,10 +119,11 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4"):
     return z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
 
 
-def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4"):
+def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4",
+                         freeze_jacobian: bool = False):
     """`n_steps` steps of size `h` from `(t0, z0)`; returns z at `t0 + n_steps h`."""
 
     def body(i, z):
-        return rosenbrock_step(f, t0 + i * h, z, h, args, method)
+        return rosenbrock_step(f, t0 + i * h, z, h, args, method, freeze_jacobian)
 
     return jax.lax.fori_loop(0, n_steps, body, z0)

@@ -90,7 +90,7 @@ class Settings:
     hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
     loop_duration: float = 3.0  # Figs. 10, 11
     tune_duration: float = 3.0
-    tune_steps: int = 40
+    tune_steps: int = 50
     pid_grid: tuple[tuple[float, float], ...] = tuple((kp, r) for kp in (3e6, 1e7, 3e7, 1e8)
                                                       for r in (0.0, 1e-3, 3e-3))
     rig_duration: float = 2.0  # Fig. 13
@@ -105,7 +105,7 @@ class Settings:
     @staticmethod
     def quick() -> Settings:
         return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=10, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
-                        tune_steps=12, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
+                        tune_steps=30, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
                         rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
                         pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
 
@@ -295,7 +295,11 @@ def _tuning(model, s, say):
     summary["gradient_cost_ratio"] = g.gradient_cost_ratio
     summary["scenario"] = dataclasses.asdict(sc)
     summary["start"] = {"C_Q": start[0], "delta": start[1]}
-    summary["gradient_reaches_nelder_mead"] = bool(g.cost <= nm.cost * (1 + 1e-6))
+    # "as low": to the cost's round-off (both converge to 1e-12; the loop sums 1e3-1e4 samples)
+    summary["gradient_reaches_nelder_mead"] = bool(g.cost <= nm.cost * (1 + 1e-12))
+    target = max(g.cost, nm.cost) * (1 + 1e-12)
+    summary["evaluations_to_reach_the_higher_cost"] = {
+        r.method: next((h["evaluations"] for h in r.history if h["cost"] <= target), None) for r in (g, nm)}
     best = g if g.cost <= nm.cost else nm
     summary["lowest_cost"] = {"method": best.method, "C_Q": best.C_Q, "delta": best.delta}
     return summary
@@ -612,7 +616,7 @@ def _report(res: dict) -> str:
           f"δ = {tun['start']['delta']:.4g} Ω (3× the paper's). A gradient costs {tun['gradient_cost_ratio']:.1f} forward runs.", ""]
     L += _table(["method", "cost", "C_Q [F]", "δ [Ω]", "forward-run equivalents", "seconds"],
                 [[m, r["cost"], r["C_Q"], r["delta"], r["forward_evaluations"], r["seconds"]]
-                 for m, r in (("gradient (optax Adam)", g), ("Nelder–Mead (scipy)", nm))])
+                 for m, r in (("gradient (L-BFGS)", g), ("Nelder–Mead (scipy)", nm))])
     L += ["", f"Gradient reaches Nelder–Mead's cost: {_fmt(tun['gradient_reaches_nelder_mead'])}. "
           "The rig loops below use the paper's gains, as its Figs. 13–17 do; each tuned point was also run on the "
           "rig at 1.95 cm with the observer (cost (30) has no breakdown term):", ""]

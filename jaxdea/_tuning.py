@@ -56,14 +56,18 @@ class Scenario:
     substeps: int = 2
 
 
-def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None):
+def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None, *,
+              freeze_jacobian: bool = False):
     """Cost (30) of the IDA-PBC loop with gains `exp(log_gains) = (C_Q, δ)`;
-    differentiable in the gains and in the plant."""
+    differentiable in the gains and in the plant. `freeze_jacobian`: the cheap
+    tangent of `rosenbrock_step` (the same value; its derivative is biased, ~5e-5
+    relative on a 3 s horizon, 1 % on 0.4 s, away from a stationary point)."""
     P = prestretch_pressure(plant, scenario.prestretch) if pressure is None else pressure
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = IDAPBC(model, ref, P, C_Q=jnp.exp(log_gains[0]), delta=jnp.exp(log_gains[1]))
     n = int(round(scenario.duration * scenario.rate)) + 1
-    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4")
+    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4",
+                       freeze_jacobian=freeze_jacobian)
     return cost30(run.ts, run.radius, run.reference, run.voltage)
 
 
@@ -72,9 +76,16 @@ _cost_jit = eqx.filter_jit(loop_cost)
 
 @eqx.filter_jit
 def _cost_and_grad_jit(log_gains, plant, model, scenario):
-    # two gains: forward mode (one pass carrying both tangents) compiles several times
-    # faster than reverse mode through the scan and gives the same exact gradient
-    return loop_cost(log_gains, plant, model, scenario), jax.jacfwd(loop_cost)(log_gains, plant, model, scenario)
+    """Value and gradient in one forward-mode pass (few parameters: forward mode carries
+    all tangents at once and compiles several times faster than reverse mode through
+    the scan), with the frozen-Jacobian tangent: ~2 forward runs, not ~9."""
+
+    def value(lg):
+        v = loop_cost(lg, plant, model, scenario, freeze_jacobian=True)
+        return v, v
+
+    g, v = jax.jacfwd(value, has_aux=True)(log_gains)
+    return v, g
 
 
 @dataclasses.dataclass
@@ -87,21 +98,168 @@ class TuneResult:
     forward_evaluations: float
     seconds: float
     gradient_cost_ratio: float | None = None
+    corrections: int = 0  # gradient method: central-difference corrections of the gradient's bias
+
+
+def _timed(fn, repeats: int = 5) -> float:
+    """The fastest of `repeats` runs of a compiled `fn` [s] (the least disturbed by the
+    machine's other load)."""
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _central_gradient(f, x, h=1e-4):
+    """Central differences of `f` at `x` (log space, step `h`): 2·len(x) forward runs.
+    On the fixed-step loop they match the exact derivative to ~1e-9 relative."""
+    g = np.zeros_like(x)
+    for j in range(x.shape[0]):
+        e = np.zeros_like(x)
+        e[j] = h
+        g[j] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
+    return g
+
+
+def _lbfgs_direction(g, pairs):
+    """L-BFGS two-loop recursion (Nocedal & Wright, Alg. 7.4): −H g from the curvature
+    pairs (s, y), with the initial matrix scaled by s·y / y·y of the newest pair."""
+    q = g.copy()
+    alphas = []
+    for s_, y_ in reversed(pairs):
+        a = float(s_ @ q) / float(s_ @ y_)
+        alphas.append(a)
+        q = q - a * y_
+    if pairs:
+        s_, y_ = pairs[-1]
+        q = q * float(s_ @ y_) / float(y_ @ y_)
+    else:
+        q = q / max(1.0, float(np.linalg.norm(g)))  # first step at most 1 in log space
+    for (s_, y_), a in zip(pairs, reversed(alphas)):
+        b = float(y_ @ q) / float(s_ @ y_)
+        q = q + (a - b) * s_
+    return -q
+
+
+def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10):
+    """L-BFGS on a few parameters with a line search (the full step; doubled while the
+    slope stays steep and the cost falls; backtracked on forward runs if it fails the
+    sufficient decrease), driven by the cheap (frozen-Jacobian) gradient `vg`.
+
+    That gradient is off by a small, smooth bias b(x) (~3e-5 relative), so its
+    stationary point is not quite the cost's: when the line search fails or the
+    predicted decrease falls below `tol` (relative), the bias is measured by central
+    differences at the current point, c = ∇f − g, and the search goes on with g + c
+    (the curvature pairs are differences, in which the bias cancels, so they are kept).
+    It stops when a freshly corrected search cannot decrease the cost or predicts a
+    decrease below `tol`, or when the steps run out."""
+    x = np.asarray(x0, np.float64)
+    v, g = vg(jnp.asarray(x))
+    v, g = float(v), np.asarray(g, np.float64)
+    evals = ratio
+    c = np.zeros(x.shape[0])
+    pairs: list = []
+    corrections, fresh = 0, False
+    record(0, v, x, evals)
+
+    def correct():
+        nonlocal c, evals, corrections, fresh
+        c = _central_gradient(f, x) - g
+        evals += 2 * x.shape[0]
+        corrections, fresh = corrections + 1, True
+
+    for k in range(1, steps + 1):
+        gc = g + c
+        d = _lbfgs_direction(gc, pairs)
+        slope = float(gc @ d)
+        if not slope < 0:  # not a descent direction: drop the memory
+            pairs = []
+            d = _lbfgs_direction(gc, pairs)
+            slope = float(gc @ d)
+        if -slope < tol * abs(v):
+            if fresh:
+                break  # the predicted decrease of a freshly corrected step is below tol: converged
+            correct()
+            record(k, v, x, evals)
+            continue
+        # line search: the full step (value and gradient in one pass); while the slope
+        # along d stays steep (Wolfe's curvature condition fails), try doubling the step
+        # on forward runs and take the gradient at the last step that lowered the cost;
+        # if the full step fails the sufficient decrease, backtrack on forward runs
+        # (unless the predicted decrease is at the gradient-bias floor: then correct)
+        t, accepted = 1.0, False
+        vt, gt = vg(jnp.asarray(x + d))
+        vt, gt = float(vt), np.asarray(gt, np.float64)
+        evals += ratio
+        if np.isfinite(vt) and vt <= v + 1e-4 * slope:
+            accepted = True
+            if float(gt @ d) < 0.9 * slope:
+                t_best, v_best = t, vt
+                while t_best < 64:
+                    v2 = float(f(jnp.asarray(x + 2 * t_best * d)))
+                    evals += 1
+                    if not (np.isfinite(v2) and v2 < v_best):
+                        break
+                    t_best, v_best = 2 * t_best, v2
+                if t_best > t:
+                    v2, g2 = vg(jnp.asarray(x + t_best * d))
+                    evals += ratio
+                    t, vt, gt = t_best, float(v2), np.asarray(g2, np.float64)
+        elif -slope > 1e-6 * abs(v) or fresh:
+            for _ in range(4):
+                q = -slope * t**2 / (2 * (vt - v - slope * t)) if np.isfinite(vt) else 0.1 * t
+                t = float(np.clip(q, 0.1 * t, 0.5 * t))
+                vt = float(f(jnp.asarray(x + t * d)))
+                evals += 1
+                if np.isfinite(vt) and vt <= v + 1e-4 * t * slope:
+                    v2, g2 = vg(jnp.asarray(x + t * d))
+                    evals += ratio
+                    vt, gt, accepted = float(v2), np.asarray(g2, np.float64), True
+                    break
+        if not accepted:
+            if fresh:
+                break  # no decrease along a freshly corrected direction: converged
+            correct()
+            record(k, v, x, evals)
+            continue
+        s_, y_ = t * d, gt - g
+        if float(s_ @ y_) > 1e-12 * np.linalg.norm(s_) * np.linalg.norm(y_):
+            pairs = (pairs + [(s_, y_)])[-memory:]
+        x, v, g, fresh = x + s_, vt, gt, False
+        record(k, v, x, evals)
+        if progress and k % 5 == 0:
+            progress(f"L-BFGS step {k}: cost {v:.8g}, C_Q {np.exp(x[0]):.4g} F, delta {np.exp(x[1]):.4g} Ohm")
+    return x, v, evals, corrections
 
 
 def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: Tube | None = None,
-         start=(PAPER_CQ * 3, PAPER_DELTA * 3), method: str = "gradient", steps: int = 60,
-         learning_rate: float = 0.1, tol: float = 1e-6, progress: Callable[[str], None] | None = None) -> TuneResult:
-    """Tune (C_Q, δ) on cost (30): `"gradient"` (optax Adam on log C_Q, log δ, exact
-    gradients by forward mode through the fixed-step closed loop) or `"nelder-mead"`
-    (scipy, the paper's method) from the same start. Evaluations are counted in
-    forward-run equivalents (a gradient counts as its measured cost)."""
+         start=(PAPER_CQ * 3, PAPER_DELTA * 3), method: str = "gradient", optimizer: str = "lbfgs", steps: int = 60,
+         learning_rate: float = 0.1, tol: float = 1e-12, progress: Callable[[str], None] | None = None) -> TuneResult:
+    """Tune (C_Q, δ) on cost (30) in log space from `start`.
+
+    - `method="gradient"`: gradients by forward mode through the fixed-step closed loop
+      (value and gradient in one pass, with the frozen-Jacobian tangent); `optimizer`
+      `"lbfgs"` (default: L-BFGS with a line search and a central-difference
+      correction of the cheap gradient's bias once it matters, see `_quasi_newton`) or `"adam"` (optax, `learning_rate`, stops on a relative cost
+      change below `tol` with a small gradient).
+    - `method="nelder-mead"`: scipy's Nelder–Mead, the paper's method (`xatol` 1e-4,
+      `fatol` max(`tol`, 1e-6), at most 4·`steps` evaluations).
+
+    Evaluations are counted in forward-run equivalents: a gradient counts as its
+    measured cost (`gradient_cost_ratio`, timed after compilation), a central
+    difference as two forward runs per parameter."""
     import optax
 
     plant = Tube() if plant is None else plant
     model = plant if model is None else model
     if not (start[0] > 0 and start[1] > 0):
         raise ParameterError(f"start C_Q = {start[0]}, delta = {start[1]} must both be > 0")
+    if method not in ("gradient", "nelder-mead"):
+        raise ParameterError(f"unknown tuning method {method!r}; choose 'gradient' or 'nelder-mead'")
+    if optimizer not in ("lbfgs", "adam"):
+        raise ParameterError(f"unknown optimizer {optimizer!r}; choose 'lbfgs' or 'adam'")
     x0 = jnp.log(jnp.asarray(start, jnp.float64))
     # module-level compiled functions: a second tuning of the same scenario (the other
     # method, another start) reuses the compilation
@@ -110,16 +268,18 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
     # measured cost of a gradient in forward runs (after compilation)
     f(x0).block_until_ready()
     vg(x0)[0].block_until_ready()
-    t = time.perf_counter()
-    for _ in range(3):
-        f(x0).block_until_ready()
-    t_f = (time.perf_counter() - t) / 3
-    t = time.perf_counter()
-    for _ in range(3):
-        vg(x0)[0].block_until_ready()
-    ratio = (time.perf_counter() - t) / 3 / t_f
+    ratio = _timed(lambda: vg(x0)[0]) / _timed(lambda: f(x0))
     history = []
+
+    def record(k, v, x, evals):
+        history.append({"iteration": int(k), "cost": float(v), "C_Q": float(np.exp(x[0])),
+                        "delta": float(np.exp(x[1])), "evaluations": float(evals)})
+
     t0 = time.perf_counter()
+    if method == "gradient" and optimizer == "lbfgs":
+        x, v, evals, nc = _quasi_newton(vg, f, np.asarray(x0), ratio, steps, tol, record, progress)
+        return TuneResult("gradient", float(np.exp(x[0])), float(np.exp(x[1])), v, history, evals,
+                          time.perf_counter() - t0, ratio, nc)
     if method == "gradient":
         opt = optax.adam(learning_rate)
         state = opt.init(x0)
@@ -129,12 +289,11 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
             v, g = vg(x)
             evals += ratio
             v = float(v)
-            history.append({"iteration": k, "cost": v, "C_Q": float(jnp.exp(x[0])), "delta": float(jnp.exp(x[1])),
-                            "evaluations": evals})
+            record(k, v, np.asarray(x), evals)
             if v < best[0]:
                 best = (v, x)
             if progress and k % 5 == 0:
-                progress(f"gradient step {k}: cost {v:.6g}, C_Q {float(jnp.exp(x[0])):.4g} F, "
+                progress(f"Adam step {k}: cost {v:.6g}, C_Q {float(jnp.exp(x[0])):.4g} F, "
                          f"delta {float(jnp.exp(x[1])):.4g} Ohm")
             if k > 5 and abs(history[-2]["cost"] - v) < tol * v and float(jnp.max(jnp.abs(g))) < 1e-2 * v:
                 break
@@ -143,25 +302,22 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
         cost, xb = best
         return TuneResult("gradient", float(jnp.exp(xb[0])), float(jnp.exp(xb[1])), cost, history, evals,
                           time.perf_counter() - t0, ratio)
-    if method == "nelder-mead":
-        import scipy.optimize
+    import scipy.optimize
 
-        count = [0]
+    count = [0]
 
-        def fun(z):
-            v = float(f(jnp.asarray(z)))
-            count[0] += 1
-            history.append({"iteration": count[0], "cost": v, "C_Q": float(np.exp(z[0])), "delta": float(np.exp(z[1])),
-                            "evaluations": float(count[0])})
-            if progress and count[0] % 10 == 0:
-                progress(f"Nelder-Mead evaluation {count[0]}: cost {v:.6g}")
-            return v
+    def fun(z):
+        v = float(f(jnp.asarray(z)))
+        count[0] += 1
+        record(count[0], v, z, count[0])
+        if progress and count[0] % 10 == 0:
+            progress(f"Nelder-Mead evaluation {count[0]}: cost {v:.6g}")
+        return v
 
-        out = scipy.optimize.minimize(fun, np.asarray(x0), method="Nelder-Mead",
-                                      options={"maxfev": steps * 4, "xatol": 1e-4, "fatol": tol})
-        return TuneResult("nelder-mead", float(np.exp(out.x[0])), float(np.exp(out.x[1])), float(out.fun), history,
-                          float(count[0]), time.perf_counter() - t0, ratio)
-    raise ParameterError(f"unknown tuning method {method!r}; choose 'gradient' or 'nelder-mead'")
+    out = scipy.optimize.minimize(fun, np.asarray(x0), method="Nelder-Mead",
+                                  options={"maxfev": steps * 4, "xatol": 1e-4, "fatol": max(tol, 1e-6)})
+    return TuneResult("nelder-mead", float(np.exp(out.x[0])), float(np.exp(out.x[1])), float(out.fun), history,
+                      float(count[0]), time.perf_counter() - t0, ratio)
 
 
 # --- robustness ------------------------------------------------------------------------

@@ -371,7 +371,8 @@ def cmd_tune(args) -> int:
     results = {}
     for m in methods:
         _progress(f"tuning C_Q, delta by {m} from C_Q = {args.start_cq:.4g} F, delta = {args.start_delta:.4g} Ohm")
-        r = tune(sc, start=(args.start_cq, args.start_delta), method=m, steps=args.steps, progress=_progress)
+        r = tune(sc, start=(args.start_cq, args.start_delta), method=m, optimizer=args.optimizer, steps=args.steps,
+                 progress=_progress)
         results[m] = r
         print(f"{m}: cost {r.cost:.6g} at C_Q = {r.C_Q:.5g} F, delta = {r.delta:.5g} Ohm after "
               f"{r.forward_evaluations:.0f} forward-run equivalents ({r.seconds:.1f} s; a gradient costs "
@@ -816,7 +817,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
     p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4)
     p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
-    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs",
+                   help="gradient method: L-BFGS with a line search (default) or optax Adam")
+    p.add_argument("--steps", type=int, default=60, help="iterations (Nelder-Mead: at most 4x as many evaluations)")
     p.add_argument("--out", required=True, metavar="TUNED.json")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_tune)

@@ -12,7 +12,7 @@ import pytest
 
 import jaxdea
 from jaxdea._control import PAPER_CQ, PAPER_DELTA
-from jaxdea._tuning import Scenario, cost30, fig14_sweep, loop_cost
+from jaxdea._tuning import Scenario, _cost_and_grad_jit, cost30, fig14_sweep, loop_cost
 
 SHORT = Scenario(duration=0.4)
 
@@ -26,14 +26,24 @@ def test_cost30_matches_its_definition():
 
 
 def test_cost_gradient_matches_finite_differences():
+    """The exact gradient (forward mode through the discrete loop) against central
+    differences, and the tuner's cheap frozen-Jacobian gradient against both: the same
+    value to round-off, its gradient a little off (the tuner corrects the bias by
+    central differences once it matters)."""
     plant = jaxdea.Tube()
-    lg = jnp.log(jnp.array([PAPER_CQ, PAPER_DELTA]))
+    lg = jnp.log(jnp.array([3 * PAPER_CQ, 3 * PAPER_DELTA]))
     f = jax.jit(lambda l: loop_cost(l, plant, plant, SHORT))
     g = np.asarray(jax.jit(jax.jacfwd(lambda l: loop_cost(l, plant, plant, SHORT)))(lg))
+    fd = np.zeros(2)
     for j in range(2):
         h = jnp.zeros(2).at[j].set(1e-5)
-        fd = (float(f(lg + h)) - float(f(lg - h))) / 2e-5
-        assert g[j] == pytest.approx(fd, rel=1e-5), (j, g[j], fd)
+        fd[j] = (float(f(lg + h)) - float(f(lg - h))) / 2e-5
+        assert g[j] == pytest.approx(fd[j], rel=1e-5), (j, g[j], fd[j])
+    v_fast, g_fast = _cost_and_grad_jit(lg, plant, plant, SHORT)
+    assert float(v_fast) == pytest.approx(float(f(lg)), rel=1e-12)  # the same scheme (XLA fuses it differently)
+    rel = np.abs(np.asarray(g_fast) - g) / np.abs(g)
+    # biased, slightly: 1.0 / 1.3 % on this 0.4 s horizon, ~5e-5 on the 3 s one
+    assert np.all(rel < 3e-2) and np.any(rel > 0), rel
 
 
 @pytest.fixture(scope="module")
