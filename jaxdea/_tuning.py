@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
+from ._control import IDAPBC, PAPER_CQ, PAPER_DELTA, PID, SmoothStep, _closed_loop
 from ._errors import ParameterError
 from ._inputs import Constant
 from ._model import Tube
@@ -56,49 +56,84 @@ class Scenario:
     substeps: int = 2
 
 
-def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None, *,
-              freeze_jacobian: bool = False):
-    """Cost (30) of the IDA-PBC loop with gains `exp(log_gains) = (C_Q, δ)`;
-    differentiable in the gains and in the plant. `freeze_jacobian`: the cheap
-    tangent of `rosenbrock_step` (the same value; its derivative is biased, ~5e-5
-    relative on a 3 s horizon, 1 % on 0.4 s, away from a stationary point)."""
+def idapbc_gains(values: dict, model: Tube, reference, pressure):
+    """The paper's tuning: IDA-PBC with trainable `C_Q` [F] and `delta` [Ω]."""
+    return IDAPBC(model, reference, pressure, C_Q=values["C_Q"], delta=values["delta"])
+
+
+def controller_cost(log_values, names: tuple, make_controller: Callable, plant: Tube, model: Tube,
+                    scenario: Scenario, pressure=None, *, freeze_jacobian: bool = False):
+    """Cost (30) of the continuous closed loop with the controller
+    `make_controller(dict(zip(names, exp(log_values))), model, reference, pressure)`
+    (any positive parameters a user marks trainable: IDA-PBC gains, PID gains, ...);
+    differentiable in them and in the plant. `freeze_jacobian`: the cheap tangent of
+    `rosenbrock_step` (the same value; its derivative is biased, ~5e-5 relative on a 3 s
+    horizon, 1 % on 0.4 s, away from a stationary point)."""
     P = prestretch_pressure(plant, scenario.prestretch) if pressure is None else pressure
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
-    ctl = IDAPBC(model, ref, P, C_Q=jnp.exp(log_gains[0]), delta=jnp.exp(log_gains[1]))
+    ctl = make_controller(dict(zip(names, jnp.exp(log_values))), model, ref, P)
     n = int(round(scenario.duration * scenario.rate)) + 1
     run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4",
                        freeze_jacobian=freeze_jacobian)
     return cost30(run.ts, run.radius, run.reference, run.voltage)
 
 
-_cost_jit = eqx.filter_jit(loop_cost)
+def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None, *,
+              freeze_jacobian: bool = False):
+    """Cost (30) of the IDA-PBC loop with gains `exp(log_gains) = (C_Q, δ)`."""
+    return controller_cost(log_gains, ("C_Q", "delta"), idapbc_gains, plant, model, scenario, pressure,
+                           freeze_jacobian=freeze_jacobian)
+
+
+_cost_jit = eqx.filter_jit(controller_cost)
 
 
 @eqx.filter_jit
-def _cost_and_grad_jit(log_gains, plant, model, scenario):
+def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenario):
     """Value and gradient in one forward-mode pass (few parameters: forward mode carries
     all tangents at once and compiles several times faster than reverse mode through
     the scan), with the frozen-Jacobian tangent: ~2 forward runs, not ~9."""
 
-    def value(lg):
-        v = loop_cost(lg, plant, model, scenario, freeze_jacobian=True)
+    def value(lv):
+        v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True)
         return v, v
 
-    g, v = jax.jacfwd(value, has_aux=True)(log_gains)
+    g, v = jax.jacfwd(value, has_aux=True)(log_values)
     return v, g
+
+
+def cost_and_gradient(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario = Scenario(), *,
+                      names: Sequence[str] = ("C_Q", "delta"), controller: Callable = idapbc_gains):
+    """The tuner's cost (30) and its fast (frozen-Jacobian) gradient in the log values,
+    one forward-mode pass, compiled once per scenario and controller."""
+    model = plant if model is None else model
+    return _cost_and_grad_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+
+
+def pid_gains(values: dict, model: Tube, reference, pressure):
+    """PID with trainable `kp` [V/m], `ki` [V/(m s)], `kd` [V s/m] (limits 0–10 kV, the
+    rig's), e.g. `tune(controller=pid_gains, start={"kp": 3e6, "ki": 9e7, "kd": 3e3})`."""
+    return PID(values["kp"], values["ki"], values["kd"], reference)
 
 
 @dataclasses.dataclass
 class TuneResult:
     method: str
-    C_Q: float
-    delta: float
+    values: dict  # the tuned parameters by name (IDA-PBC: C_Q [F], delta [Ω])
     cost: float
-    history: list[dict]  # per iteration: cost, C_Q, delta, evaluations (forward-run equivalents)
+    history: list[dict]  # per iteration: cost, each parameter, evaluations (forward-run equivalents)
     forward_evaluations: float
     seconds: float
     gradient_cost_ratio: float | None = None
     corrections: int = 0  # gradient method: central-difference corrections of the gradient's bias
+
+    @property
+    def C_Q(self) -> float:
+        return self.values["C_Q"]
+
+    @property
+    def delta(self) -> float:
+        return self.values["delta"]
 
 
 def _timed(fn, repeats: int = 5) -> float:
@@ -143,7 +178,7 @@ def _lbfgs_direction(g, pairs):
     return -q
 
 
-def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10):
+def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10, describe=str):
     """L-BFGS on a few parameters with a line search (the full step; doubled while the
     slope stays steep and the cost falls; backtracked on forward runs if it fails the
     sufficient decrease), driven by the cheap (frozen-Jacobian) gradient `vg`.
@@ -230,20 +265,28 @@ def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10):
         x, v, g, fresh = x + s_, vt, gt, False
         record(k, v, x, evals)
         if progress and k % 5 == 0:
-            progress(f"L-BFGS step {k}: cost {v:.8g}, C_Q {np.exp(x[0]):.4g} F, delta {np.exp(x[1]):.4g} Ohm")
+            progress(f"L-BFGS step {k}: cost {v:.8g}, {describe(x)}")
     return x, v, evals, corrections
 
 
 def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: Tube | None = None,
          start=(PAPER_CQ * 3, PAPER_DELTA * 3), method: str = "gradient", optimizer: str = "lbfgs", steps: int = 60,
-         learning_rate: float = 0.1, tol: float = 1e-12, progress: Callable[[str], None] | None = None) -> TuneResult:
-    """Tune (C_Q, δ) on cost (30) in log space from `start`.
+         learning_rate: float = 0.1, tol: float = 1e-12, progress: Callable[[str], None] | None = None,
+         controller: Callable = idapbc_gains) -> TuneResult:
+    """Tune a controller on cost (30) in log space from `start`.
+
+    By default the paper's problem: IDA-PBC's (C_Q, δ), `start` a pair. Any other
+    positive controller parameters are marked trainable by passing
+    `controller(values, model, reference, pressure)` (a module-level function, e.g.
+    one building a `PID` from `values["kp"]`, ...) and `start` as a dict of their
+    starting values.
 
     - `method="gradient"`: gradients by forward mode through the fixed-step closed loop
       (value and gradient in one pass, with the frozen-Jacobian tangent); `optimizer`
       `"lbfgs"` (default: L-BFGS with a line search and a central-difference
-      correction of the cheap gradient's bias once it matters, see `_quasi_newton`) or `"adam"` (optax, `learning_rate`, stops on a relative cost
-      change below `tol` with a small gradient).
+      correction of the cheap gradient's bias once it matters, see `_quasi_newton`) or
+      `"adam"` (optax, `learning_rate`, stops on a relative cost change below `tol`
+      with a small gradient).
     - `method="nelder-mead"`: scipy's Nelder–Mead, the paper's method (`xatol` 1e-4,
       `fatol` max(`tol`, 1e-6), at most 4·`steps` evaluations).
 
@@ -254,32 +297,42 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
 
     plant = Tube() if plant is None else plant
     model = plant if model is None else model
-    if not (start[0] > 0 and start[1] > 0):
-        raise ParameterError(f"start C_Q = {start[0]}, delta = {start[1]} must both be > 0")
+    if not isinstance(start, dict):
+        if controller is not idapbc_gains:
+            raise ParameterError("with a custom controller, give start as a dict of its trainable parameters")
+        start = {"C_Q": start[0], "delta": start[1]}
+    bad = {k: v for k, v in start.items() if not (np.isfinite(v) and v > 0)}
+    if not start or bad:
+        raise ParameterError(f"start values {bad or start} must be finite and > 0 (they are tuned in log space)")
     if method not in ("gradient", "nelder-mead"):
         raise ParameterError(f"unknown tuning method {method!r}; choose 'gradient' or 'nelder-mead'")
     if optimizer not in ("lbfgs", "adam"):
         raise ParameterError(f"unknown optimizer {optimizer!r}; choose 'lbfgs' or 'adam'")
-    x0 = jnp.log(jnp.asarray(start, jnp.float64))
+    names = tuple(start)
+    x0 = jnp.log(jnp.asarray([start[k] for k in names], jnp.float64))
     # module-level compiled functions: a second tuning of the same scenario (the other
     # method, another start) reuses the compilation
-    f = lambda lg: _cost_jit(lg, plant, model, scenario)  # noqa: E731
-    vg = lambda lg: _cost_and_grad_jit(lg, plant, model, scenario)  # noqa: E731
+    f = lambda lv: _cost_jit(lv, names, controller, plant, model, scenario)  # noqa: E731
+    vg = lambda lv: _cost_and_grad_jit(lv, names, controller, plant, model, scenario)  # noqa: E731
     # measured cost of a gradient in forward runs (after compilation)
     f(x0).block_until_ready()
     vg(x0)[0].block_until_ready()
     ratio = _timed(lambda: vg(x0)[0]) / _timed(lambda: f(x0))
     history = []
 
+    def values(x):
+        return {k: float(np.exp(xi)) for k, xi in zip(names, np.asarray(x))}
+
+    def describe(x):
+        return ", ".join(f"{k} {v:.4g}" for k, v in values(x).items())
+
     def record(k, v, x, evals):
-        history.append({"iteration": int(k), "cost": float(v), "C_Q": float(np.exp(x[0])),
-                        "delta": float(np.exp(x[1])), "evaluations": float(evals)})
+        history.append({"iteration": int(k), "cost": float(v), **values(x), "evaluations": float(evals)})
 
     t0 = time.perf_counter()
     if method == "gradient" and optimizer == "lbfgs":
-        x, v, evals, nc = _quasi_newton(vg, f, np.asarray(x0), ratio, steps, tol, record, progress)
-        return TuneResult("gradient", float(np.exp(x[0])), float(np.exp(x[1])), v, history, evals,
-                          time.perf_counter() - t0, ratio, nc)
+        x, v, evals, nc = _quasi_newton(vg, f, np.asarray(x0), ratio, steps, tol, record, progress, describe=describe)
+        return TuneResult("gradient", values(x), v, history, evals, time.perf_counter() - t0, ratio, nc)
     if method == "gradient":
         opt = optax.adam(learning_rate)
         state = opt.init(x0)
@@ -293,15 +346,13 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
             if v < best[0]:
                 best = (v, x)
             if progress and k % 5 == 0:
-                progress(f"Adam step {k}: cost {v:.6g}, C_Q {float(jnp.exp(x[0])):.4g} F, "
-                         f"delta {float(jnp.exp(x[1])):.4g} Ohm")
+                progress(f"Adam step {k}: cost {v:.6g}, {describe(x)}")
             if k > 5 and abs(history[-2]["cost"] - v) < tol * v and float(jnp.max(jnp.abs(g))) < 1e-2 * v:
                 break
             upd, state = opt.update(g, state)
             x = optax.apply_updates(x, upd)
         cost, xb = best
-        return TuneResult("gradient", float(jnp.exp(xb[0])), float(jnp.exp(xb[1])), cost, history, evals,
-                          time.perf_counter() - t0, ratio)
+        return TuneResult("gradient", values(xb), cost, history, evals, time.perf_counter() - t0, ratio)
     import scipy.optimize
 
     count = [0]
@@ -316,8 +367,8 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
 
     out = scipy.optimize.minimize(fun, np.asarray(x0), method="Nelder-Mead",
                                   options={"maxfev": steps * 4, "xatol": 1e-4, "fatol": max(tol, 1e-6)})
-    return TuneResult("nelder-mead", float(np.exp(out.x[0])), float(np.exp(out.x[1])), float(out.fun), history,
-                      float(count[0]), time.perf_counter() - t0, ratio)
+    return TuneResult("nelder-mead", values(out.x), float(out.fun), history, float(count[0]),
+                      time.perf_counter() - t0, ratio)
 
 
 # --- robustness ------------------------------------------------------------------------
@@ -366,16 +417,27 @@ def _vmapped(member, batch, args):
 def _sharded_vmap(member, batch, args, *, shard: bool = True):
     """`vmap(member)(batch, *args)` (one compilation per member and shapes), with the
     batch axis sharded over all devices (padded to a multiple of the device count).
-    Equal to the unsharded result to round-off."""
+    Equal to the unsharded result to round-off.
+
+    Multi-host (after `jax.distributed.initialize()`): `jax.devices()` are then the
+    devices of every process; each process builds the same batch (same seed) and puts
+    only its own shards (`make_array_from_callback`), and the metrics are gathered to
+    every process at the end."""
     n = jax.tree_util.tree_leaves(batch)[0].shape[0]
     devices = jax.devices()
     if not shard or len(devices) == 1:
         return _vmapped(member, batch, args)
     pad = (-n) % len(devices)
-    padded = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), batch)
+    padded = jax.tree_util.tree_map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]),
+                                    batch)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    out = _vmapped(member, jax.device_put(padded, sharding), args)
+    placed = jax.tree_util.tree_map(lambda a: jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx]), padded)
+    out = _vmapped(member, placed, args)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
@@ -406,18 +468,23 @@ def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, s
 
 def monte_carlo(n: int, key, model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
                 C_Q=PAPER_CQ, delta=PAPER_DELTA, params: Sequence[str] = SWEEP_PARAMS, keep_pressure: bool = False,
-                shard: bool = True, chunk: int = 2500):
+                shard: bool = True, chunk: int = 2500, progress: Callable[[str], None] | None = None):
     """N joint perturbations (each parameter uniform in ±spread), in vmapped chunks of
-    `chunk` loops (each sharded over the devices). Returns the factors and metrics."""
+    `chunk` loops (each sharded over the devices; `progress` hears of each chunk).
+    Returns the factors and metrics."""
     model = Tube() if model is None else model
     factors = np.asarray(jax.random.uniform(key, (n, len(params)), minval=1 - spread, maxval=1 + spread))
     P_nom = prestretch_pressure(model, scenario.prestretch)
 
     args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom)
     outs = []
+    t0 = time.perf_counter()
     for i in range(0, n, chunk):
         outs.append(jax.tree_util.tree_map(np.asarray, _sharded_vmap(_scaled_member, jnp.asarray(factors[i:i + chunk]),
                                                                      args, shard=shard)))
+        if progress:
+            done = min(n, i + chunk)
+            progress(f"Monte Carlo: {done}/{n} loops, {time.perf_counter() - t0:.0f} s")
     metrics = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     return factors, metrics
 

@@ -363,42 +363,51 @@ def _json_out(out: str, force: bool):
 
 def cmd_tune(args) -> int:
     from ._plot import _plt
-    from ._tuning import Scenario, tune
+    from ._tuning import Scenario, idapbc_gains, pid_gains, tune
 
     js, png = _json_out(args.out, args.force)
     sc = Scenario(prestretch=args.prestretch, target=args.target, rise=args.rise, duration=args.duration)
+    if args.controller == "pid":
+        controller, start = pid_gains, {"kp": args.start_kp, "ki": args.start_ki, "kd": args.start_kd}
+    else:
+        controller, start = idapbc_gains, {"C_Q": args.start_cq, "delta": args.start_delta}
     methods = ["gradient", "nelder-mead"] if args.method == "both" else [args.method]
     results = {}
     for m in methods:
-        _progress(f"tuning C_Q, delta by {m} from C_Q = {args.start_cq:.4g} F, delta = {args.start_delta:.4g} Ohm")
-        r = tune(sc, start=(args.start_cq, args.start_delta), method=m, optimizer=args.optimizer, steps=args.steps,
+        _progress(f"tuning {args.controller} by {m} from " + ", ".join(f"{k} = {v:.4g}" for k, v in start.items()))
+        r = tune(sc, start=start, controller=controller, method=m, optimizer=args.optimizer, steps=args.steps,
                  progress=_progress)
         results[m] = r
-        print(f"{m}: cost {r.cost:.6g} at C_Q = {r.C_Q:.5g} F, delta = {r.delta:.5g} Ohm after "
-              f"{r.forward_evaluations:.0f} forward-run equivalents ({r.seconds:.1f} s; a gradient costs "
+        print(f"{m}: cost {r.cost:.8g} at " + ", ".join(f"{k} = {v:.5g}" for k, v in r.values.items()) +
+              f" after {r.forward_evaluations:.0f} forward-run equivalents ({r.seconds:.1f} s; a gradient costs "
               f"{r.gradient_cost_ratio:.2f} forward runs)")
-    print("paper: C_Q = 2.9973e-07 F, delta = 9.3064e+04 Ohm")
+    if args.controller == "idapbc":
+        print("paper: C_Q = 2.9973e-07 F, delta = 9.3064e+04 Ohm")
+    names = list(start)
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for m, r in results.items():
         ev = [h["evaluations"] for h in r.history]
         axes[0].semilogy(ev, [h["cost"] for h in r.history], label=m)
-        axes[1].loglog([h["C_Q"] for h in r.history], [h["delta"] for h in r.history], ".-", label=m)
-    axes[1].loglog([2.9973e-7], [9.3064e4], "k*", ms=12, label="paper")
+        axes[1].loglog([h[names[0]] for h in r.history], [h[names[1]] for h in r.history], ".-", label=m)
+    if args.controller == "idapbc":
+        axes[1].loglog([2.9973e-7], [9.3064e4], "k*", ms=12, label="paper")
     axes[0].set_xlabel("forward-run equivalents")
     axes[0].set_ylabel("cost (30)")
-    axes[1].set_xlabel("C_Q [F]")
-    axes[1].set_ylabel("delta [Ohm]")
+    axes[1].set_xlabel(names[0])
+    axes[1].set_ylabel(names[1])
     for a in axes:
         a.grid(alpha=0.3)
         a.legend()
     axes[0].set_title("tuning history (cf. Fig. 12)")
     fig.tight_layout()
     fig.savefig(png, dpi=120)
-    _write_json(js, {"scenario": sc.__dict__, "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
-                     "results": {m: {"C_Q": r.C_Q, "delta": r.delta, "cost": r.cost,
+    _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
+                     "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
+                     "results": {m: {**r.values, "values": r.values, "cost": r.cost,
                                      "forward_evaluations": r.forward_evaluations, "seconds": r.seconds,
-                                     "gradient_cost_ratio": r.gradient_cost_ratio, "history": r.history}
+                                     "gradient_cost_ratio": r.gradient_cost_ratio, "corrections": r.corrections,
+                                     "history": r.history}
                                  for m, r in results.items()}}, args.force)
     print(f"wrote {js} and {png}")
     return 0
@@ -411,10 +420,13 @@ def cmd_sweep(args) -> int:
     from ._plot import _plt
     from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, monte_carlo, sensitivities
 
-    os.makedirs(args.out, exist_ok=True)
+    # multi-host (after jax.distributed.initialize()): every process computes, process 0 writes
+    lead = jax.process_index() == 0
+    if lead:
+        os.makedirs(args.out, exist_ok=True)
     paths = [os.path.join(args.out, n) for n in ("sweep.json", "fig14.png", "monte_carlo.png")]
     existing = [p for p in paths if os.path.exists(p)]
-    if existing and not args.force:
+    if lead and existing and not args.force:
         raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
@@ -439,13 +451,14 @@ def cmd_sweep(args) -> int:
     ax.tick_params(axis="x", rotation=60)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(paths[1], dpi=120)
+    if lead:
+        fig.savefig(paths[1], dpi=120)
     plt.close(fig)
     if args.samples:
         _progress(f"Monte Carlo: {args.samples} joint perturbations (seed {args.seed})")
         t1 = time.perf_counter()
         f, mc = monte_carlo(args.samples, jax.random.key(args.seed), scenario=sc, spread=args.spread,
-                            keep_pressure=args.keep_pressure)
+                            keep_pressure=args.keep_pressure, progress=_progress)
         dt = time.perf_counter() - t1
         ok = mc["stable"] & (mc["peak_field_V_per_m"] < BREAKDOWN_FIELD)
         summary = {k: {"mean": float(np.nanmean(v)), "p5": float(np.nanpercentile(v, 5)),
@@ -463,10 +476,13 @@ def cmd_sweep(args) -> int:
             a.set_xlabel(f"{k.rsplit('_', 1)[0].replace('_', ' ')} [{unit}]")
         fig.suptitle(f"Monte Carlo, {args.samples} plants within ±{args.spread * 100:g} %")
         fig.tight_layout()
-        fig.savefig(paths[2], dpi=120)
+        if lead:
+            fig.savefig(paths[2], dpi=120)
         plt.close(fig)
     if args.sensitivities:
         result["sensitivities"] = sensitivities(scenario=sc)
+    if not lead:
+        return 0
     _write_json(paths[0], result, args.force)
     print(f"wrote {', '.join(p for p in paths if os.path.exists(p))} in {time.perf_counter() - t0:.1f} s")
     return 0
@@ -807,15 +823,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "tune",
         help="tune IDA-PBC's C_Q and delta on cost (30) by gradient and/or Nelder-Mead (Fig. 12)",
-        epilog="examples:\n  jaxdea tune --target 1.95cm --start-cq 9e-7 --start-delta 2.8e5 --method both --out tuned.json",
+        epilog="examples:\n  jaxdea tune --target 1.95cm --start-cq 9e-7 --start-delta 2.8e5 --method both --out tuned.json\n"
+               "  jaxdea tune --controller pid --duration 1s --start-kp 3e6 --out pid.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"))
     p.add_argument("--prestretch", type=_quantity("length"), default=units.parse("1.85cm"))
     p.add_argument("--rise", type=_quantity("time"), default=units.parse("0.3s"))
     p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"), help="t_f of cost (30)")
+    p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
+                   help="idapbc: tune C_Q and delta (the paper's problem); pid: tune kp, ki, kd")
     p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
     p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4)
+    p.add_argument("--start-kp", type=float, default=3e6, help="PID start, V/m")
+    p.add_argument("--start-ki", type=float, default=9e7, help="PID start, V/(m s)")
+    p.add_argument("--start-kd", type=float, default=3e3, help="PID start, V s/m")
     p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs",
                    help="gradient method: L-BFGS with a line search (default) or optax Adam")

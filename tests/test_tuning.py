@@ -1,18 +1,17 @@
-"""Cost (30) and its gradient, the Fig. 14 sweep (εr dominates when the pre-stretch is
-re-set; C1 when the nominal pressure is kept), and sharded = unsharded."""
+"""Cost (30), the Fig. 14 sweep (εr dominates when the pre-stretch is
+re-set; C1 when the nominal pressure is kept), and sharded = unsharded. The gradient of
+cost (30) against finite differences and the tuners: tests/test_notebook.py (the
+tutorial notebook on a short horizon)."""
 
 import os
 import subprocess
 import sys
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxdea
-from jaxdea._control import PAPER_CQ, PAPER_DELTA
-from jaxdea._tuning import Scenario, _cost_and_grad_jit, cost30, fig14_sweep, loop_cost
+from jaxdea._tuning import Scenario, cost30, fig14_sweep
 
 SHORT = Scenario(duration=0.4)
 
@@ -23,27 +22,6 @@ def test_cost30_matches_its_definition():
     u = 1e4 * ts  # du/dt = 1e4 V/s
     # ∫ t·2 dt = 1 and ∫ (1e4)²/1e8 dt = 1
     assert float(cost30(ts, e, 0 * e, u)) == pytest.approx(2.0, rel=1e-6)
-
-
-def test_cost_gradient_matches_finite_differences():
-    """The exact gradient (forward mode through the discrete loop) against central
-    differences, and the tuner's cheap frozen-Jacobian gradient against both: the same
-    value to round-off, its gradient a little off (the tuner corrects the bias by
-    central differences once it matters)."""
-    plant = jaxdea.Tube()
-    lg = jnp.log(jnp.array([3 * PAPER_CQ, 3 * PAPER_DELTA]))
-    f = jax.jit(lambda l: loop_cost(l, plant, plant, SHORT))
-    g = np.asarray(jax.jit(jax.jacfwd(lambda l: loop_cost(l, plant, plant, SHORT)))(lg))
-    fd = np.zeros(2)
-    for j in range(2):
-        h = jnp.zeros(2).at[j].set(1e-5)
-        fd[j] = (float(f(lg + h)) - float(f(lg - h))) / 2e-5
-        assert g[j] == pytest.approx(fd[j], rel=1e-5), (j, g[j], fd[j])
-    v_fast, g_fast = _cost_and_grad_jit(lg, plant, plant, SHORT)
-    assert float(v_fast) == pytest.approx(float(f(lg)), rel=1e-12)  # the same scheme (XLA fuses it differently)
-    rel = np.abs(np.asarray(g_fast) - g) / np.abs(g)
-    # biased, slightly: 1.0 / 1.3 % on this 0.4 s horizon, ~5e-5 on the 3 s one
-    assert np.all(rel < 3e-2) and np.any(rel > 0), rel
 
 
 @pytest.fixture(scope="module")
