@@ -1,5 +1,5 @@
-"""Θ2 identification: jaxdea (replay with the rig's RODAS4, exact forward-mode
-Jacobian, MINPACK LM) against scipy (`least_squares`, finite-difference Jacobian,
+"""Θ2 identification: jaxdea (replay with the rig's RODAS4, forward-mode Jacobian —
+exact, and through the integrator's frozen-Jacobian tangent — MINPACK LM) against scipy (`least_squares`, finite-difference Jacobian,
 `solve_ivp` LSODA on a NumPy vector field), same records, same start, side by side.
 
     python benchmarks/bench_identify.py [--duration 3]
@@ -92,9 +92,12 @@ def main():
     layout = Layout(STAGE_PARAMS["theta2"], 2)
     truth = np.asarray(layout.to_theta(p))
 
-    t = time.perf_counter()
-    fit = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60)  # with its weak log prior
-    t_jax = time.perf_counter() - t
+    fits, times = {}, {}
+    for jac in ("exact", "frozen"):
+        t = time.perf_counter()
+        fits[jac] = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60, jacobian=jac)  # weak log prior
+        times[jac] = time.perf_counter() - t
+    fit, t_jax = fits["exact"], times["exact"]
     err_jax = np.exp(fit.theta - truth) - 1
 
     res = scipy_residuals(recs, layout, start)
@@ -118,10 +121,14 @@ def main():
           f"max |relative parameter error| {np.max(np.abs(err_sp)):.2e}")
     for lab, a, b in zip(layout.labels, err_jax, err_sp):
         print(f"  {lab:6s}: jaxdea {a:+.2e}, scipy {b:+.2e}")
-    target = max(fit.loss, loss_sp) * 1.0001
-    t_sp_reach = next((tt for tt, l in hist if l <= target), t_sp)
-    print(f"time to reach loss {target:.3e}: jaxdea {t_jax:.1f} s (whole fit), scipy {t_sp_reach:.1f} s -> "
-          f"RATIO {t_sp_reach / t_jax:.2f}x (target >= 20x)")
+    for jac in ("exact", "frozen"):
+        f_, t_ = fits[jac], times[jac]
+        e_ = np.exp(f_.theta - truth) - 1
+        target = max(f_.loss, loss_sp) * 1.0001
+        t_sp_reach = next((tt for tt, l in hist if l <= target), t_sp)
+        print(f"{jac} Jacobian: {t_:.1f} s incl. compilation, loss {f_.loss:.3e}, eps_r {e_[-1]:+.2e}; "
+              f"time to reach loss {target:.3e}: jaxdea {t_:.1f} s (whole fit), scipy {t_sp_reach:.1f} s -> "
+              f"RATIO {t_sp_reach / t_:.2f}x (target >= 20x)")
 
 
 if __name__ == "__main__":

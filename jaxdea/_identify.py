@@ -163,9 +163,10 @@ def substeps_for(ts, max_step: float = 1e-3) -> int:
     return max(1, int(math.ceil(dt_max / max_step - 1e-9)))
 
 
-def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4"):
+def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4", freeze_jacobian: bool = False):
     """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval:
-    (radius, current) at the record's sample times."""
+    (radius, current) at the record's sample times. `freeze_jacobian`: the cheap
+    forward-mode tangent of `rosenbrock_step` (the same values)."""
     ts = exp.ts
     n = ts.shape[0]
     s = tube.state_scale()
@@ -181,7 +182,7 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
     def step(z, k):
         seg = (ts[k], ts[k + 1], exp.pressure[k], exp.pressure[k + 1], exp.voltage[k], exp.voltage[k + 1])
         h = (ts[k + 1] - ts[k]) / substeps
-        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method)
+        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method, freeze_jacobian)
         return z1, z1
 
     _, zs = jax.lax.scan(step, x0 / s, jnp.arange(n - 1))
@@ -247,8 +248,12 @@ def _groups(exps: Sequence[Experiment]):
 
 
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
-                   sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3) -> Callable:
-    """θ ↦ the weighted residual vector over all experiments (masked samples are 0)."""
+                   sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
+                   freeze_jacobian: bool = False) -> Callable:
+    """θ ↦ the weighted residual vector over all experiments (masked samples are 0).
+    `freeze_jacobian`: its forward-mode Jacobian through the frozen-Jacobian tangent of
+    the integrator (the same residuals; a slightly inexact, several times cheaper
+    Jacobian)."""
     stacked, members = _groups(exps)
     subs = [max(replay_substeps(e.ts, max_step) for e in m) for m in members]
 
@@ -256,13 +261,21 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
         tube = Tube(layout.from_theta(theta, base.params), base.geometry)
         out = []
         for g, sub in zip(stacked, subs):
-            R, i = jax.vmap(lambda e: replay(tube, e, sub))(g)
+            R, i = jax.vmap(lambda e: replay(tube, e, sub, "rodas4", freeze_jacobian))(g)
             if "radius" in signals:
                 out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
             if "current" in signals:
                 out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
         return jnp.concatenate(out)
 
+    # which entries are measured samples (the others are 0 whatever θ): for the bootstrap
+    masks = []
+    for g in stacked:
+        if "radius" in signals:
+            masks.append(np.asarray(g.radius_mask, bool).ravel())
+        if "current" in signals:
+            masks.append(np.asarray(g.current_mask, bool).ravel())
+    residuals.mask = np.concatenate(masks)
     return residuals
 
 
@@ -286,6 +299,7 @@ class FitResult:
     singular_values: np.ndarray
     unidentifiable: list[str]
     history: list[float]
+    bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
 
     def summary(self) -> dict:
         return {
@@ -300,6 +314,7 @@ class FitResult:
             "singular_values": [float(v) for v in self.singular_values],
             "correlation": [[float(c) for c in row] for row in self.correlation],
             "unidentifiable": self.unidentifiable,
+            **({"bootstrap": self.bootstrap} if self.bootstrap else {}),
         }
 
 
@@ -367,7 +382,8 @@ def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
 def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
               sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
-              prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = ()) -> FitResult:
+              prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
+              bootstrap: int = 0, seed: int = 0, jacobian: str = "exact") -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -380,9 +396,24 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     `fixed`: parameter names of the stage to hold at their start values (e.g. `("K1",)`,
     which the paper's experiments cannot determine and which otherwise trades against
     the Yeoh constants).
+
+    `jacobian`: `"exact"` (forward mode through the discrete replay, the default) or
+    `"frozen"` (through the integrator's frozen-Jacobian tangent: no second derivatives
+    of the model, several times cheaper to compile and to run; its small error only
+    changes the path to the optimum, which the residuals define, and the standard
+    errors by as little).
+
+    `bootstrap=K`: a parametric bootstrap of the reported uncertainties — K synthetic
+    data sets, the fitted model's own output plus fresh sensor noise (σ as weighted,
+    `seed`), each refitted from the optimum with the same compiled residual and
+    Jacobian; `FitResult.bootstrap` holds the refits' standard deviations of the log
+    parameters beside the Gauss–Newton `std_log` (their ratio should be near 1 where
+    the model is locally linear over the noise; far from 1 where it is not).
     """
     if stage not in STAGES:
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
+    if jacobian not in ("exact", "frozen"):
+        raise JaxdeaError(f"unknown jacobian {jacobian!r}; choose 'exact' or 'frozen'")
     unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
     if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
         raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
@@ -398,18 +429,21 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
     layout = Layout(names, start.n_branches)
-    res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                         max_step=max_step)
+    kw = dict(sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step)
+    res = make_residuals(exps, layout, start, signals, **kw)
+    res_j = make_residuals(exps, layout, start, signals, freeze_jacobian=True, **kw) if jacobian == "frozen" else res
+    data_mask = res.mask
     theta0 = layout.to_theta(start.params)
     if prior_sigma is not None:
         centre = layout.to_theta((prior or start).params)
-        data_res = res
 
-        def res(theta, _=None):
-            return jnp.concatenate([data_res(theta), (theta - centre) / prior_sigma])
+        def with_prior(data_res):
+            return lambda theta, _=None: jnp.concatenate([data_res(theta), (theta - centre) / prior_sigma])
+
+        res, res_j = with_prior(res), with_prior(res_j)
 
     res_jit = jax.jit(res)
-    jac_jit = jax.jit(jax.jacfwd(res))  # one compilation, shared by the optimiser and the covariance
+    jac_jit = jax.jit(jax.jacfwd(res_j))  # one compilation, shared by the optimiser and the covariance
     t0 = time.perf_counter()
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
@@ -427,8 +461,39 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     loss = float(jnp.sum(res_jit(theta) ** 2))
     std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels, jacobian=jac_jit)
     params = layout.from_theta(theta, start.params)
+    boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, layout.labels, std, bootstrap, seed, optimizer, max_steps,
+                       progress, stage) if bootstrap else None)
     return FitResult(stage, params, layout.labels, np.asarray(theta), loss, int(res_jit(theta).size), iters,
-                     time.perf_counter() - t0, std, corr, sv, bad, history)
+                     time.perf_counter() - t0, std, corr, sv, bad, history, boot)
+
+
+def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_steps, progress, stage):
+    """Parametric bootstrap with the compiled residual: the synthetic record k has the
+    weighted residual r(θ) − m·(r(θ̂) + ε_k) (m: the measured samples; the model's own
+    output at θ̂ plus unit noise), so no recompilation per data set."""
+    import scipy.optimize
+
+    rng = np.random.default_rng(seed)
+    r_hat = np.asarray(res(theta))
+    m = np.zeros(r_hat.shape, bool)
+    m[: data_mask.size] = data_mask  # the prior's rows (after the data) get no noise
+    thetas = []
+    for k in range(n):
+        shift = jnp.asarray(np.where(m, r_hat + rng.standard_normal(r_hat.shape), 0.0))
+        method = optimizer if optimizer in ("lm", "trf") else "lm"
+        out = scipy.optimize.least_squares(lambda th: np.asarray(res(jnp.asarray(th))) - np.asarray(shift),
+                                           np.asarray(theta), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
+                                           method=method, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                                           max_nfev=4 * max_steps)
+        thetas.append(out.x)
+        if progress:
+            progress(f"{stage}: bootstrap refit {k + 1}/{n}")
+    thetas = np.asarray(thetas)
+    sd = thetas.std(axis=0, ddof=1) if n > 1 else np.full(len(labels), np.nan)
+    return {"refits": n, "seed": seed, "std_log": {lab: float(v) for lab, v in zip(labels, sd)},
+            "ratio_to_gauss_newton": {lab: float(v / g) if g > 0 and np.isfinite(g) else None
+                                      for lab, v, g in zip(labels, sd, std)},
+            "theta": thetas.tolist()}
 
 
 def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):

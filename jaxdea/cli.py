@@ -293,7 +293,8 @@ def cmd_identify(args) -> int:
     val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
-                          max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix))
+                          max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
+                          jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed)
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -817,6 +818,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fix", action="append", default=[], metavar="NAME",
                    help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
                    "paper's experiments)")
+    p.add_argument("--jacobian", choices=["exact", "frozen"], default="exact",
+                   help="forward-mode Jacobian through the replay: exact, or through the integrator's frozen "
+                   "Jacobian (same residuals, cheaper)")
+    p.add_argument("--bootstrap", type=int, default=0, metavar="K",
+                   help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's noise")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_identify)
 

@@ -49,7 +49,7 @@ def test_rho_stage_recovers_series_resistivity_and_flags_leakage(records):
 
 def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     start = with_params(eta0=1.2, eps_r=0.9, k=np.array([1.1, 0.9]), eta=np.array([0.9, 1.1]))
-    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25)
+    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25, bootstrap=8, seed=3)
     err = {lab: abs(float(np.exp(t)) / v - 1) for lab, t, v in zip(
         fit.labels, fit.theta, [TRUE.params.eta0, *TRUE.params.k, *TRUE.params.eta, TRUE.params.eps_r])}
     std = dict(zip(fit.labels, fit.std_log))
@@ -59,6 +59,18 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     for lab in fit.labels:
         if lab not in fit.unidentifiable:
             assert err[lab] < 3 * std[lab] + 1e-3, (lab, err[lab], std[lab])
+    # the reported uncertainties are what the noise does: 8 refits of the fitted model's
+    # output plus fresh 1 µm noise scatter as the Gauss-Newton standard errors say
+    # (8 refits: a sample std within 0.47-1.5 of the true one 95 % of the time)
+    boot = fit.bootstrap
+    determined = [lab for lab in fit.labels if lab not in fit.unidentifiable]
+    assert len(determined) >= 3, fit.unidentifiable
+    z = (np.asarray(boot["theta"]) - fit.theta) / fit.std_log
+    idx = [fit.labels.index(lab) for lab in determined]
+    assert np.all(np.abs(z[:, idx]) < 4.5), z[:, idx]
+    assert 0.55 < float(np.sqrt(np.mean(z[:, idx] ** 2))) < 1.6, z[:, idx]
+    for lab in determined:
+        assert 0.3 < boot["ratio_to_gauss_newton"][lab] < 2.2, (lab, boot["ratio_to_gauss_newton"])
 
 
 def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
