@@ -247,6 +247,36 @@ def _groups(exps: Sequence[Experiment]):
         g for g in groups.values()]
 
 
+def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian):
+    tube = Tube(layout.from_theta(theta, base.params), base.geometry)
+    out = []
+    for g, sub in zip(groups, subs):
+        R, i = jax.vmap(lambda e: replay(tube, e, sub, "rodas4", freeze_jacobian))(g)
+        if "radius" in signals:
+            out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
+        if "current" in signals:
+            out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
+    return jnp.concatenate(out)
+
+
+def _objective(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian, centre,
+               prior_sigma):
+    r = _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian)
+    return r if prior_sigma is None else jnp.concatenate([r, (theta - centre) / prior_sigma])
+
+
+# module level, with the records as arguments: a fit of other records of the same shapes
+# (another tube measured with the same protocol, a bootstrap) reuses the compilation
+_objective_jit = eqx.filter_jit(_objective)
+
+
+@eqx.filter_jit
+def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian,
+                            centre, prior_sigma):
+    return jax.jacfwd(_objective)(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current,
+                                  freeze_jacobian, centre, prior_sigma)
+
+
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
                    freeze_jacobian: bool = False) -> Callable:
@@ -255,18 +285,11 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
     the integrator (the same residuals; a slightly inexact, several times cheaper
     Jacobian)."""
     stacked, members = _groups(exps)
-    subs = [max(replay_substeps(e.ts, max_step) for e in m) for m in members]
+    subs = tuple(max(replay_substeps(e.ts, max_step) for e in m) for m in members)
 
     def residuals(theta, _=None):
-        tube = Tube(layout.from_theta(theta, base.params), base.geometry)
-        out = []
-        for g, sub in zip(stacked, subs):
-            R, i = jax.vmap(lambda e: replay(tube, e, sub, "rodas4", freeze_jacobian))(g)
-            if "radius" in signals:
-                out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
-            if "current" in signals:
-                out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
-        return jnp.concatenate(out)
+        return _weighted_residuals(theta, stacked, subs, layout, base, tuple(signals), sigma_radius, sigma_current,
+                                   freeze_jacobian)
 
     # which entries are measured samples (the others are 0 whatever θ): for the bootstrap
     masks = []
@@ -276,6 +299,7 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
         if "current" in signals:
             masks.append(np.asarray(g.current_mask, bool).ravel())
     residuals.mask = np.concatenate(masks)
+    residuals.groups, residuals.subs = stacked, subs
     return residuals
 
 
@@ -429,21 +453,22 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
     layout = Layout(names, start.n_branches)
-    kw = dict(sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step)
-    res = make_residuals(exps, layout, start, signals, **kw)
-    res_j = make_residuals(exps, layout, start, signals, freeze_jacobian=True, **kw) if jacobian == "frozen" else res
+    res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
+                         max_step=max_step)
     data_mask = res.mask
     theta0 = layout.to_theta(start.params)
-    if prior_sigma is not None:
-        centre = layout.to_theta((prior or start).params)
+    centre = layout.to_theta((prior or start).params)
+    # one compilation of the objective and one of its Jacobian per stage and record shapes,
+    # shared by the optimiser, the covariance and the bootstrap (and by later fits of
+    # records of the same shapes)
+    fixed_args = (res.groups, res.subs, layout, start, tuple(signals), sigma_radius, sigma_current)
 
-        def with_prior(data_res):
-            return lambda theta, _=None: jnp.concatenate([data_res(theta), (theta - centre) / prior_sigma])
+    def res_jit(theta, _=None):
+        return _objective_jit(theta, *fixed_args, False, centre, prior_sigma)
 
-        res, res_j = with_prior(res), with_prior(res_j)
+    def jac_jit(theta, _=None):
+        return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre, prior_sigma)
 
-    res_jit = jax.jit(res)
-    jac_jit = jax.jit(jax.jacfwd(res_j))  # one compilation, shared by the optimiser and the covariance
     t0 = time.perf_counter()
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
