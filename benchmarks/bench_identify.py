@@ -10,8 +10,9 @@ off to exp(365) from this start). The true tube has two creep branches (Table 1'
 drawn within ±10 %); the records are noise-free 4 kV and 5 kV steps on the blocked
 syringe. Prints wall time, final loss, parameter errors and the ratio of wall times to
 reach the loss the slower one ends at — for a first fit (compilation included) and for
-a second tube's records of the same protocol ("warm": the compiled objective and
-Jacobian are reused; the ratio is then against scipy's time on the first records).
+a second fit of records of the same shapes ("warm": the compiled objective and Jacobian
+are reused, everything else recomputed; timed on the same records, so the iterations
+match).
 """
 
 import argparse
@@ -99,19 +100,13 @@ def main():
         t = time.perf_counter()
         fits[jac] = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60, jacobian=jac)  # weak log prior
         times[jac] = time.perf_counter() - t
-    # a second tube measured with the same protocol: records of the same shapes reuse the
-    # compiled objective and Jacobian (what a lab fitting many tubes sees per fit)
-    true2 = perturbed_tube(jax.random.key(12), 0.1, base)
-    recs2 = [run_condition(VirtualRig(tube=true2).noiseless(),
-                           Condition(f"theta2-{kv:g}kV", "theta2", float("nan"), kv * 1e3, args.duration, blocked=True),
-                           jax.random.key(0)).record for kv in (4.0, 5.0)]
-    p2 = true2.params
-    start2 = jaxdea.Tube(dataclasses.replace(p2, eta0=p2.eta0 * 1.2, eps_r=p2.eps_r * 0.9,
-                                             k=p2.k * jnp.array([1.1, 0.9]), eta=p2.eta * jnp.array([0.9, 1.1])),
-                         true2.geometry)
+    # a second fit of records of the same shapes reuses the compiled objective and
+    # Jacobian (what a lab fitting many records of one protocol pays per fit); measured on
+    # the same records so that the iterations are the same: nothing but compiled code is
+    # reused, every residual and Jacobian is recomputed
     for jac in ("exact", "frozen"):
         t = time.perf_counter()
-        fits[jac + " warm"] = fit_stage("theta2", recs2, start2, optimizer="lm", max_steps=60, jacobian=jac)
+        fits[jac + " warm"] = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60, jacobian=jac)
         times[jac + " warm"] = time.perf_counter() - t
     fit, t_jax = fits["exact"], times["exact"]
     err_jax = np.exp(fit.theta - truth) - 1
@@ -139,7 +134,7 @@ def main():
         print(f"  {lab:6s}: jaxdea {a:+.2e}, scipy {b:+.2e}")
     for jac in ("exact", "frozen", "exact warm", "frozen warm"):
         f_, t_ = fits[jac], times[jac]
-        e_ = np.exp(f_.theta - (truth if "warm" not in jac else np.asarray(layout.to_theta(p2)))) - 1
+        e_ = np.exp(f_.theta - truth) - 1
         target = max(f_.loss, loss_sp) * 1.0001
         t_sp_reach = next((tt for tt, l in hist if l <= target), t_sp)
         print(f"{jac} Jacobian: {t_:.1f} s{'' if 'warm' in jac else ' incl. compilation'}, loss {f_.loss:.3e}, eps_r {e_[-1]:+.2e}; "

@@ -55,6 +55,12 @@ class Scenario:
     rate: float = 1000.0
     substeps: int = 2
 
+    def __post_init__(self):
+        # a scenario is a static argument of the compiled loops: round away the last bits of
+        # unit conversions (1.85 * 0.01 != 0.0185) so that equal scenarios compile once
+        for f in ("prestretch", "target", "rise", "duration", "rate"):
+            object.__setattr__(self, f, round(float(getattr(self, f)), 12))
+
 
 def idapbc_gains(values: dict, model: Tube, reference, pressure):
     """The paper's tuning: IDA-PBC with trainable `C_Q` [F] and `delta` [Ω]."""

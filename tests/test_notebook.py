@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxdea.cli import main
+
 NOTEBOOK = Path(__file__).resolve().parents[1] / "experiments" / "tuning.ipynb"
 
 
@@ -31,3 +33,21 @@ def test_tuning_notebook_runs_on_a_short_horizon(monkeypatch):
     assert pid.cost < pid.history[0]["cost"] and set(pid.values) == {"kp", "ki", "kd"}
     m = ns["out"]["metrics"]
     assert np.all(np.isfinite(m["steady_state_error_m"])) and np.all(m["stable"])
+
+
+def test_cli_tune_pid_writes_history_and_refuses_to_overwrite(tmp_path, capsys):
+    """`jaxdea tune --controller pid` end to end (the notebook's scenario and PID start:
+    the same compiled loops)."""
+    out = tmp_path / "pid.json"
+    args = ["tune", "--controller", "pid", "--duration", "0.3s", "--steps", "4", "--method", "both", "--out", str(out)]
+    assert main(args) == 0
+    d = json.loads(out.read_text())
+    assert d["controller"] == "pid" and set(d["results"]) == {"gradient", "nelder-mead"}
+    for r in d["results"].values():
+        assert set(r["values"]) == {"kp", "ki", "kd"} and r["cost"] <= r["history"][0]["cost"]
+    assert (tmp_path / "pid.png").stat().st_size > 10_000
+    before = out.read_bytes()
+    assert main(args) == 2 and "refusing to overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main(["tune", "--controller", "pid", "--start-kp", "-1", "--out", str(tmp_path / "bad.json")]) == 2
+    assert "must be finite and > 0" in capsys.readouterr().err
