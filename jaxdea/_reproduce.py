@@ -88,6 +88,10 @@ class Settings:
     joint_steps: int = 10
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
     hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
+    # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals
+    # and optimum, no second derivatives of H (measured on the Θ2 benchmark: 10.8 s against
+    # 23.1 s for the exact one, the same loss and ε_r); "exact" for the exact one
+    jacobian: str = "frozen"
     loop_duration: float = 3.0  # Figs. 10, 11
     tune_duration: float = 3.0
     tune_steps: int = 50
@@ -148,7 +152,7 @@ def _campaigns(rig, seed, s, out_dir, overwrite, say):
 def _identification(recs, truth: TubeParams, s, say):
     fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
     start = default_start()
-    kw = dict(max_steps=s.max_steps, progress=None)
+    kw = dict(max_steps=s.max_steps, progress=None, jacobian=s.jacobian)
     # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
     # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
     fix_k1 = ("K1",) if s.hold_k1 else ()
@@ -185,6 +189,7 @@ def _identification(recs, truth: TubeParams, s, say):
     tau_true = np.asarray(truth.eta) / np.asarray(truth.k)
     tau_est = np.asarray(tube.params.eta) / np.asarray(tube.params.k)
     return tube, {
+        "jacobian": s.jacobian,
         "start": params_to_dict(start.params),
         "estimate": est,
         "parameters": rows,
@@ -576,8 +581,10 @@ def _report(res: dict) -> str:
     # identification
     L += ["## Identification (Figs. 5–7)", "",
           f"Staged fit through the simulation from `default_start()` (Table 1 × 1.2 / 0.8, not the truth): Θ1, Θ2 "
-          f"(model order by BIC), ρ, then a joint refinement of all parameters on all records; exact forward-mode "
-          f"Jacobians, MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
+          f"(model order by BIC), ρ, then a joint refinement of all parameters on all records; forward-mode "
+          f"Jacobians ({idn.get('jacobian', 'exact')}: " + ("through the integrator's frozen Jacobian, the same residuals "
+          "and optimum, no second derivatives of H" if idn.get('jacobian') == "frozen" else "the exact derivative of the "
+          "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
           "the pressure of their fitted gas law, the Θ1 ramp with its smoothed pressure (the sensor noise would "
           "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage. "
           "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]

@@ -49,7 +49,8 @@ def test_rho_stage_recovers_series_resistivity_and_flags_leakage(records):
 
 def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     start = with_params(eta0=1.2, eps_r=0.9, k=np.array([1.1, 0.9]), eta=np.array([0.9, 1.1]))
-    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25, bootstrap=8, seed=3)
+    # the frozen-Jacobian path (the reproduce run's; the other stages' tests take the exact one)
+    fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25, bootstrap=8, seed=3, jacobian="frozen")
     err = {lab: abs(float(np.exp(t)) / v - 1) for lab, t, v in zip(
         fit.labels, fit.theta, [TRUE.params.eta0, *TRUE.params.k, *TRUE.params.eta, TRUE.params.eps_r])}
     std = dict(zip(fit.labels, fit.std_log))
