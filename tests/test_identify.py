@@ -41,7 +41,7 @@ def test_replay_reproduces_the_rig(records):
 
 
 def test_rho_stage_recovers_series_resistivity_and_flags_leakage(records):
-    fit = fit_stage("rho", [records["theta2"]], with_params(rho_s=1.2, rho_p=0.8))
+    fit = fit_stage("rho", [records["theta2"]], with_params(rho_s=1.2, rho_p=0.8), jacobian="frozen")
     assert float(fit.params.rho_s / TRUE.params.rho_s) == pytest.approx(1.0, abs=5e-3)
     assert fit.unidentifiable == ["rho_p"]  # TΩ leakage leaves no trace in 1 s
     assert fit.loss < 1.0  # noise-free: the fit is exact

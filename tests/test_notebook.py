@@ -1,8 +1,8 @@
 """`experiments/tuning.ipynb` runs on a short horizon (JAXDEA_QUICK=1) and its numbers
 hold: the exact gradient of cost (30) equals central differences, the tuner's fast
 gradient is close, both tuners lower the cost and the gradient one reaches
-Nelder–Mead's, PID gains tune
-through the same machinery, and the Fig. 14 sweep is finite and stable."""
+Nelder–Mead's, and PID gains tune
+through the same machinery (the Fig. 14 cell is skipped on the short run: test_tuning.py)."""
 
 import json
 from pathlib import Path
@@ -31,8 +31,6 @@ def test_tuning_notebook_runs_on_a_short_horizon(monkeypatch):
     assert g.cost <= nm.cost * (1 + 1e-9), (g.cost, nm.cost)
     pid = ns["pid"]["gradient"]
     assert pid.cost < pid.history[0]["cost"] and set(pid.values) == {"kp", "ki", "kd"}
-    m = ns["out"]["metrics"]
-    assert np.all(np.isfinite(m["steady_state_error_m"])) and np.all(m["stable"])
 
 
 def test_cli_tune_pid_writes_history_and_refuses_to_overwrite(tmp_path, capsys):
