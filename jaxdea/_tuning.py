@@ -323,7 +323,11 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
     # measured cost of a gradient in forward runs (after compilation)
     f(x0).block_until_ready()
     vg(x0)[0].block_until_ready()
-    ratio = _timed(lambda: vg(x0)[0]) / _timed(lambda: f(x0))
+    # interleaved, fastest of 5 each: the least disturbed by other load on the machine
+    t_f = t_g = np.inf
+    for _ in range(5):
+        t_f, t_g = min(t_f, _timed(lambda: f(x0), 1)), min(t_g, _timed(lambda: vg(x0)[0], 1))
+    ratio = t_g / t_f
     history = []
 
     def values(x):
