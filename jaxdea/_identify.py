@@ -502,11 +502,11 @@ def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_
     r_hat = np.asarray(res(theta))
     m = np.zeros(r_hat.shape, bool)
     m[: data_mask.size] = data_mask  # the prior's rows (after the data) get no noise
+    method = optimizer if optimizer in ("lm", "trf") else "lm"
     thetas = []
     for k in range(n):
-        shift = jnp.asarray(np.where(m, r_hat + rng.standard_normal(r_hat.shape), 0.0))
-        method = optimizer if optimizer in ("lm", "trf") else "lm"
-        out = scipy.optimize.least_squares(lambda th: np.asarray(res(jnp.asarray(th))) - np.asarray(shift),
+        shift = np.where(m, r_hat + rng.standard_normal(r_hat.shape), 0.0)
+        out = scipy.optimize.least_squares(lambda th: np.asarray(res(jnp.asarray(th))) - shift,
                                            np.asarray(theta), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
                                            method=method, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,
                                            max_nfev=4 * max_steps)
