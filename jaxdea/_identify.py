@@ -438,6 +438,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
     if jacobian not in ("exact", "frozen"):
         raise JaxdeaError(f"unknown jacobian {jacobian!r}; choose 'exact' or 'frozen'")
+    if not (isinstance(bootstrap, int) and (bootstrap == 0 or bootstrap >= 2)):
+        raise JaxdeaError(f"bootstrap = {bootstrap!r}: give 0 (none) or at least 2 refits (a scatter needs two)")
     unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
     if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
         raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
