@@ -89,18 +89,43 @@ def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: flo
     return 1.0 / fit - atmospheric_pressure
 
 
-def smoothed_pressure(record: Record, window: float = 1.0) -> np.ndarray:
-    """The measured pressure of a slow, prescribed ramp (the Θ1 campaign) smoothed by a
-    Savitzky–Golay filter (quadratic, `window` seconds): exact for a ramp, and it divides
-    the sensor's noise by ~√(samples per window). On the quick Θ1 ramp (100 Hz) the
-    rig's 0.1 mmHg noise would otherwise move the replayed radius by ~5 µm, five times
-    the laser's noise."""
+def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15) -> np.ndarray:
+    """The measured pressure of a slow, prescribed ramp (the Θ1 campaign) with the
+    sensor's noise averaged out: a least-squares polynomial in time (Chebyshev basis),
+    its degree (≤ `max_degree`) chosen by BIC on the pressure samples. If even that
+    leaves residuals well above the sensor's white noise (estimated from second
+    differences: a ramp with a kink, a pump that stalls), a Savitzky–Golay filter
+    (quadratic, `window` seconds) is used instead.
+
+    Why: the replayed radius is most sensitive to the pressure at the top of the ramp
+    (the tube softens towards its limit point), where C3 and K1 show. Measured on the rig's
+    0.1 mmHg noise, Table 1 tube, true parameters: weighted radius residual rms 3.5–3.6
+    with the raw samples, 1.16–1.19 with the 1 s Savitzky–Golay filter (the previous
+    default; 1.35–1.39 over the ramp's last fifth: correlated input noise that biased the
+    Yeoh constants), 1.003–1.010 with the polynomial (degree 1 chosen on a linear ramp)."""
     import scipy.signal
 
     P = np.asarray(record.pressure, float)
-    dt = float(np.median(np.diff(np.asarray(record.time, float))))
+    t = np.asarray(record.time, float)
+    n_s = P.size
+    dt = float(np.median(np.diff(t))) if n_s > 1 else 1.0
+    if n_s < 8:
+        return P
+    x = 2 * (t - t[0]) / max(t[-1] - t[0], 1e-300) - 1
+    best = None
+    for deg in range(1, min(max_degree, n_s // 4) + 1):
+        coef = np.polynomial.chebyshev.chebfit(x, P, deg)
+        fit = np.polynomial.chebyshev.chebval(x, coef)
+        rss = float(np.sum((P - fit) ** 2))
+        bic = n_s * np.log(max(rss / n_s, 1e-300)) + (deg + 1) * np.log(n_s)
+        if best is None or bic < best[0]:
+            best = (bic, fit, rss)
+    _, fit, rss = best
+    white = float(np.std(np.diff(P, 2))) / np.sqrt(6.0)  # σ of white noise from second differences
+    if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
+        return fit
     n = int(round(window / dt)) | 1
-    if n < 5 or P.size <= n:
+    if n < 5 or n_s <= n:
         return P
     return scipy.signal.savgol_filter(P, n, 2, mode="interp")
 
@@ -193,12 +218,53 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
 # --- parameter vectors ------------------------------------------------------------
 
 
+# The elastic block's fit coordinates. The static response is linear in (K1, C1, C2, C3), so
+# `coordinates="linear"` (the default) fits them as multiples of Table 1's values and keeps
+# W > 0 by refusing every step that leaves the cone Cα, Cβ, Cγ > 0, K1 > 0 (the residuals
+# are NaN there: Levenberg–Marquardt rejects the step and shrinks its trust region).
+# `"log"` is SPEC §4 verbatim: log K1 and log Cα, log Cβ, log Cγ. Measured on the full noisy
+# Θ1 ramp (Table 1 tube, true creep, start 20 % off, K1 held): in log-Cα/Cβ/Cγ coordinates the
+# fit's valley is curved — MINPACK's LM needed 228 Jacobians to come within 31 of the
+# truth's loss (C3 +10.7 %), and the 50 a 15-step budget allows left C3 +74 %; with K1
+# free it ran to K1 = 1e-6 of the truth (in log K1, K1 → 0 is a false stationary point).
+LINEAR_SCALE = {"K1": 854.34, "C1": 294.28e3, "C2": -26.09e3, "C3": 0.76e3}  # Table 1
+_YEOH_LABELS = {"Ca": "C1", "Cb": "C2", "Cg": "C3"}  # the Yeoh block's labels in linear coordinates
+
+
+def fit_values(labels, theta, scales) -> np.ndarray:
+    """The parameter values at the fit coordinates θ (`scales`: `Layout.scales()`, 0 for log)."""
+    th, sc = np.asarray(theta, float), np.asarray(scales, float)
+    return np.where(sc == 0, np.exp(np.where(sc == 0, th, 0.0)), th * sc)
+
+
+def relative_std(theta, std, scales) -> np.ndarray:
+    """Relative standard errors from standard errors in the fit coordinates (σ of log x
+    is the relative error; a linear coordinate's is σ_θ/|θ|)."""
+    th, sd, sc = np.asarray(theta, float), np.asarray(std, float), np.asarray(scales, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(sc == 0, sd, sd / np.abs(th))
+
+
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Which parameters a fit moves and how a vector θ (log coordinates) maps to them."""
+    """Which parameters a fit moves and how a vector θ maps to them: log coordinates for
+    the positive parameters; K1 and the Yeoh constants linear (default) or as log K1,
+    log Cα, log Cβ, log Cγ (`coordinates="log"`)."""
 
     names: tuple[str, ...]
     n_branches: int
+    coordinates: str = "linear"
+
+    def __post_init__(self):
+        if self.coordinates not in ("linear", "log"):
+            raise JaxdeaError(f"coordinates={self.coordinates!r}: choose 'linear' or 'log'")
+        yeoh = [nm for nm in self.names if nm in _YEOH_LABELS]
+        if self.coordinates == "linear" and yeoh and len(yeoh) != 3:
+            raise JaxdeaError(f"coordinates='linear' fits the Yeoh constants together; fix all or none of Ca, Cb, Cg "
+                              f"(got {yeoh}), or use coordinates='log'")
+
+    def _linear(self, nm) -> bool:
+        return self.coordinates == "linear" and (nm == "K1" or nm in _YEOH_LABELS)
 
     @property
     def labels(self) -> list[str]:
@@ -207,32 +273,66 @@ class Layout:
             if nm in ("k", "eta"):
                 out += [f"{nm}{j + 1}" for j in range(self.n_branches)]
             else:
-                out.append(nm)
+                out.append(_YEOH_LABELS[nm] if self._linear(nm) and nm in _YEOH_LABELS else nm)
         return out
+
+    def scales(self) -> np.ndarray:
+        """Per label: the scale of a linear coordinate (value = θ·scale), 0 for a log one."""
+        return np.array([LINEAR_SCALE.get(lab, 0.0) if self._linear(nm) else 0.0
+                         for nm, lab in zip(self._names_per_label(), self.labels)])
+
+    def _names_per_label(self):
+        return [nm for nm in self.names for _ in range(self.n_branches if nm in ("k", "eta") else 1)]
 
     def size(self) -> int:
         return len(self.labels)
 
     def to_theta(self, params: TubeParams) -> jax.Array:
-        Ca, Cb, Cg = yeoh_to_abc(params.C1, params.C2, params.C3)
-        vals = {"K1": params.K1, "Ca": Ca, "Cb": Cb, "Cg": Cg, "eta0": params.eta0, "k": params.k,
-                "eta": params.eta, "eps_r": params.eps_r, "rho_s": params.rho_s, "rho_p": params.rho_p}
-        parts = [jnp.atleast_1d(jnp.log(vals[nm])) for nm in self.names]
+        if self.coordinates == "linear":
+            yeoh = {"Ca": params.C1 / LINEAR_SCALE["C1"], "Cb": params.C2 / LINEAR_SCALE["C2"],
+                    "Cg": params.C3 / LINEAR_SCALE["C3"]}
+            k1 = params.K1 / LINEAR_SCALE["K1"]
+        else:
+            yeoh = dict(zip(("Ca", "Cb", "Cg"), (jnp.log(c) for c in yeoh_to_abc(params.C1, params.C2, params.C3))))
+            k1 = jnp.log(params.K1)
+        vals = {"K1": k1, **yeoh, "eta0": params.eta0, "k": params.k, "eta": params.eta, "eps_r": params.eps_r,
+                "rho_s": params.rho_s, "rho_p": params.rho_p}
+        parts = [jnp.atleast_1d(vals[nm] if nm == "K1" or nm in _YEOH_LABELS else jnp.log(vals[nm]))
+                 for nm in self.names]
         return jnp.concatenate(parts)
 
-    def from_theta(self, theta, base: TubeParams) -> TubeParams:
+    def _values(self, theta):
         vals = {}
         i = 0
         for nm in self.names:
             m = self.n_branches if nm in ("k", "eta") else 1
-            v = jnp.exp(theta[i:i + m])
+            t = theta[i:i + m]
+            if self._linear(nm):
+                v = t * LINEAR_SCALE[_YEOH_LABELS.get(nm, nm)]
+            else:
+                v = jnp.exp(t)
             vals[nm] = v if m > 1 or nm in ("k", "eta") else v[0]
             i += m
-        Ca0, Cb0, Cg0 = yeoh_to_abc(base.C1, base.C2, base.C3)
-        C1, C2, C3 = abc_to_yeoh(vals.get("Ca", Ca0), vals.get("Cb", Cb0), vals.get("Cg", Cg0))
+        return vals
+
+    def from_theta(self, theta, base: TubeParams) -> TubeParams:
+        vals = self._values(theta)
+        if self.coordinates == "linear":
+            C1, C2, C3 = vals.get("Ca", base.C1), vals.get("Cb", base.C2), vals.get("Cg", base.C3)
+        else:
+            Ca0, Cb0, Cg0 = yeoh_to_abc(base.C1, base.C2, base.C3)
+            C1, C2, C3 = abc_to_yeoh(vals.get("Ca", Ca0), vals.get("Cb", Cb0), vals.get("Cg", Cg0))
         return TubeParams(vals.get("K1", base.K1), C1, C2, C3, vals.get("eta0", base.eta0), vals.get("k", base.k),
                           vals.get("eta", base.eta), vals.get("eps_r", base.eps_r), vals.get("rho_s", base.rho_s),
                           vals.get("rho_p", base.rho_p))
+
+    def feasible(self, theta, base: TubeParams):
+        """False outside the cone K1 > 0, Cα, Cβ, Cγ > 0 (W > 0); always True in log coordinates."""
+        if self.coordinates == "log":
+            return jnp.asarray(True)
+        v = self._values(theta)  # raw values: TubeParams would refuse an infeasible one outside jit
+        K1, C1, C2, C3 = v.get("K1", base.K1), v.get("Ca", base.C1), v.get("Cb", base.C2), v.get("Cg", base.C3)
+        return (K1 > 0) & (C3 > 0) & (C2 < 0) & (C1 > C2**2 / (4 * C3))
 
 
 # --- residuals ------------------------------------------------------------------------
@@ -249,6 +349,7 @@ def _groups(exps: Sequence[Experiment]):
 
 def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian):
     tube = Tube(layout.from_theta(theta, base.params), base.geometry)
+    ok = layout.feasible(theta, base.params)
     out = []
     for g, sub in zip(groups, subs):
         R, i = jax.vmap(lambda e: replay(tube, e, sub, "rodas4", freeze_jacobian))(g)
@@ -256,7 +357,8 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
             out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
         if "current" in signals:
             out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
-    return jnp.concatenate(out)
+    # outside the cone (W > 0, K1 > 0) the residuals are NaN: the optimisers reject such a step
+    return jnp.where(ok, jnp.concatenate(out), jnp.nan)
 
 
 def _objective(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian, centre,
@@ -318,12 +420,18 @@ class FitResult:
     n_residuals: int
     iterations: int
     seconds: float
-    std_log: np.ndarray  # standard errors of log parameters (≈ relative errors)
+    std_log: np.ndarray  # standard errors in the fit coordinates (log: ≈ relative errors; see `scales`)
     correlation: np.ndarray
     singular_values: np.ndarray
     unidentifiable: list[str]
     history: list[float]
     bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
+    scales: np.ndarray | None = None  # per label: a linear coordinate's scale (value = θ·scale), 0 for log
+
+    @property
+    def relative_std(self) -> np.ndarray:
+        """Relative standard errors of the parameters (`std_log` through the coordinates)."""
+        return relative_std(self.theta, self.std_log, self.scales)
 
     def summary(self) -> dict:
         return {
@@ -333,8 +441,8 @@ class FitResult:
             "n_residuals": self.n_residuals,
             "iterations": self.iterations,
             "seconds": self.seconds,
-            "parameters": {lab: float(np.exp(t)) for lab, t in zip(self.labels, self.theta)},
-            "relative_std_error": {lab: float(s) for lab, s in zip(self.labels, self.std_log)},
+            "parameters": {lab: float(v) for lab, v in zip(self.labels, fit_values(self.labels, self.theta, self.scales))},
+            "relative_std_error": {lab: float(s) for lab, s in zip(self.labels, self.relative_std)},
             "singular_values": [float(v) for v in self.singular_values],
             "correlation": [[float(c) for c in row] for row in self.correlation],
             "unidentifiable": self.unidentifiable,
@@ -343,7 +451,7 @@ class FitResult:
 
 
 def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, known_noise: bool = True,
-                jacobian: Callable | None = None):
+                jacobian: Callable | None = None, data_rows: int | None = None, scales=None):
     """Gauss–Newton covariance at `theta`: standard errors of the log parameters
     (≈ relative errors), correlations, singular values of the Jacobian (log parameters,
     noise-weighted residuals), and the parameters the data cannot determine (relative
@@ -352,9 +460,18 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     With `known_noise` (default) the residuals are taken to be weighted by the true
     sensor noise, so the covariance is $(J^TJ)^{-1}$: what the records could tell at the
     rig's noise, also for noise-free records. Otherwise it is scaled by the residual
-    variance $s^2 = \\|r\\|^2/(N - p)$."""
+    variance $s^2 = \\|r\\|^2/(N - p)$.
+
+    `data_rows`: the residuals' first rows that are data; the rest (a prior's) are left
+    out, so the errors say what the records determine. A prior that holds a parameter
+    the data cannot see would otherwise make the parameters it trades with look
+    determined: with K1 pinned within an e-fold of ~0, a full reproduce run reported C3 to
+    ~1 %; from the data alone its error is 6.7 % there (and 15–38 % at the truth from the
+    Θ1 ramp alone, whose K1 is not determined)."""
     J = np.asarray((jacobian or jax.jacfwd(residuals))(theta))
     r = np.asarray(residuals(theta))
+    if data_rows is not None:
+        J, r = J[:data_rows], r[:data_rows]
     dof = max(J.shape[0] - J.shape[1], 1)
     s2 = 1.0 if known_noise else max(float(r @ r) / dof, 1e-300)
     U, sv, Vt = np.linalg.svd(J, full_matrices=False)
@@ -369,7 +486,8 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
     corr = np.where(np.isfinite(corr), corr, 0.0)
-    bad = [lab for lab, sd in zip(labels, std) if not sd < threshold]
+    rel = std if scales is None else relative_std(theta, std, scales)
+    bad = [lab for lab, sd in zip(labels, rel) if not sd < threshold]
     return std, corr, sv, bad, s2
 
 
@@ -407,7 +525,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
-              bootstrap: int = 0, seed: int = 0, jacobian: str = "exact") -> FitResult:
+              bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
+              coordinates: str = "log") -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -426,6 +545,23 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     of the model, several times cheaper to compile and to run; its small error only
     changes the path to the optimum, which the residuals define, and the standard
     errors by as little).
+
+    `coordinates`: how K1 and the Yeoh constants are fitted — `"linear"` (multiples of
+    Table 1's values; steps out of the cone Cα, Cβ, Cγ > 0, K1 > 0 are refused, so W > 0
+    holds at every accepted point) or `"log"` (log K1, log Cα, log Cβ, log Cγ, as SPEC §4
+    writes it; the default). `"auto"`: stage Θ1 first in log coordinates for a third of
+    `max_steps` (they bring a far start close: the radius is very nonlinear in C1 near the
+    ramp's top, where linear steps from 20 % off are all refused), then linear (the valley
+    of K1 against the Yeoh constants is straight there); the other stages in log
+    coordinates (a joint refinement in linear ones was measured worse: in the quick
+    reproduce run it left the creep branches at 1.9 s and 4.1 s and ε_r 1.3 % off, where
+    log coordinates from the same start recover 0.23 s, 4.3 s and ε_r to 0.01 %); every
+    stage in log coordinates with `optimizer="optax"` (a gradient cannot step around a
+    refused point). Measured on the full noisy Θ1 ramp of the Table 1 tube, true creep,
+    start 20 % off: log alone ran to K1 ≈ 0, C3 +72 % at a loss 659 above the truth's in
+    60 evaluations; log for 9 Jacobians then linear reached a loss 6 below the truth's
+    (the noise's optimum) in ~6 more, with every error within 1.7 of its standard errors
+    (C3 −21 % ± 21 %, C2 +1.9 % ± 1.3 %, K1 not determined).
 
     `bootstrap=K`: a parametric bootstrap of the reported uncertainties — K synthetic
     data sets, the fitted model's own output plus fresh sensor noise (σ as weighted,
@@ -454,7 +590,29 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
-    layout = Layout(names, start.n_branches)
+    if coordinates not in ("auto", "linear", "log"):
+        raise JaxdeaError(f"coordinates={coordinates!r}: choose 'log', 'linear' or 'auto'")
+    if coordinates == "linear" and optimizer == "optax":
+        raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
+                          "cannot step around; use coordinates='log' with optimizer='optax'")
+    if coordinates == "auto":
+        if optimizer == "optax":
+            coordinates = "log"
+        elif stage == "theta1" and any(nm in names for nm in ("Ca", "Cb", "Cg")):
+            first = fit_stage(stage, records, start, optimizer=optimizer, max_steps=max(3, max_steps // 3),
+                              sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step, rtol=rtol,
+                              progress=progress, prior_sigma=prior_sigma, prior=prior or start, fixed=fixed,
+                              jacobian=jacobian, coordinates="log")
+            fit = fit_stage(stage, records, Tube(first.params, start.geometry), optimizer=optimizer,
+                            max_steps=max_steps, sigma_radius=sigma_radius, sigma_current=sigma_current,
+                            max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
+                            prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed, jacobian=jacobian,
+                            coordinates="linear")
+            return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
+                                       seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
+        else:
+            coordinates = "log"
+    layout = Layout(names, start.n_branches, coordinates)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step)
     data_mask = res.mask
@@ -486,12 +644,13 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     else:
         raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
     loss = float(jnp.sum(res_jit(theta) ** 2))
-    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels, jacobian=jac_jit)
+    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels, jacobian=jac_jit, data_rows=data_mask.size,
+                                        scales=layout.scales())
     params = layout.from_theta(theta, start.params)
     boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, layout.labels, std, bootstrap, seed, optimizer, max_steps,
                        progress, stage) if bootstrap else None)
     return FitResult(stage, params, layout.labels, np.asarray(theta), loss, int(res_jit(theta).size), iters,
-                     time.perf_counter() - t0, std, corr, sv, bad, history, boot)
+                     time.perf_counter() - t0, std, corr, sv, bad, history, boot, layout.scales())
 
 
 def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_steps, progress, stage):
@@ -716,6 +875,36 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
                      f"BIC {crit[n]['bic']:.1f}")
     chosen = min(fits, key=lambda n: crit[n][criterion])
     return OrderResult(fits, crit, chosen, criterion)
+
+
+def reduced_truth(truth: TubeParams, fitted: TubeParams, *, dashpot_below: float = 1e-3) -> dict:
+    """What a model with fewer creep branches than `truth` should find, to compare a fit
+    with a known (virtual) tube: each true branch with τ = η/k below `dashpot_below`
+    (the records' sample interval) acts at the records' time scales as a dashpot η in
+    parallel with η0 (its force k d with ḋ = v − d/τ is η v for ωτ ≪ 1), so the
+    equivalent η0 is η0 + Σ η of those; every other true branch joins the fitted
+    branch nearest in log τ, and parallel branches of equal τ add (k and η sum: exact
+    when their τ are equal, approximate otherwise — `tau_spread` says how far apart the
+    merged ones are). Returns {"eta0", "k", "eta", "tau_spread", "groups"}; a fitted
+    branch no true branch joins gets NaN."""
+    k_t, eta_t = np.asarray(truth.k, float), np.asarray(truth.eta, float)
+    tau_t = eta_t / k_t
+    tau_f = np.asarray(fitted.eta, float) / np.asarray(fitted.k, float)
+    fast = tau_t < dashpot_below
+    if np.any(tau_f < dashpot_below):  # the fit has its own fast branch: nothing is folded into η0
+        fast = np.zeros_like(fast)
+    eta0 = float(truth.eta0) + float(np.sum(eta_t[fast]))
+    nf = tau_f.size
+    k_eq, eta_eq, spread = np.full(nf, np.nan), np.full(nf, np.nan), np.full(nf, np.nan)
+    groups = [[] for _ in range(nf)]
+    for i in np.flatnonzero(~fast):
+        groups[int(np.argmin(np.abs(np.log(tau_f) - np.log(tau_t[i]))))].append(int(i))
+    for j, g in enumerate(groups):
+        if g:
+            k_eq[j], eta_eq[j] = k_t[g].sum(), eta_t[g].sum()
+            spread[j] = float(tau_t[g].max() / tau_t[g].min())
+    return {"eta0": eta0, "k": k_eq, "eta": eta_eq, "tau_spread": spread, "groups": groups,
+            "folded_into_eta0": np.flatnonzero(fast).tolist()}
 
 
 def information_criteria(fit: FitResult) -> dict:

@@ -46,6 +46,7 @@ from ._identify import (
     experiment_from_record,
     fit_creep_order,
     fit_stage,
+    reduced_truth,
     replay,
     replay_substeps,
     validation_rmse,
@@ -88,6 +89,15 @@ class Settings:
     joint_steps: int = 10
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
     hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
+    # the fits' coordinates for K1 and the Yeoh constants (fit_stage's `coordinates`): log, as
+    # SPEC §4. Measured on the quick run: "auto" for Θ1 (log, then linear: it reaches the Θ1
+    # stage's own optimum, which log alone may miss) gave K1 +328 %, ε_r +0.04 % (6.8 σ) and a
+    # 2.3 µm validation RMSE at 120 mmHg, against −87 %, +0.010 % (1.8 σ), 1.3 µm in log: the
+    # ramp's lag, computed with the start's creep, moves K1 along its valley in linear
+    # coordinates; a joint refinement in linear coordinates lost the 0.2 s branch
+    theta1_coordinates: str = "log"
+    joint_coordinates: str = "log"
+    theta1_refits: int = 0  # Θ1 and Θ2 again with the identified creep, before ρ and the joint refinement
     # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals
     # and optimum, no second derivatives of H (measured on the Θ2 benchmark: 10.8 s against
     # 23.1 s for the exact one, the same loss and ε_r); "exact" for the exact one
@@ -159,17 +169,27 @@ def _identification(recs, truth: TubeParams, s, say):
     t0 = time.perf_counter()
     say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
         + ("; K1 held at its start value)" if s.hold_k1 else ")"))
-    f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, **kw)
+    f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
     tube = Tube(f1.params, start.geometry)
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
     tube = Tube(order.best.params, start.geometry)
+    for _ in range(s.theta1_refits):
+        # Θ1 again with the identified creep (the first Θ1 fit had the start's, 20 % off: the
+        # ramp's viscoelastic lag is ~0.1 % of the load, as much as K1 carries), from the start's
+        # K1 and Yeoh constants, then Θ2 again
+        say("identification Θ1 again with the identified creep branches, then Θ2")
+        sp = start.params
+        again = Tube(dataclasses.replace(tube.params, K1=sp.K1, C1=sp.C1, C2=sp.C2, C3=sp.C3), start.geometry)
+        f1 = fit_stage("theta1", fit_recs, again, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
+        tube = Tube(fit_stage("theta2", fit_recs, Tube(f1.params, start.geometry), **kw).params, start.geometry)
     if s.rho_stage:
         say(f"identification ρ = [ρ_s, ρ_p] on the current (n = {order.chosen} chosen by BIC)")
         f3 = fit_stage("rho", fit_recs, tube, **kw)
         tube = Tube(f3.params, start.geometry)
     say("joint refinement of all parameters on all records (radius and current)")
-    f4 = fit_stage("joint", fit_recs, tube, fixed=fix_k1, **{**kw, "max_steps": s.joint_steps})
+    f4 = fit_stage("joint", fit_recs, tube, fixed=fix_k1, coordinates=s.joint_coordinates,
+                   **{**kw, "max_steps": s.joint_steps})
     tube = Tube(f4.params, start.geometry)
     est = params_to_dict(tube.params)
     true = params_to_dict(truth)
@@ -178,14 +198,32 @@ def _identification(recs, truth: TubeParams, s, say):
     stds.update(_yeoh_relative_std(f4))
     undetermined = sorted(set(f4.unidentifiable) - {"Ca", "Cb", "Cg"}
                           | {k for k in ("C1", "C2", "C3") if not stds.get(k, np.inf) < 0.1})
+    # the truth as a model with the fitted number of branches sees it (a 0.67 ms branch is a
+    # dashpot at 1 kHz; branches of near-equal τ add), for the comparison of η0 and the branches
+    red = reduced_truth(truth, tube.params)
     rows = {}
     for k in scalar:
-        rel = float(est[k] / true[k] - 1)
-        lab = k
         std = stds.get(k)
+        ref = red["eta0"] if k == "eta0" else true[k]
+        rel = float(est[k] / ref - 1)
         rows[k] = {"truth": true[k], "estimate": est[k], "relative_error": rel, "table1": true[k],
                    "relative_std_error": std, "held": k in fix_k1,
-                   "determined": lab not in undetermined and k not in fix_k1}
+                   "determined": k not in undetermined and k not in fix_k1}
+        if k == "eta0" and red["folded_into_eta0"]:
+            rows[k]["equivalent_truth"] = ref
+            rows[k]["relative_error_to_truth"] = float(est[k] / true[k] - 1)
+            rows[k]["note"] = ("compared with η0 + η of the true branches faster than the 1 ms sample interval "
+                               f"(branch {', '.join(str(i + 1) for i in red['folded_into_eta0'])}), which act as dashpots")
+    for name in ("k", "eta"):
+        for j, v in enumerate(np.asarray(getattr(tube.params, name))):
+            lab = f"{name}{j + 1}"
+            ref = float(red[name][j])
+            std = stds.get(lab)
+            rows[lab] = {"truth": ref, "estimate": float(v), "relative_error": float(v / ref - 1) if np.isfinite(ref) else None,
+                         "relative_std_error": std, "held": False,
+                         "determined": bool(lab not in undetermined and np.isfinite(ref)),
+                         "equivalent_truth": ref, "tau_spread": float(red["tau_spread"][j]),
+                         "note": "true branches " + "+".join(str(i + 1) for i in red["groups"][j]) + " (k and η summed)"}
     tau_true = np.asarray(truth.eta) / np.asarray(truth.k)
     tau_est = np.asarray(tube.params.eta) / np.asarray(tube.params.k)
     return tube, {
@@ -588,10 +626,19 @@ def _report(res: dict) -> str:
           "the pressure of their fitted gas law, the Θ1 ramp with its smoothed pressure (the sensor noise would "
           "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage. "
           "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]
-    rows = [[k, _fmt(p["truth"]), _fmt(p["estimate"]), f"{p['relative_error'] * 100:+.3f} %",
+    rows = [[k, _fmt(p["truth"]) + (f" (equivalent {_fmt(p['equivalent_truth'])})" if k == "eta0" and "equivalent_truth" in p
+                                      else ""), _fmt(p["estimate"]),
+             "—" if p["relative_error"] is None else f"{p['relative_error'] * 100:+.3f} %",
              _fmt(p["relative_std_error"]),
-             _fmt(p["determined"])] for k, p in idn["parameters"].items()]
-    L += _table(["parameter", "truth (Table 1)", "identified", "error", "rel. std. error", "determined"], rows) + [""]
+             "—" if not p["relative_error"] or not p["relative_std_error"] else f"{p['relative_error'] / p['relative_std_error']:+.2f}",
+             _fmt(p["determined"]), p.get("note", "")] for k, p in idn["parameters"].items()]
+    L += _table(["parameter", "truth (Table 1)", "identified", "error", "rel. std. error", "error / std. error",
+                 "determined", "compared with"], rows) + [""]
+    L += ["The model has fewer creep branches than the tube: η0 is compared with η0 plus the η of the true "
+          "branches faster than the 1 ms sample interval (at the records' time scales such a branch is a dashpot "
+          "in parallel with η0), each fitted branch with the sum of the true branches nearest to it in τ (parallel "
+          "branches of equal τ add exactly; `reduced_truth`). Standard errors from the records alone (the weak prior "
+          "that keeps undetermined parameters in place is left out of them).", ""]
     L += ["Model order (Θ2):", ""]
     L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
                 [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]] for n, o in cr["orders"]["orders"].items()])

@@ -294,7 +294,8 @@ def cmd_identify(args) -> int:
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
                           max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
-                          jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed)
+                          jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
+                          coordinates=args.coordinates)
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -821,6 +822,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jacobian", choices=["exact", "frozen"], default="exact",
                    help="forward-mode Jacobian through the replay: exact, or through the integrator's frozen "
                    "Jacobian (same residuals, cheaper)")
+    p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="log",
+                   help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
+                   "(steps out of W > 0 refused); auto (theta1 log, then linear)")
     p.add_argument("--bootstrap", type=int, default=0, metavar="K",
                    help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's noise")

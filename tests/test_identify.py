@@ -115,8 +115,90 @@ def test_syringe_pressure_removes_the_sensor_noise():
         experiment_from_record(cr.record, pressure="filtered")
 
 
+def test_smoothed_pressure_of_a_ramp_averages_the_sensor_noise():
+    """A noisy Θ1 ramp: the polynomial the replay takes for the pressure is ~√N closer
+    to the true pressure than the sensor; a ramp with a kink falls back to the filter."""
+    from jaxdea._identify import smoothed_pressure
+
+    rig = VirtualRig(tube=TRUE)
+    ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 12.0, blocked=False, sample_rate_hz=50.0)
+    cr = run_condition(rig, ramp, jax.random.key(5))
+    true_P = np.asarray(cr.run.true_pressure)
+    sensor = float(np.std(cr.record.pressure - true_P))
+    err = float(np.sqrt(np.mean((smoothed_pressure(cr.record) - true_P) ** 2)))
+    assert err < 0.15 * sensor, (err, sensor)  # 601 samples: a line through them is ~25x better
+    # a kinked ramp (up, then held): no low-degree polynomial fits it; the 1 s filter does
+    kinked = np.where(true_P > 0.5 * true_P[-1], 0.5 * true_P[-1], true_P)
+    noise = np.asarray(cr.record.pressure) - true_P
+    rec = dataclasses.replace(cr.record, columns={**cr.record.columns, "pressure_Pa": kinked + noise})
+    err_k = float(np.sqrt(np.mean((smoothed_pressure(rec) - kinked) ** 2)))
+    assert err_k < 0.5 * sensor, (err_k, sensor)
+
+
 def test_fixed_names_are_checked(records):
     with pytest.raises(jaxdea.JaxdeaError, match="not parameter names"):
         fit_stage("theta1", [records["theta1"]], TRUE, fixed=("K2",))
     with pytest.raises(jaxdea.JaxdeaError, match="every parameter is fixed"):
         fit_stage("rho", [records["theta2"]], TRUE, fixed=("rho_s", "rho_p"))
+
+
+def test_reduced_truth_folds_fast_branches_into_eta0_and_merges_equal_time_constants():
+    from jaxdea._identify import reduced_truth
+
+    truth = jaxdea.TubeParams()  # τ = 4.25 s, 0.21 s, 4.36 s, 0.67 ms
+    fitted = dataclasses.replace(truth, k=jax.numpy.array([600.0, 1700.0]), eta=jax.numpy.array([125.0, 7300.0]))
+    red = reduced_truth(truth, fitted)
+    assert red["eta0"] == pytest.approx(59.20 + 1.18)  # the 0.67 ms branch is a dashpot at 1 kHz
+    assert red["folded_into_eta0"] == [3]
+    assert red["groups"] == [[1], [0, 2]]
+    np.testing.assert_allclose(red["k"], [610.0, 1140.0 + 550.0])
+    np.testing.assert_allclose(red["eta"], [130.0, 4840.0 + 2400.0])
+    assert 1.0 < red["tau_spread"][1] < 1.03 and red["tau_spread"][0] == 1.0
+    # a fit with its own fast branch folds nothing into η0
+    own = dataclasses.replace(truth, k=jax.numpy.array([1700.0]), eta=jax.numpy.array([1.0]))
+    assert reduced_truth(truth, own)["eta0"] == pytest.approx(59.20)
+
+
+def test_linear_coordinates_round_trip_and_refuse_the_outside_of_the_yeoh_cone(records):
+    from jaxdea._identify import Layout, fit_values, relative_std
+
+    p = TRUE.params
+    lay = Layout(("K1", "Ca", "Cb", "Cg", "eps_r"), p.n_branches, "linear")
+    assert lay.labels == ["K1", "C1", "C2", "C3", "eps_r"]
+    th = lay.to_theta(p)
+    back = lay.from_theta(th, p)
+    for k in ("K1", "C1", "C2", "C3", "eps_r"):
+        assert float(getattr(back, k)) == pytest.approx(float(getattr(p, k)), rel=1e-12)
+    np.testing.assert_allclose(fit_values(lay.labels, th, lay.scales()),
+                               [float(p.K1), float(p.C1), float(p.C2), float(p.C3), float(p.eps_r)], rtol=1e-12)
+    assert bool(lay.feasible(th, p))
+    for i, v in ((0, -0.1), (3, -0.1), (2, -0.5)):  # K1 < 0, C3 < 0, C2 > 0
+        assert not bool(lay.feasible(th.at[i].set(v), p))
+    assert not bool(lay.feasible(th.at[1].set(0.1), p))  # C1 below C2²/(4 C3): Cγ < 0, W < 0 somewhere
+    # relative errors: σ of a linear coordinate over its value, σ of a log one as it is
+    np.testing.assert_allclose(relative_std(th, np.full(5, 0.01), lay.scales())[[0, 4]],
+                               [0.01 / float(th[0]), 0.01])
+    with pytest.raises(jaxdea.JaxdeaError, match="Yeoh constants together"):
+        Layout(("Ca", "Cb"), 2, "linear")
+    with pytest.raises(jaxdea.JaxdeaError, match="optax"):
+        fit_stage("theta1", [records["theta1"]], TRUE, optimizer="optax", coordinates="linear")
+
+
+def test_standard_errors_leave_the_prior_out():
+    """A parameter only the prior holds makes the one it trades with look determined,
+    unless the prior's rows are left out of the covariance."""
+    import jax.numpy as jnp
+
+    from jaxdea._identify import uncertainty
+
+    x = jnp.linspace(0.0, 1.0, 50)
+
+    def res(th):  # two nearly collinear columns; the second parameter is tied down by a prior row
+        data = (th[0] * x + th[1] * (x + 1e-3 * x**2) - x) / 1e-2
+        return jnp.concatenate([data, jnp.atleast_1d(th[1] / 1e-3)])
+
+    th = jnp.array([1.0, 0.0])
+    with_prior, *_ = uncertainty(res, th, ["a", "b"])
+    data_only, *_ = uncertainty(res, th, ["a", "b"], data_rows=50)
+    assert with_prior[0] < 0.01  # looks determined
+    assert data_only[0] > 30 * with_prior[0]  # the trade with b, which the data cannot resolve
