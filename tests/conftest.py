@@ -1,4 +1,6 @@
+import os
 import random
+import tempfile
 
 import jax
 import pytest
@@ -6,6 +8,12 @@ import pytest
 import jaxdea  # noqa: F401  (turns on float64)
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# one compilation cache for all pytest-xdist workers of a run (and later runs): the same
+# jitted simulations compile in several test files; the key is the compiled program itself,
+# so a changed function never hits an old entry
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("JAXDEA_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxdea-test-jax-cache")))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 @pytest.fixture
