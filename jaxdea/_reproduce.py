@@ -97,7 +97,6 @@ class Settings:
     # coordinates; a joint refinement in linear coordinates lost the 0.2 s branch
     theta1_coordinates: str = "log"
     joint_coordinates: str = "log"
-    theta1_refits: int = 0  # Θ1 and Θ2 again with the identified creep, before ρ and the joint refinement
     # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals
     # and optimum, no second derivatives of H (measured on the Θ2 benchmark: 10.8 s against
     # 23.1 s for the exact one, the same loss and ε_r); "exact" for the exact one
@@ -174,15 +173,6 @@ def _identification(recs, truth: TubeParams, s, say):
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
     tube = Tube(order.best.params, start.geometry)
-    for _ in range(s.theta1_refits):
-        # Θ1 again with the identified creep (the first Θ1 fit had the start's, 20 % off: the
-        # ramp's viscoelastic lag is ~0.1 % of the load, as much as K1 carries), from the start's
-        # K1 and Yeoh constants, then Θ2 again
-        say("identification Θ1 again with the identified creep branches, then Θ2")
-        sp = start.params
-        again = Tube(dataclasses.replace(tube.params, K1=sp.K1, C1=sp.C1, C2=sp.C2, C3=sp.C3), start.geometry)
-        f1 = fit_stage("theta1", fit_recs, again, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
-        tube = Tube(fit_stage("theta2", fit_recs, Tube(f1.params, start.geometry), **kw).params, start.geometry)
     if s.rho_stage:
         say(f"identification ρ = [ρ_s, ρ_p] on the current (n = {order.chosen} chosen by BIC)")
         f3 = fit_stage("rho", fit_recs, tube, **kw)
@@ -624,7 +614,8 @@ def _report(res: dict) -> str:
           "and optimum, no second derivatives of H" if idn.get('jacobian') == "frozen" else "the exact derivative of the "
           "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
           "the pressure of their fitted gas law, the Θ1 ramp with its smoothed pressure (the sensor noise would "
-          "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage. "
+          "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
+          "prior that keeps undetermined parameters in place is left out of them). "
           "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]
     rows = [[k, _fmt(p["truth"]) + (f" (equivalent {_fmt(p['equivalent_truth'])})" if k == "eta0" and "equivalent_truth" in p
                                       else ""), _fmt(p["estimate"]),
@@ -634,11 +625,11 @@ def _report(res: dict) -> str:
              _fmt(p["determined"]), p.get("note", "")] for k, p in idn["parameters"].items()]
     L += _table(["parameter", "truth (Table 1)", "identified", "error", "rel. std. error", "error / std. error",
                  "determined", "compared with"], rows) + [""]
-    L += ["The model has fewer creep branches than the tube: η0 is compared with η0 plus the η of the true "
+    L += ([] if cr["chosen_branches"] >= len(cr["time_constants_true_s"]) else
+          ["The model has fewer creep branches than the tube: η0 is compared with η0 plus the η of the true "
           "branches faster than the 1 ms sample interval (at the records' time scales such a branch is a dashpot "
           "in parallel with η0), each fitted branch with the sum of the true branches nearest to it in τ (parallel "
-          "branches of equal τ add exactly; `reduced_truth`). Standard errors from the records alone (the weak prior "
-          "that keeps undetermined parameters in place is left out of them).", ""]
+          "branches of equal τ add exactly; `reduced_truth`).", ""])
     L += ["Model order (Θ2):", ""]
     L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
                 [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]] for n, o in cr["orders"]["orders"].items()])
