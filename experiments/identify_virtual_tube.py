@@ -63,7 +63,7 @@ for a, b in zip(rows, rows_true):
           f"{b['rmse_radius_m'] * 1e6:.3f} µm)")
 with open(js, "w") as f:
     json.dump({"tube_seed": args.tube_seed, "seed": args.seed, "noise": args.noise, "quick": args.quick,
-               "identification": json.loads(json.dumps(idn, default=lambda x: np.asarray(x).tolist())),
+               "identification": idn,
                "validation_rmse": rows, "validation_rmse_true_model": rows_true,
-               "seconds": time.perf_counter() - t0}, f, indent=2, default=float)
+               "seconds": time.perf_counter() - t0}, f, indent=2, default=lambda x: np.asarray(x).tolist())
 print(f"wrote {js} in {time.perf_counter() - t0:.0f} s")

@@ -218,11 +218,11 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
 # --- parameter vectors ------------------------------------------------------------
 
 
-# The elastic block's fit coordinates. The static response is linear in (K1, C1, C2, C3), so
-# `coordinates="linear"` (the default) fits them as multiples of Table 1's values and keeps
-# W > 0 by refusing every step that leaves the cone Cα, Cβ, Cγ > 0, K1 > 0 (the residuals
-# are NaN there: Levenberg–Marquardt rejects the step and shrinks its trust region).
-# `"log"` is SPEC §4 verbatim: log K1 and log Cα, log Cβ, log Cγ. Measured on the full noisy
+# The elastic block's fit coordinates. `"log"` (the default) is SPEC §4 verbatim: log K1 and
+# log Cα, log Cβ, log Cγ. The static response is linear in (K1, C1, C2, C3), so
+# `coordinates="linear"` fits them as multiples of Table 1's values and keeps W > 0 by
+# refusing every step that leaves the cone Cα, Cβ, Cγ > 0, K1 > 0 (the residuals are NaN
+# there: Levenberg–Marquardt rejects the step and shrinks its trust region). Measured on the full noisy
 # Θ1 ramp (Table 1 tube, true creep, start 20 % off, K1 held): in log-Cα/Cβ/Cγ coordinates the
 # fit's valley is curved — MINPACK's LM needed 228 Jacobians to come within 31 of the
 # truth's loss (C3 +10.7 %), and the 50 a 15-step budget allows left C3 +74 %; with K1
@@ -231,7 +231,7 @@ LINEAR_SCALE = {"K1": 854.34, "C1": 294.28e3, "C2": -26.09e3, "C3": 0.76e3}  # T
 _YEOH_LABELS = {"Ca": "C1", "Cb": "C2", "Cg": "C3"}  # the Yeoh block's labels in linear coordinates
 
 
-def fit_values(labels, theta, scales) -> np.ndarray:
+def fit_values(theta, scales) -> np.ndarray:
     """The parameter values at the fit coordinates θ (`scales`: `Layout.scales()`, 0 for log)."""
     th, sc = np.asarray(theta, float), np.asarray(scales, float)
     return np.where(sc == 0, np.exp(np.where(sc == 0, th, 0.0)), th * sc)
@@ -248,12 +248,12 @@ def relative_std(theta, std, scales) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """Which parameters a fit moves and how a vector θ maps to them: log coordinates for
-    the positive parameters; K1 and the Yeoh constants linear (default) or as log K1,
-    log Cα, log Cβ, log Cγ (`coordinates="log"`)."""
+    the positive parameters; K1 and the Yeoh constants as log K1, log Cα, log Cβ, log Cγ
+    (default) or linear (`coordinates="linear"`)."""
 
     names: tuple[str, ...]
     n_branches: int
-    coordinates: str = "linear"
+    coordinates: str = "log"
 
     def __post_init__(self):
         if self.coordinates not in ("linear", "log"):
@@ -441,7 +441,7 @@ class FitResult:
             "n_residuals": self.n_residuals,
             "iterations": self.iterations,
             "seconds": self.seconds,
-            "parameters": {lab: float(v) for lab, v in zip(self.labels, fit_values(self.labels, self.theta, self.scales))},
+            "parameters": {lab: float(v) for lab, v in zip(self.labels, fit_values(self.theta, self.scales))},
             "relative_std_error": {lab: float(s) for lab, s in zip(self.labels, self.relative_std)},
             "singular_values": [float(v) for v in self.singular_values],
             "correlation": [[float(c) for c in row] for row in self.correlation],
@@ -466,7 +466,7 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     out, so the errors say what the records determine. A prior that holds a parameter
     the data cannot see would otherwise make the parameters it trades with look
     determined: with K1 pinned within an e-fold of ~0, a full reproduce run reported C3 to
-    ~1 %; from the data alone its error is 6.7 % there (and 15–38 % at the truth from the
+    ~1 %; from the data alone its error is 6.4 % there (and 15–38 % at the truth from the
     Θ1 ramp alone, whose K1 is not determined)."""
     J = np.asarray((jacobian or jax.jacfwd(residuals))(theta))
     r = np.asarray(residuals(theta))
@@ -885,8 +885,8 @@ def reduced_truth(truth: TubeParams, fitted: TubeParams, *, dashpot_below: float
     equivalent η0 is η0 + Σ η of those; every other true branch joins the fitted
     branch nearest in log τ, and parallel branches of equal τ add (k and η sum: exact
     when their τ are equal, approximate otherwise — `tau_spread` says how far apart the
-    merged ones are). Returns {"eta0", "k", "eta", "tau_spread", "groups"}; a fitted
-    branch no true branch joins gets NaN."""
+    merged ones are). Returns {"eta0", "k", "eta", "tau_spread", "groups",
+    "folded_into_eta0"}; a fitted branch no true branch joins gets NaN."""
     k_t, eta_t = np.asarray(truth.k, float), np.asarray(truth.eta, float)
     tau_t = eta_t / k_t
     tau_f = np.asarray(fitted.eta, float) / np.asarray(fitted.k, float)

@@ -169,7 +169,7 @@ def test_linear_coordinates_round_trip_and_refuse_the_outside_of_the_yeoh_cone(r
     back = lay.from_theta(th, p)
     for k in ("K1", "C1", "C2", "C3", "eps_r"):
         assert float(getattr(back, k)) == pytest.approx(float(getattr(p, k)), rel=1e-12)
-    np.testing.assert_allclose(fit_values(lay.labels, th, lay.scales()),
+    np.testing.assert_allclose(fit_values(th, lay.scales()),
                                [float(p.K1), float(p.C1), float(p.C2), float(p.C3), float(p.eps_r)], rtol=1e-12)
     assert bool(lay.feasible(th, p))
     for i, v in ((0, -0.1), (3, -0.1), (2, -0.5)):  # K1 < 0, C3 < 0, C2 > 0
