@@ -59,9 +59,19 @@ class Experiment(eqx.Module):
     radius_mask: jax.Array
     current_mask: jax.Array
     zoh: bool = eqx.field(static=True)
+    # a blocked syringe closed in the simulation (`pressure="gas-law"`): the pressure is
+    # $1/(a + b V(r)) - P_{atm}$ of the *simulated* radius, `gas = [a, b, P_atm]`
+    gas: jax.Array | None = None
+    closed_syringe: bool = eqx.field(static=True, default=False)
+    # the standard error of that law's level [Pa] (the pressure sensor's noise over the
+    # record's samples): the prior of the record's fitted pressure offset
+    level_std: jax.Array | None = None
 
 
-def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: float = 101_325.0) -> np.ndarray:
+P_ATM = 101_325.0  # [Pa], as the rig's default
+
+
+def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: float = P_ATM) -> np.ndarray:
     """The pressure of a blocked-syringe record from its gas law instead of the noisy
     pressure sensor: with the syringe blocked, the trapped air obeys
     $(P + P_{atm})(V_a + \\Delta V(R)) = $ const, so $1/(P + P_{atm})$ is *linear* in
@@ -74,19 +84,26 @@ def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: flo
     Why: replayed with the measured pressure, the sensor's noise (0.1 mmHg on the rig)
     enters the model as an input and moves the simulated radius by a few µm, which
     biases Θ2 and makes its residuals ~3σ (errors in variables). Returns Pa."""
+    a, b, V = _gas_law(record, geometry, atmospheric_pressure)
+    return 1.0 / (a + b * V) - atmospheric_pressure
+
+
+def _gas_law(record: Record, geometry, atmospheric_pressure: float):
+    """Least-squares `a, b` of $1/(P + P_{atm}) = a + b V(R)$ over the record's samples
+    (V: the swept volume, `Tube.swept_volume`), and V at the samples."""
     geometry = Tube().geometry if geometry is None else geometry
     tube = Tube(geometry=geometry)
     R = np.asarray(record.radius, float)
     P = np.asarray(record.pressure, float)
-    dV = np.asarray(jax.vmap(tube.swept_volume)(jnp.asarray(R - geometry.r0)))
-    dV = dV - dV[0]
+    V = np.asarray(jax.vmap(tube.swept_volume)(jnp.asarray(R - geometry.r0)))
     y = 1.0 / (P + atmospheric_pressure)
-    A = np.stack([np.ones_like(dV), dV], axis=1)
+    Vc = V - V.mean()  # centred: a well-conditioned regression
+    A = np.stack([np.ones_like(Vc), Vc], axis=1)
     coef, *_ = np.linalg.lstsq(A, y, rcond=None)
     fit = A @ coef
     if not (np.all(np.isfinite(fit)) and np.all(fit > 0)):
         raise RecordError(f"{record.path or 'record'}: the blocked-syringe pressure fit failed (coefficients {coef})")
-    return 1.0 / fit - atmospheric_pressure
+    return float(coef[0] - coef[1] * V.mean()), float(coef[1]), V
 
 
 def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15) -> np.ndarray:
@@ -137,14 +154,24 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
 
     `pressure`: `"measured"` drives the replay with the pressure sensor's samples;
     `"syringe"` with `syringe_pressure` (the gas law of the blocked syringe fitted to
-    the record); `"smoothed"` with `smoothed_pressure` (slow prescribed ramps); `"auto"`
-    (default) chooses `"syringe"` for records whose metadata say `syringe: blocked`,
-    `"smoothed"` for Θ1 ramps (`campaign: theta1...`) and `"measured"` otherwise."""
-    if pressure not in ("auto", "measured", "syringe", "smoothed"):
-        raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe' or 'smoothed'")
+    the record, evaluated at the measured radius); `"gas-law"` closes that gas law in
+    the simulation — the pressure is the fitted law at the *simulated* radius, as on the
+    rig, so no sensor noise enters the model as an input; `"smoothed"` with
+    `smoothed_pressure` (slow prescribed ramps); `"auto"` (default) chooses `"gas-law"`
+    for records whose metadata say `syringe: blocked`, `"smoothed"` for Θ1 ramps
+    (`campaign: theta1...`) and `"measured"` otherwise.
+
+    Why `"gas-law"`: `"syringe"` evaluates the law at the measured radius, so the laser's
+    noise comes back as a pressure input (~1 Pa/µm) that the simulated radius follows;
+    measured on the quick Θ2 steps of a ±10 % tube at the rig's noise, with the true
+    parameters: weighted residual rms 1.11–1.14 with lag-1 autocorrelation 0.16–0.22,
+    and a fit gained ~430 in loss over the true parameters by fitting that structure
+    (creep branches 4–7 standard errors off)."""
+    if pressure not in ("auto", "measured", "syringe", "gas-law", "smoothed"):
+        raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe', 'gas-law' or 'smoothed'")
     if pressure == "auto":
         if record.metadata.get("syringe") == "blocked":
-            pressure = "syringe"
+            pressure = "gas-law"
         elif str(record.metadata.get("campaign", "")).startswith("theta1"):
             pressure = "smoothed"
         else:
@@ -157,15 +184,23 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     cmask = np.zeros_like(t, bool)
     if has_i and on.size:
         cmask = (t >= t[on[0]]) & (t <= t[on[0]] + rho_window)
-    if pressure == "syringe":
-        P = syringe_pressure(record, geometry)
+    gas = level_std = None
+    if pressure in ("syringe", "gas-law"):
+        a, b, V = _gas_law(record, geometry, P_ATM)
+        P = 1.0 / (a + b * V) - P_ATM
+        if pressure == "gas-law":
+            gas = jnp.asarray([a, b, P_ATM])
+            meas = np.asarray(record.pressure, float)
+            # floored at 1 mPa: a noise-free record pins its level without a singular row
+            level_std = jnp.asarray(max(float(np.sqrt(np.mean((meas - P) ** 2) / meas.size)), 1e-3))
     elif pressure == "smoothed":
         P = smoothed_pressure(record)
     else:
         P = np.asarray(record.pressure, float)
     return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
                       jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
-                      jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh")
+                      jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh",
+                      gas, gas is not None, level_std)
 
 
 def replay_substeps(ts, max_step: float = 1e-3) -> int:
@@ -179,7 +214,8 @@ def replay_substeps(ts, max_step: float = 1e-3) -> int:
 def _truncate(e: Experiment, n: int) -> Experiment:
     """The first `n` samples of an experiment."""
     n = min(n, e.ts.shape[0])
-    return jax.tree_util.tree_map(lambda a: a[:n], e)
+    return dataclasses.replace(e, **{f: getattr(e, f)[:n] for f in ("ts", "pressure", "voltage", "radius", "current",
+                                                                    "radius_mask", "current_mask")})
 
 
 def substeps_for(ts, max_step: float = 1e-3) -> int:
@@ -188,19 +224,35 @@ def substeps_for(ts, max_step: float = 1e-3) -> int:
     return max(1, int(math.ceil(dt_max / max_step - 1e-9)))
 
 
-def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4", freeze_jacobian: bool = False):
+def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4", freeze_jacobian: bool = False,
+           pressure_offset=0.0):
     """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval:
     (radius, current) at the record's sample times. `freeze_jacobian`: the cheap
-    forward-mode tangent of `rosenbrock_step` (the same values)."""
+    forward-mode tangent of `rosenbrock_step` (the same values). `pressure_offset` [Pa]:
+    added to a closed syringe's gas law (the level the fits estimate per record)."""
     ts = exp.ts
     n = ts.shape[0]
     s = tube.state_scale()
-    x0 = equilibrium(tube, exp.pressure[0], exp.voltage[0], check=False)
+    if exp.closed_syringe:
+        a, b, p_atm = exp.gas[0], exp.gas[1], exp.gas[2]
+
+        def gas(r):
+            return 1.0 / (a + b * tube.swept_volume(r)) - p_atm + pressure_offset
+
+        # the start: at rest on the gas law (a fixed point of r ↦ equilibrium at gas(r),
+        # a contraction: the syringe's ~1 Pa/µm against the tube's compliance); from the
+        # law at the measured first radius
+        P_start = exp.pressure[0] + pressure_offset
+        for _ in range(6):
+            P_start = gas(equilibrium(tube, P_start, exp.voltage[0], check=False)[0])
+        x0 = equilibrium(tube, P_start, exp.voltage[0], check=False)
+    else:
+        x0 = equilibrium(tube, exp.pressure[0], exp.voltage[0], check=False)
 
     def rhs(t, z, seg):
         t0, t1, P0, P1, u0, u1 = seg
         w = (t - t0) / (t1 - t0)
-        P = P0 + (P1 - P0) * w
+        P = gas(z[0] * s[0]) if exp.closed_syringe else P0 + (P1 - P0) * w
         u = u0 if exp.zoh else u0 + (u1 - u0) * w
         return tube.vector_field(z * s, P, u) / s
 
@@ -291,10 +343,9 @@ class Layout:
         if self.coordinates == "linear":
             yeoh = {"Ca": params.C1 / LINEAR_SCALE["C1"], "Cb": params.C2 / LINEAR_SCALE["C2"],
                     "Cg": params.C3 / LINEAR_SCALE["C3"]}
-            k1 = params.K1 / LINEAR_SCALE["K1"]
         else:
             yeoh = dict(zip(("Ca", "Cb", "Cg"), (jnp.log(c) for c in yeoh_to_abc(params.C1, params.C2, params.C3))))
-            k1 = jnp.log(params.K1)
+        k1 = params.K1 / LINEAR_SCALE["K1"] if self._linear("K1") else jnp.log(params.K1)
         vals = {"K1": k1, **yeoh, "eta0": params.eta0, "k": params.k, "eta": params.eta, "eps_r": params.eps_r,
                 "rho_s": params.rho_s, "rho_p": params.rho_p}
         parts = [jnp.atleast_1d(vals[nm] if nm == "K1" or nm in _YEOH_LABELS else jnp.log(vals[nm]))
@@ -342,21 +393,39 @@ def _groups(exps: Sequence[Experiment]):
     """Experiments stacked by (length, hold) for vmap."""
     groups: dict = {}
     for e in exps:
-        groups.setdefault((e.ts.shape[0], e.zoh), []).append(e)
+        groups.setdefault((e.ts.shape[0], e.zoh, e.closed_syringe), []).append(e)
     return [jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *g) for g in groups.values()], [
         g for g in groups.values()]
 
 
+def n_pressure_offsets(groups) -> int:
+    """How many blocked-syringe records (one fitted pressure level each) the groups hold."""
+    return sum(int(g.ts.shape[0]) for g in groups if g.closed_syringe)
+
+
 def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian):
-    tube = Tube(layout.from_theta(theta, base.params), base.geometry)
-    ok = layout.feasible(theta, base.params)
+    # θ = [the layout's parameters, then (optionally) one pressure offset [Pa] per
+    # blocked-syringe record, in group order]; without the offsets the law's level is held
+    n_p = layout.size()
+    tube = Tube(layout.from_theta(theta[:n_p], base.params), base.geometry)
+    ok = layout.feasible(theta[:n_p], base.params)
+    offsets = theta[n_p:] if theta.shape[0] > n_p else None
     out = []
+    i0 = 0
     for g, sub in zip(groups, subs):
-        R, i = jax.vmap(lambda e: replay(tube, e, sub, "rodas4", freeze_jacobian))(g)
+        m = int(g.ts.shape[0])
+        if g.closed_syringe and offsets is not None:
+            dP = offsets[i0:i0 + m]
+            i0 += m
+        else:
+            dP = jnp.zeros(m)
+        R, i = jax.vmap(lambda e, d: replay(tube, e, sub, "rodas4", freeze_jacobian, d))(g, dP)
         if "radius" in signals:
             out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
         if "current" in signals:
             out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
+        if g.closed_syringe and offsets is not None:  # the pressure sensor's information on the level
+            out.append(dP / g.level_std)
     # outside the cone (W > 0, K1 > 0) the residuals are NaN: the optimisers reject such a step
     return jnp.where(ok, jnp.concatenate(out), jnp.nan)
 
@@ -364,7 +433,7 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
 def _objective(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian, centre,
                prior_sigma):
     r = _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian)
-    return r if prior_sigma is None else jnp.concatenate([r, (theta - centre) / prior_sigma])
+    return r if prior_sigma is None else jnp.concatenate([r, (theta[:centre.shape[0]] - centre) / prior_sigma])
 
 
 # module level, with the records as arguments: a fit of other records of the same shapes
@@ -381,11 +450,13 @@ def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_ra
 
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
-                   freeze_jacobian: bool = False) -> Callable:
+                   freeze_jacobian: bool = False, pressure_offsets: bool = False) -> Callable:
     """θ ↦ the weighted residual vector over all experiments (masked samples are 0).
     `freeze_jacobian`: its forward-mode Jacobian through the frozen-Jacobian tangent of
     the integrator (the same residuals; a slightly inexact, several times cheaper
-    Jacobian)."""
+    Jacobian). `pressure_offsets`: θ ends with one pressure level [Pa] per
+    blocked-syringe record (`residuals.n_offsets` of them), each with a residual row
+    offset / its standard error (the pressure sensor's information on it)."""
     stacked, members = _groups(exps)
     subs = tuple(max(replay_substeps(e.ts, max_step) for e in m) for m in members)
 
@@ -400,8 +471,11 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
             masks.append(np.asarray(g.radius_mask, bool).ravel())
         if "current" in signals:
             masks.append(np.asarray(g.current_mask, bool).ravel())
+        if g.closed_syringe and pressure_offsets:
+            masks.append(np.ones(int(g.ts.shape[0]), bool))
     residuals.mask = np.concatenate(masks)
     residuals.groups, residuals.subs = stacked, subs
+    residuals.n_offsets = n_pressure_offsets(stacked) if pressure_offsets else 0
     return residuals
 
 
@@ -427,6 +501,7 @@ class FitResult:
     history: list[float]
     bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
     scales: np.ndarray | None = None  # per label: a linear coordinate's scale (value = θ·scale), 0 for log
+    pressure_offsets: dict | None = None  # per blocked-syringe record: the fitted level [Pa] and its std
 
     @property
     def relative_std(self) -> np.ndarray:
@@ -446,6 +521,7 @@ class FitResult:
             "singular_values": [float(v) for v in self.singular_values],
             "correlation": [[float(c) for c in row] for row in self.correlation],
             "unidentifiable": self.unidentifiable,
+            **({"pressure_offsets": self.pressure_offsets} if self.pressure_offsets else {}),
             **({"bootstrap": self.bootstrap} if self.bootstrap else {}),
         }
 
@@ -526,7 +602,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
-              coordinates: str = "log") -> FitResult:
+              coordinates: str = "log", pressure_offsets: bool = True, syringe: str = "auto") -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -563,6 +639,26 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     (the noise's optimum) in ~6 more, with every error within 1.7 of its standard errors
     (C3 −21 % ± 21 %, C2 +1.9 % ± 1.3 %, K1 not determined).
 
+    `pressure_offsets`: a blocked-syringe record (replayed with its gas law closed in the
+    simulation, `experiment_from_record`) gets its pressure level fitted too, a nuisance
+    parameter with the pressure sensor's information on it (its samples' mean: σ/√N,
+    ~0.24 Pa on a 3 s step) as a data row; the parameters' standard errors then include
+    that level's uncertainty (`FitResult.pressure_offsets` reports each). Measured on the
+    quick Θ2 steps of a ±10 % tube at the rig's noise: with the level held at the
+    regression's, the true model's residuals were offset by +0.26 / +0.31 µm before the
+    step (5 σ of a 500-sample mean) and the joint fit moved the elastic constants and the
+    creep to absorb it (η of the 4 s branch 4.7 standard errors off).
+
+    `syringe`: how blocked-syringe records are replayed — `"closed"` (the gas law closed
+    on the simulated radius, `pressure="gas-law"` of `experiment_from_record`), `"input"`
+    (the law at the measured radius drives the replay, `pressure="syringe"`), or
+    `"auto"` (default): closed in the joint refinement, input in the other stages.
+    Why: closed is the rig's own system (white residuals, no noise fed back), but its loss
+    landscape is harder from far: measured on a noise-free 1.2 s, 5 kV step of a
+    two-branch tube (0.21 s, 0.67 ms) from a start 10 % off, Θ2 closed ran into a local
+    minimum (the fast branch's k −95 %, loss 14.5) where the input replay reaches the
+    truth in 8 iterations; the joint refinement starts from the stages' result.
+
     `bootstrap=K`: a parametric bootstrap of the reported uncertainties — K synthetic
     data sets, the fitted model's own output plus fresh sensor noise (σ as weighted,
     `seed`), each refitted from the optimum with the same compiled residual and
@@ -586,7 +682,11 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     signals = STAGE_SIGNALS[stage]
     if stage == "joint":
         signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
-    exps = [experiment_from_record(r) for r in chosen]
+    if syringe not in ("auto", "closed", "input"):
+        raise JaxdeaError(f"syringe={syringe!r}: choose 'auto', 'closed' or 'input'")
+    closed = syringe == "closed" or (syringe == "auto" and stage == "joint")
+    exps = [experiment_from_record(r, pressure="auto" if closed or r.metadata.get("syringe") != "blocked"
+                                   else "syringe") for r in chosen]
     if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
         exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
@@ -602,21 +702,27 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             first = fit_stage(stage, records, start, optimizer=optimizer, max_steps=max(3, max_steps // 3),
                               sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step, rtol=rtol,
                               progress=progress, prior_sigma=prior_sigma, prior=prior or start, fixed=fixed,
-                              jacobian=jacobian, coordinates="log")
+                              jacobian=jacobian, coordinates="log", pressure_offsets=pressure_offsets, syringe=syringe)
             fit = fit_stage(stage, records, Tube(first.params, start.geometry), optimizer=optimizer,
                             max_steps=max_steps, sigma_radius=sigma_radius, sigma_current=sigma_current,
                             max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
                             prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed, jacobian=jacobian,
-                            coordinates="linear")
+                            coordinates="linear", pressure_offsets=pressure_offsets, syringe=syringe)
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
         else:
             coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                         max_step=max_step)
+                         max_step=max_step, pressure_offsets=pressure_offsets)
     data_mask = res.mask
-    theta0 = layout.to_theta(start.params)
+    n_p, n_off = layout.size(), res.n_offsets
+    members = [e for g in _groups(exps)[1] if g[0].closed_syringe for e in g] if n_off else []
+    names = [r.path or r.metadata.get("condition", "record") for r in chosen]
+    off_labels = [f"pressure_offset:{names[next(k for k, e2 in enumerate(exps) if e2 is e)]}" for e in members]
+    labels = layout.labels + off_labels
+    scales = np.concatenate([layout.scales(), np.ones(n_off)])
+    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_off)])
     centre = layout.to_theta((prior or start).params)
     # one compilation of the objective and one of its Jacobian per stage and record shapes,
     # shared by the optimiser, the covariance and the bootstrap (and by later fits of
@@ -634,7 +740,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if not np.isfinite(history[0]):
         raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
     if progress:
-        progress(f"{stage}: {layout.size()} parameters, {len(exps)} record(s), start loss {history[0]:.4g}")
+        progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
+                 + f", {len(exps)} record(s), start loss {history[0]:.4g}")
     if optimizer in ("lm", "trf"):
         theta, iters = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage)
     elif optimizer == "lm-jax":
@@ -644,13 +751,20 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     else:
         raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
     loss = float(jnp.sum(res_jit(theta) ** 2))
-    std, corr, sv, bad, _ = uncertainty(res_jit, theta, layout.labels, jacobian=jac_jit, data_rows=data_mask.size,
-                                        scales=layout.scales())
-    params = layout.from_theta(theta, start.params)
-    boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, layout.labels, std, bootstrap, seed, optimizer, max_steps,
+    std, corr, sv, bad, _ = uncertainty(res_jit, theta, labels, jacobian=jac_jit, data_rows=data_mask.size,
+                                        scales=scales)
+    bad = [b for b in bad if b not in off_labels]
+    params = layout.from_theta(theta[:n_p], start.params)
+    boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, labels, std, bootstrap, seed, optimizer, max_steps,
                        progress, stage) if bootstrap else None)
-    return FitResult(stage, params, layout.labels, np.asarray(theta), loss, int(res_jit(theta).size), iters,
-                     time.perf_counter() - t0, std, corr, sv, bad, history, boot, layout.scales())
+    th = np.asarray(theta)
+    if boot:  # the parameters' refits (the pressure levels' scatter stays in std_log)
+        boot["theta"] = [t[:n_p] for t in boot["theta"]]
+    offsets = {lab.split(":", 1)[1]: {"offset_Pa": float(th[n_p + k]), "std_Pa": float(std[n_p + k])}
+               for k, lab in enumerate(off_labels)}
+    return FitResult(stage, params, layout.labels, th[:n_p], loss, int(res_jit(theta).size), iters,
+                     time.perf_counter() - t0, std[:n_p], corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(),
+                     offsets or None)
 
 
 def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_steps, progress, stage):
@@ -841,7 +955,8 @@ class OrderResult:
 
 
 def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[int] = (1, 2, 3, 4),
-                    criterion: str = "bic", progress: Callable[[str], None] | None = None, **kw) -> OrderResult:
+                    criterion: str = "bic", progress: Callable[[str], None] | None = None, stage: str = "theta2",
+                    starts: dict | None = None, **kw) -> OrderResult:
     """Stage Θ2 for n = 1, 2, ... creep branches (the paper tests up to n = 4), each fit
     warm-started from the previous one plus one new branch (Table 1's next most distinct
     time scale, scaled ×1.2 in k and ×0.8 in η like `default_start`; never the truth),
@@ -849,7 +964,14 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
 
     Measured on 10 s steps of a ±10 % tube (noise-free): one branch misses the 0.2 s
     creep; two (0.2 s and one at ~4 s) fit to 0.5 σ and determine ε_r to 1e-4; the two
-    ~4 s branches of Table 1 cannot be told apart from 10 s of data."""
+    ~4 s branches of Table 1 cannot be told apart from 10 s of data.
+
+    `stage="joint"`: the same loop on the joint refinement (every parameter, all
+    records), where the order is chosen with the elastic constants free too; `starts`
+    ({n: Tube}) gives a fit's own start for an order (e.g. the staged fit of that order),
+    else it grows from the previous order's fit."""
+    if stage not in ("theta2", "joint"):
+        raise JaxdeaError(f"fit_creep_order: stage {stage!r}; choose 'theta2' or 'joint'")
     if criterion not in ("aic", "bic"):
         raise JaxdeaError(f"unknown criterion {criterion!r}; choose 'aic' or 'bic'")
     orders = sorted(set(int(n) for n in orders))
@@ -866,12 +988,14 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
         if n not in orders:
             continue
         tube_n = Tube(_with_branches(params, k, eta), start.geometry)
-        fit = fit_stage("theta2", records, tube_n, progress=progress, **kw)
+        if starts and n in starts:
+            tube_n = starts[n]
+        fit = fit_stage(stage, records, tube_n, progress=progress, **kw)
         fits[n], crit[n] = fit, information_criteria(fit)
         params = fit.params
         k, eta = list(np.asarray(fit.params.k)), list(np.asarray(fit.params.eta))
         if progress:
-            progress(f"theta2 with {n} branch(es): loss {fit.loss:.6g}, AIC {crit[n]['aic']:.1f}, "
+            progress(f"{stage} with {n} branch(es): loss {fit.loss:.6g}, AIC {crit[n]['aic']:.1f}, "
                      f"BIC {crit[n]['bic']:.1f}")
     chosen = min(fits, key=lambda n: crit[n][criterion])
     return OrderResult(fits, crit, chosen, criterion)
@@ -931,15 +1055,35 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
 
 def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "theta2", "rho", "joint"),
              start: Tube | None = None, optimizer: str = "lm", max_steps: int = 60,
-             progress: Callable[[str], None] | None = None, **kw) -> tuple[Tube, list[FitResult]]:
+             progress: Callable[[str], None] | None = None, orders: Sequence[int] | None = None,
+             **kw) -> tuple[Tube, list[FitResult]]:
     """The paper's staged identification from `start` (default `default_start()`):
-    each stage starts from the previous one's result. Returns the tube and the fits."""
+    each stage starts from the previous one's result. Returns the tube and the fits.
+
+    `orders` (e.g. `(1, 2)`): stage Θ2 and the joint refinement fit each number of creep
+    branches (`fit_creep_order`) and keep the one BIC chooses; the joint loop starts its
+    smallest order from Θ2's fit of that order (with the ρ stage's resistivities), so the
+    order is chosen again where every parameter moves. Without it, the start's branches."""
     tube = default_start() if start is None else start
     fits = []
     max_step = kw.pop("max_step", None)
+    theta2_orders = None
     for stage in stages:
-        fit = fit_stage(stage, records, tube, optimizer=optimizer, max_steps=max_steps, progress=progress,
-                        max_step=max_step or 1e-3, **kw)
+        common = dict(optimizer=optimizer, max_steps=max_steps, progress=progress, max_step=max_step or 1e-3, **kw)
+        if orders and stage in ("theta2", "joint"):
+            starts = None
+            if stage == "joint" and theta2_orders is not None:
+                n0 = min(theta2_orders.fits)
+                starts = {n0: Tube(dataclasses.replace(theta2_orders.fits[n0].params, rho_s=tube.params.rho_s,
+                                                       rho_p=tube.params.rho_p), tube.geometry)}
+            loop = fit_creep_order(records, tube, orders=orders, stage=stage, starts=starts, **common)
+            if stage == "theta2":
+                theta2_orders = loop
+            fit = loop.best
+            if progress:
+                progress(f"{stage}: {loop.chosen} creep branch(es) chosen by BIC")
+        else:
+            fit = fit_stage(stage, records, tube, **common)
         tube = Tube(fit.params, tube.geometry)
         fits.append(fit)
         if progress:

@@ -86,7 +86,7 @@ class Settings:
     quick_campaigns: bool = False
     orders: tuple[int, ...] = (1, 2)
     max_steps: int = 15
-    joint_steps: int = 10
+    joint_steps: int = 20  # per order: the joint refinement chooses the order (fit_creep_order(stage="joint"))
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
     hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
     # the fits' coordinates for K1 and the Yeoh constants (fit_stage's `coordinates`): log, as
@@ -117,7 +117,7 @@ class Settings:
 
     @staticmethod
     def quick() -> Settings:
-        return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=7, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
+        return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=15, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
                         tune_steps=30, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
                         rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
                         pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
@@ -177,9 +177,16 @@ def _identification(recs, truth: TubeParams, s, say):
         say(f"identification ρ = [ρ_s, ρ_p] on the current (n = {order.chosen} chosen by BIC)")
         f3 = fit_stage("rho", fit_recs, tube, **kw)
         tube = Tube(f3.params, start.geometry)
-    say("joint refinement of all parameters on all records (radius and current)")
-    f4 = fit_stage("joint", fit_recs, tube, fixed=fix_k1, coordinates=s.joint_coordinates,
-                   **{**kw, "max_steps": s.joint_steps})
+    # the order is chosen again on the joint refinement, where the elastic constants move
+    # too: the staged Θ2 sees the ramp's creep lag through Θ1's constants (the start's creep)
+    n0 = min(order.fits)
+    p0 = dataclasses.replace(order.fits[n0].params, rho_s=tube.params.rho_s, rho_p=tube.params.rho_p)
+    say(f"joint refinement of all parameters on all records (radius and current), n = "
+        f"{', '.join(map(str, s.orders))} creep branches")
+    joint = fit_creep_order(fit_recs, Tube(p0, start.geometry), orders=s.orders, stage="joint",
+                            starts={n0: Tube(p0, start.geometry)}, fixed=fix_k1, coordinates=s.joint_coordinates,
+                            **{**kw, "max_steps": s.joint_steps})
+    f4 = joint.best
     tube = Tube(f4.params, start.geometry)
     est = params_to_dict(tube.params)
     true = params_to_dict(truth)
@@ -221,11 +228,12 @@ def _identification(recs, truth: TubeParams, s, say):
         "start": params_to_dict(start.params),
         "estimate": est,
         "parameters": rows,
-        "creep": {"orders": order.summary(), "chosen_branches": order.chosen,
+        "creep": {"orders": joint.summary(), "chosen_branches": joint.chosen, "theta2_orders": order.summary(),
                   "time_constants_true_s": sorted(tau_true.tolist()),
                   "time_constants_estimated_s": sorted(tau_est.tolist()),
                   "k_estimated": np.asarray(tube.params.k).tolist(), "eta_estimated": np.asarray(tube.params.eta).tolist()},
-        "stages": [f1.summary(), order.best.summary()] + ([f3.summary()] if s.rho_stage else []) + [f4.summary()],
+        "stages": [f1.summary(), order.best.summary()] + ([f3.summary()] if s.rho_stage else [])
+        + [f.summary() for f in joint.fits.values()],
         "undetermined": undetermined,
         "seconds": time.perf_counter() - t0,
     }
@@ -609,12 +617,15 @@ def _report(res: dict) -> str:
     # identification
     L += ["## Identification (Figs. 5–7)", "",
           f"Staged fit through the simulation from `default_start()` (Table 1 × 1.2 / 0.8, not the truth): Θ1, Θ2 "
-          f"(model order by BIC), ρ, then a joint refinement of all parameters on all records; forward-mode "
+          f"(model order by BIC), ρ, then a joint refinement of all parameters on all records for each number of "
+          f"creep branches (the order chosen again there by BIC); forward-mode "
           f"Jacobians ({idn.get('jacobian', 'exact')}: " + ("through the integrator's frozen Jacobian, the same residuals "
           "and optimum, no second derivatives of H" if idn.get('jacobian') == "frozen" else "the exact derivative of the "
           "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
-          "the pressure of their fitted gas law, the Θ1 ramp with its smoothed pressure (the sensor noise would "
-          "otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
+          "their gas law fitted to the record's pressure and radius samples: in Θ2 and ρ evaluated at the measured "
+          "radius (an input), in the joint refinement closed on the simulated radius as on the rig, with each "
+          "record's pressure level fitted as a nuisance parameter (its σ from the pressure sensor); the Θ1 ramp "
+          "with its smoothed pressure (the sensor noise would otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
           "prior that keeps undetermined parameters in place is left out of them). "
           "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]
     rows = [[k, _fmt(p["truth"]) + (f" (equivalent {_fmt(p['equivalent_truth'])})" if k == "eta0" and "equivalent_truth" in p
@@ -630,9 +641,14 @@ def _report(res: dict) -> str:
           "branches faster than the 1 ms sample interval (at the records' time scales such a branch is a dashpot "
           "in parallel with η0), each fitted branch with the sum of the true branches nearest to it in τ (parallel "
           "branches of equal τ add exactly; `reduced_truth`).", ""])
-    L += ["Model order (Θ2):", ""]
+    L += ["Model order, chosen on the joint refinement (every parameter free, all records):", ""]
     L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
                 [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]] for n, o in cr["orders"]["orders"].items()])
+    if "theta2_orders" in cr:
+        L += ["", "and on stage Θ2 alone (the elastic constants held at Θ1's, whose ramp fit carries the start's creep):", ""]
+        L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
+                    [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]]
+                     for n, o in cr["theta2_orders"]["orders"].items()])
     L += ["", f"Not determined by these records (relative standard error above 10 %): {', '.join(idn['undetermined']) or 'none'}.",
           "", f"![Θ1]({FIGURES['fig05']})", "", f"![Θ2]({FIGURES['fig06']})", "", f"![ρ]({FIGURES['fig07']})", ""]
     # Table 2
@@ -641,7 +657,8 @@ def _report(res: dict) -> str:
                 [[r["condition"], r["rmse_radius_m"], r["rmse_radius_true_model_m"], r["paper_rmse_radius_m"],
                   r["rmse_current_A"]] for r in t2["rows"]])
     L += ["", "The true model's RMSE on the same records is the floor the rig's noise sets "
-          "(the replay is driven by the measured, noisy pressure).", "", f"![validation]({FIGURES['fig09']})", ""]
+          "(the blocked syringe's gas law, fitted to each record's pressure and radius samples, is closed on the "
+          "simulated radius).", "", f"![validation]({FIGURES['fig09']})", ""]
     # IDA-PBC
     L += ["## IDA-PBC on the identified model (Figs. 10, 11)", ""]
     L += _table(["target", "strict minimum", "H_d(x*) [J]", "u* [V]", "rise [s]", "peak [kV]", "error at end [µm]", "stable"],

@@ -272,6 +272,18 @@ def cmd_control(args) -> int:
     return 0
 
 
+def _orders(text):
+    if text is None:
+        return None
+    try:
+        orders = tuple(int(n) for n in text.split(","))
+    except ValueError:
+        raise JaxdeaError(f"--orders {text!r}: give numbers of creep branches separated by commas, e.g. 1,2") from None
+    if not all(1 <= n <= 4 for n in orders):
+        raise JaxdeaError(f"--orders {text!r}: each number of creep branches must lie in 1..4")
+    return orders
+
+
 def cmd_identify(args) -> int:
     from ._identify import identify, information_criteria, plot_fit, validation_rmse
     from ._misc import write_text
@@ -295,7 +307,7 @@ def cmd_identify(args) -> int:
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
                           max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
                           jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
-                          coordinates=args.coordinates)
+                          coordinates=args.coordinates, orders=_orders(args.orders))
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -807,7 +819,8 @@ def build_parser() -> argparse.ArgumentParser:
         "file with standard errors, a Markdown report and one PNG of measured vs simulated per record. "
         "Records whose campaign is 'validation' are not fitted but scored (Table 2).",
         epilog="examples:\n  jaxdea identify rig-data/theta1-ramp.csv rig-data/theta2-*.csv --out tube.json\n"
-        "  jaxdea identify rig-data/*.csv --stage theta2 --start tube.json --out tube2.json",
+        "  jaxdea identify rig-data/*.csv --stage theta2 --start tube.json --out tube2.json\n"
+        "  jaxdea identify rig-data/theta*.csv --orders 1,2 --jacobian frozen --out tube.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("records", nargs="+", metavar="RECORD")
@@ -822,6 +835,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jacobian", choices=["exact", "frozen"], default="exact",
                    help="forward-mode Jacobian through the replay: exact, or through the integrator's frozen "
                    "Jacobian (same residuals, cheaper)")
+    p.add_argument("--orders", default=None, metavar="N,N",
+                   help="numbers of creep branches to fit in theta2 and the joint refinement, BIC chooses "
+                   "(e.g. 1,2; default: the start's branches)")
     p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="log",
                    help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
                    "(steps out of W > 0 refused); auto (theta1 log, then linear)")

@@ -33,10 +33,11 @@ def with_params(**scaled):
 
 
 def test_replay_reproduces_the_rig(records):
-    for rec, tol in ((records["theta2"], 3e-7), (records["theta1"], 1e-7)):
+    for rec, tol in ((records["theta2"], 1e-12), (records["theta1"], 1e-7)):
         e = experiment_from_record(rec)
         R, i = jax.jit(replay, static_argnums=2)(TRUE, e, substeps_for(e.ts, 1e-3))
-        # the blocked syringe's P(r) is replayed from its samples (linear between them)
+        # the blocked syringe's gas law is closed in the replay as on the rig: the same
+        # integrator on the same coupled system (the ramp's pressure is a fitted polynomial)
         assert float(np.max(np.abs(np.asarray(R) - rec.radius))) < tol
 
 
@@ -63,6 +64,14 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     # the reported uncertainties are what the noise does: 8 refits of the fitted model's
     # output plus fresh 1 µm noise scatter as the Gauss-Newton standard errors say
     # (8 refits: a sample std within 0.47-1.5 of the true one 95 % of the time)
+    # closed on the simulated radius (the joint refinement's replay), from that fit: it
+    # stays, and the syringe's pressure level is fitted beside it (noise-free: the regression's)
+    closed = fit_stage("theta2", [records["theta2"]], jaxdea.Tube(fit.params, TRUE.geometry), max_steps=5,
+                       jacobian="frozen", syringe="closed")
+    assert closed.loss < 1.0 and float(closed.params.eps_r / TRUE.params.eps_r) == pytest.approx(1.0, abs=1e-4)
+    (off,) = closed.pressure_offsets.values()
+    assert abs(off["offset_Pa"]) < 4 * off["std_Pa"] + 1e-6, off
+    assert fit.pressure_offsets is None  # the input replay has no level to fit
     boot = fit.bootstrap
     determined = [lab for lab in fit.labels if lab not in fit.unidentifiable]
     assert len(determined) >= 3, fit.unidentifiable
@@ -109,10 +118,23 @@ def test_syringe_pressure_removes_the_sensor_noise():
     # the floor is the laser's 1 µm noise through dP/dR (~1 Pa/µm on this step): ~10x below the sensor
     assert fitted < 0.15 * sensor
     assert float(np.ptp(true_P)) > 20 * sensor  # the step really moves the pressure
-    e = experiment_from_record(cr.record)  # "auto": blocked records take the gas-law pressure
+    e = experiment_from_record(cr.record)  # "auto": blocked records close the gas law in the replay
+    assert e.closed_syringe
     np.testing.assert_allclose(np.asarray(e.pressure), syringe_pressure(cr.record))
     with pytest.raises(jaxdea.JaxdeaError, match="pressure="):
         experiment_from_record(cr.record, pressure="filtered")
+    # replayed with the true tube: the law evaluated at the measured radius feeds the laser's
+    # noise back as a pressure input (correlated residuals); closed on the simulated radius,
+    # the residuals are the sensor's white noise (measured: rms 1.15 / 1.04, lag-1 0.23 / 0.02)
+    rep = jax.jit(replay, static_argnums=2)
+    stats = {}
+    for mode in ("syringe", "gas-law"):
+        em = experiment_from_record(cr.record, pressure=mode)
+        R, _ = rep(TRUE, em, substeps_for(em.ts, 1e-3))
+        res = (np.asarray(R) - cr.record.radius) / float(rig.radius_sensor.noise)
+        stats[mode] = (float(np.sqrt(np.mean(res ** 2))), float(np.corrcoef(res[:-1], res[1:])[0, 1]))
+    assert stats["gas-law"][1] < 0.1 < 0.15 < stats["syringe"][1], stats
+    assert stats["gas-law"][0] < 1.08 and stats["syringe"][0] > stats["gas-law"][0] + 0.05, stats
 
 
 def test_smoothed_pressure_of_a_ramp_averages_the_sensor_noise():
@@ -202,3 +224,20 @@ def test_standard_errors_leave_the_prior_out():
     data_only, *_ = uncertainty(res, th, ["a", "b"], data_rows=50)
     assert with_prior[0] < 0.01  # looks determined
     assert data_only[0] > 30 * with_prior[0]  # the trade with b, which the data cannot resolve
+
+
+def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_path):
+    path = tmp_path / "theta2-5kV.csv"
+    jaxdea.write_record(path, records["theta2"])
+    start = tmp_path / "start.json"
+    jaxdea.save_params(start, with_params(rho_s=1.2).params)
+    out = tmp_path / "tube.json"
+    args = ["identify", str(path), "--stage", "rho", "--start", str(start), "--jacobian", "frozen", "--out", str(out)]
+    assert main(args) == 0
+    fitted = jaxdea.load_params(out)
+    assert float(fitted.rho_s / TRUE.params.rho_s) == pytest.approx(1.0, abs=5e-3)
+    report = (tmp_path / "tube-report.md").read_text()
+    assert "rho_s" in report and (tmp_path / "tube-theta2-5kV.png").stat().st_size > 10_000
+    before = out.read_text()
+    assert main(args) == 2 and out.read_text() == before  # refuses to overwrite without --force
+    assert main(args[:-2] + ["--orders", "1,x", "--out", str(tmp_path / "other.json")]) == 2
