@@ -86,7 +86,10 @@ class Settings:
     quick_campaigns: bool = False
     orders: tuple[int, ...] = (1, 2)
     max_steps: int = 15
-    joint_steps: int = 20  # per order: the joint refinement chooses the order (fit_creep_order(stage="joint"))
+    # per order: the joint refinement chooses the order (fit_creep_order(stage="joint")). Measured
+    # on the full run: 35 steps instead of 20 (+280 s) lowered the loss by 65 (of 34685) and
+    # moved the determined estimates by ≤ 0.32 percentage points (η of the branches 5–12 σ off both ways)
+    joint_steps: int = 20
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
     hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
     # the fits' coordinates for K1 and the Yeoh constants (fit_stage's `coordinates`): log, as
@@ -185,7 +188,8 @@ def _identification(recs, truth: TubeParams, s, say):
         f"{', '.join(map(str, s.orders))} creep branches")
     joint = fit_creep_order(fit_recs, Tube(p0, start.geometry), orders=s.orders, stage="joint",
                             starts={n0: Tube(p0, start.geometry)}, fixed=fix_k1, coordinates=s.joint_coordinates,
-                            **{**kw, "max_steps": s.joint_steps})
+                            **{**kw, "max_steps": s.joint_steps,
+                               "progress": lambda m: say(m) if "branch(es)" in m else None})
     f4 = joint.best
     tube = Tube(f4.params, start.geometry)
     est = params_to_dict(tube.params)
