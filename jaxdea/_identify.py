@@ -647,7 +647,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     quick Θ2 steps of a ±10 % tube at the rig's noise: with the level held at the
     regression's, the true model's residuals were offset by +0.26 / +0.31 µm before the
     step (5 σ of a 500-sample mean) and the joint fit moved the elastic constants and the
-    creep to absorb it (η of the 4 s branch 4.7 standard errors off).
+    creep to absorb it (η of the 4 s branch 4.7 standard errors off; with the level fitted,
+    the same run: 3.2, its standard error 0.098 → 0.141 %).
 
     `syringe`: how blocked-syringe records are replayed — `"closed"` (the gas law closed
     on the simulated radius, `pressure="gas-law"` of `experiment_from_record`), `"input"`
