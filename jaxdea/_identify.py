@@ -1002,6 +1002,14 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     return OrderResult(fits, crit, chosen, criterion)
 
 
+def joint_starts(theta2: OrderResult, tube: Tube) -> dict:
+    """The joint order loop's start: Θ2's fit of its smallest order with `tube`'s
+    resistivities (the ρ stage's), as `fit_creep_order(stage="joint", starts=)` takes it."""
+    n0 = min(theta2.fits)
+    return {n0: Tube(dataclasses.replace(theta2.fits[n0].params, rho_s=tube.params.rho_s, rho_p=tube.params.rho_p),
+                     tube.geometry)}
+
+
 def reduced_truth(truth: TubeParams, fitted: TubeParams, *, dashpot_below: float = 1e-3) -> dict:
     """What a model with fewer creep branches than `truth` should find, to compare a fit
     with a known (virtual) tube: each true branch with τ = η/k below `dashpot_below`
@@ -1072,11 +1080,7 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     for stage in stages:
         common = dict(optimizer=optimizer, max_steps=max_steps, progress=progress, max_step=max_step or 1e-3, **kw)
         if orders and stage in ("theta2", "joint"):
-            starts = None
-            if stage == "joint" and theta2_orders is not None:
-                n0 = min(theta2_orders.fits)
-                starts = {n0: Tube(dataclasses.replace(theta2_orders.fits[n0].params, rho_s=tube.params.rho_s,
-                                                       rho_p=tube.params.rho_p), tube.geometry)}
+            starts = joint_starts(theta2_orders, tube) if stage == "joint" and theta2_orders is not None else None
             loop = fit_creep_order(records, tube, orders=orders, stage=stage, starts=starts, **common)
             if stage == "theta2":
                 theta2_orders = loop

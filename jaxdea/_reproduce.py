@@ -46,6 +46,7 @@ from ._identify import (
     experiment_from_record,
     fit_creep_order,
     fit_stage,
+    joint_starts,
     reduced_truth,
     replay,
     replay_substeps,
@@ -182,12 +183,11 @@ def _identification(recs, truth: TubeParams, s, say):
         tube = Tube(f3.params, start.geometry)
     # the order is chosen again on the joint refinement, where the elastic constants move
     # too: the staged Θ2 sees the ramp's creep lag through Θ1's constants (the start's creep)
-    n0 = min(order.fits)
-    p0 = dataclasses.replace(order.fits[n0].params, rho_s=tube.params.rho_s, rho_p=tube.params.rho_p)
+    starts = joint_starts(order, tube)
     say(f"joint refinement of all parameters on all records (radius and current), n = "
         f"{', '.join(map(str, s.orders))} creep branches")
-    joint = fit_creep_order(fit_recs, Tube(p0, start.geometry), orders=s.orders, stage="joint",
-                            starts={n0: Tube(p0, start.geometry)}, fixed=fix_k1, coordinates=s.joint_coordinates,
+    joint = fit_creep_order(fit_recs, next(iter(starts.values())), orders=s.orders, stage="joint",
+                            starts=starts, fixed=fix_k1, coordinates=s.joint_coordinates,
                             **{**kw, "max_steps": s.joint_steps,
                                "progress": lambda m: say(m) if "branch(es)" in m else None})
     f4 = joint.best
