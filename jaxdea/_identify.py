@@ -60,12 +60,16 @@ class Experiment(eqx.Module):
     current_mask: jax.Array
     zoh: bool = eqx.field(static=True)
     # a blocked syringe closed in the simulation (`pressure="gas-law"`): the pressure is
-    # $1/(a + b V(r)) - P_{atm}$ of the *simulated* radius, `gas = [a, b, P_atm]`
+    # $1/(a + b V(r)) - P_{atm}$ of the *simulated* radius, `gas = [a, b, P_atm, V̄]`
+    # (V̄: the record's mean swept volume, the pivot of a fitted slope)
     gas: jax.Array | None = None
     closed_syringe: bool = eqx.field(static=True, default=False)
     # the standard error of that law's level [Pa] (the pressure sensor's noise over the
     # record's samples): the prior of the record's fitted pressure offset
     level_std: jax.Array | None = None
+    # the relative standard error of the law's slope b (the regression's): the prior of
+    # the record's fitted slope correction
+    slope_std: jax.Array | None = None
 
 
 P_ATM = 101_325.0  # [Pa], as the rig's default
@@ -84,13 +88,14 @@ def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: flo
     Why: replayed with the measured pressure, the sensor's noise (0.1 mmHg on the rig)
     enters the model as an input and moves the simulated radius by a few µm, which
     biases Θ2 and makes its residuals ~3σ (errors in variables). Returns Pa."""
-    a, b, V = _gas_law(record, geometry, atmospheric_pressure)
+    a, b, V, _ = _gas_law(record, geometry, atmospheric_pressure)
     return 1.0 / (a + b * V) - atmospheric_pressure
 
 
 def _gas_law(record: Record, geometry, atmospheric_pressure: float):
     """Least-squares `a, b` of $1/(P + P_{atm}) = a + b V(R)$ over the record's samples
-    (V: the swept volume, `Tube.swept_volume`), and V at the samples."""
+    (V: the swept volume, `Tube.swept_volume`), V at the samples, and the relative
+    standard error of `b` (the regression's)."""
     geometry = Tube().geometry if geometry is None else geometry
     tube = Tube(geometry=geometry)
     R = np.asarray(record.radius, float)
@@ -103,7 +108,9 @@ def _gas_law(record: Record, geometry, atmospheric_pressure: float):
     fit = A @ coef
     if not (np.all(np.isfinite(fit)) and np.all(fit > 0)):
         raise RecordError(f"{record.path or 'record'}: the blocked-syringe pressure fit failed (coefficients {coef})")
-    return float(coef[0] - coef[1] * V.mean()), float(coef[1]), V
+    dof = max(y.size - 2, 1)
+    b_std = math.sqrt(float(np.sum((y - fit) ** 2)) / dof / max(float(Vc @ Vc), 1e-300))
+    return float(coef[0] - coef[1] * V.mean()), float(coef[1]), V, abs(b_std / float(coef[1]))
 
 
 def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15) -> np.ndarray:
@@ -184,15 +191,16 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     cmask = np.zeros_like(t, bool)
     if has_i and on.size:
         cmask = (t >= t[on[0]]) & (t <= t[on[0]] + rho_window)
-    gas = level_std = None
+    gas = level_std = slope_std = None
     if pressure in ("syringe", "gas-law"):
-        a, b, V = _gas_law(record, geometry, P_ATM)
+        a, b, V, b_rel = _gas_law(record, geometry, P_ATM)
         P = 1.0 / (a + b * V) - P_ATM
         if pressure == "gas-law":
-            gas = jnp.asarray([a, b, P_ATM])
+            gas = jnp.asarray([a, b, P_ATM, float(V.mean())])
             meas = np.asarray(record.pressure, float)
-            # floored at 1 mPa: a noise-free record pins its level without a singular row
+            # floored at 1 mPa and 1e-9: a noise-free record pins its law without a singular row
             level_std = jnp.asarray(max(float(np.sqrt(np.mean((meas - P) ** 2) / meas.size)), 1e-3))
+            slope_std = jnp.asarray(max(b_rel, 1e-9))
     elif pressure == "smoothed":
         P = smoothed_pressure(record)
     else:
@@ -200,7 +208,7 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
                       jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh",
-                      gas, gas is not None, level_std)
+                      gas, gas is not None, level_std, slope_std)
 
 
 def replay_substeps(ts, max_step: float = 1e-3) -> int:
@@ -225,19 +233,22 @@ def substeps_for(ts, max_step: float = 1e-3) -> int:
 
 
 def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4", freeze_jacobian: bool = False,
-           pressure_offset=0.0):
+           pressure_offset=0.0, pressure_slope=0.0):
     """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval:
     (radius, current) at the record's sample times. `freeze_jacobian`: the cheap
     forward-mode tangent of `rosenbrock_step` (the same values). `pressure_offset` [Pa]:
-    added to a closed syringe's gas law (the level the fits estimate per record)."""
+    added to a closed syringe's gas law (the level the fits estimate per record);
+    `pressure_slope`: the law's slope b scaled by 1 + this, about the record's mean swept
+    volume (so level and slope do not trade)."""
     ts = exp.ts
     n = ts.shape[0]
     s = tube.state_scale()
     if exp.closed_syringe:
-        a, b, p_atm = exp.gas[0], exp.gas[1], exp.gas[2]
+        a, b, p_atm, v_mean = exp.gas[0], exp.gas[1], exp.gas[2], exp.gas[3]
 
         def gas(r):
-            return 1.0 / (a + b * tube.swept_volume(r)) - p_atm + pressure_offset
+            return 1.0 / (a + b * v_mean + b * (1.0 + pressure_slope) * (tube.swept_volume(r) - v_mean)) - p_atm \
+                + pressure_offset
 
         # the start: at rest on the gas law (a fixed point of r ↦ equilibrium at gas(r),
         # a contraction: the syringe's ~1 Pa/µm against the tube's compliance); from the
@@ -405,27 +416,36 @@ def n_pressure_offsets(groups) -> int:
 
 def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian):
     # θ = [the layout's parameters, then (optionally) one pressure offset [Pa] per
-    # blocked-syringe record, in group order]; without the offsets the law's level is held
+    # blocked-syringe record, in group order, then (optionally) one relative slope
+    # correction per such record]; without them the law's level / slope is held
     n_p = layout.size()
     tube = Tube(layout.from_theta(theta[:n_p], base.params), base.geometry)
     ok = layout.feasible(theta[:n_p], base.params)
-    offsets = theta[n_p:] if theta.shape[0] > n_p else None
+    n_c = n_pressure_offsets(groups)
+    extra = theta.shape[0] - n_p  # static: 0, n_c (levels) or 2 n_c (levels and slopes)
+    if extra not in (0, n_c, 2 * n_c):
+        raise JaxdeaError(f"theta has {extra} entries beyond the {n_p} parameters; expected 0, {n_c} or {2 * n_c}")
+    offsets = theta[n_p:n_p + n_c] if extra else None
+    slopes = theta[n_p + n_c:] if extra == 2 * n_c and n_c else None
     out = []
     i0 = 0
     for g, sub in zip(groups, subs):
         m = int(g.ts.shape[0])
+        dP, ds = jnp.zeros(m), jnp.zeros(m)
         if g.closed_syringe and offsets is not None:
             dP = offsets[i0:i0 + m]
+            if slopes is not None:
+                ds = slopes[i0:i0 + m]
             i0 += m
-        else:
-            dP = jnp.zeros(m)
-        R, i = jax.vmap(lambda e, d: replay(tube, e, sub, "rodas4", freeze_jacobian, d))(g, dP)
+        R, i = jax.vmap(lambda e, d, s: replay(tube, e, sub, "rodas4", freeze_jacobian, d, s))(g, dP, ds)
         if "radius" in signals:
             out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
         if "current" in signals:
             out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
-        if g.closed_syringe and offsets is not None:  # the pressure sensor's information on the level
+        if g.closed_syringe and offsets is not None:  # the pressure sensor's information on the law
             out.append(dP / g.level_std)
+            if slopes is not None:
+                out.append(ds / g.slope_std)
     # outside the cone (W > 0, K1 > 0) the residuals are NaN: the optimisers reject such a step
     return jnp.where(ok, jnp.concatenate(out), jnp.nan)
 
@@ -450,13 +470,18 @@ def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_ra
 
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
-                   freeze_jacobian: bool = False, pressure_offsets: bool = False) -> Callable:
+                   freeze_jacobian: bool = False, pressure_offsets: bool = False,
+                   pressure_slopes: bool = False) -> Callable:
     """θ ↦ the weighted residual vector over all experiments (masked samples are 0).
     `freeze_jacobian`: its forward-mode Jacobian through the frozen-Jacobian tangent of
     the integrator (the same residuals; a slightly inexact, several times cheaper
     Jacobian). `pressure_offsets`: θ ends with one pressure level [Pa] per
     blocked-syringe record (`residuals.n_offsets` of them), each with a residual row
-    offset / its standard error (the pressure sensor's information on it)."""
+    offset / its standard error (the pressure sensor's information on it).
+    `pressure_slopes` (with `pressure_offsets`): then one relative correction of the law's
+    slope per such record, with the regression's standard error as its row."""
+    if pressure_slopes and not pressure_offsets:
+        raise JaxdeaError("pressure_slopes=True needs pressure_offsets=True (θ holds the levels before the slopes)")
     stacked, members = _groups(exps)
     subs = tuple(max(replay_substeps(e.ts, max_step) for e in m) for m in members)
 
@@ -472,10 +497,11 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
         if "current" in signals:
             masks.append(np.asarray(g.current_mask, bool).ravel())
         if g.closed_syringe and pressure_offsets:
-            masks.append(np.ones(int(g.ts.shape[0]), bool))
+            masks.append(np.ones(int(g.ts.shape[0]) * (2 if pressure_slopes else 1), bool))
     residuals.mask = np.concatenate(masks)
     residuals.groups, residuals.subs = stacked, subs
     residuals.n_offsets = n_pressure_offsets(stacked) if pressure_offsets else 0
+    residuals.n_slopes = residuals.n_offsets if pressure_slopes else 0
     return residuals
 
 
@@ -602,7 +628,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
-              coordinates: str = "log", pressure_offsets: bool = True, syringe: str = "auto") -> FitResult:
+              coordinates: str = "log", pressure_offsets: bool = True, pressure_slopes: bool = True,
+              syringe: str = "auto") -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -649,6 +676,19 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     step (5 σ of a 500-sample mean) and the joint fit moved the elastic constants and the
     creep to absorb it (η of the 4 s branch 4.7 standard errors off; with the level fitted,
     the same run: 3.2, its standard error 0.098 → 0.141 %).
+
+    `pressure_slopes` (with `pressure_offsets`): the law's slope too, one relative
+    correction per record about its mean swept volume, with the regression's standard
+    error as its data row (`FitResult.pressure_offsets[...]["slope"]`). The regression
+    sees the pressure sensor's 13.3 Pa against a swing of a few hundred Pa; the replay's
+    radius sees the slope through the syringe's stiffness during the creep. Measured on the
+    quick noisy steps of ±10 % tube 0 (seed 0): with the slope held, the *true* model's
+    loss on the 5 kV step was 59 above its loss with the pressure sensor switched off
+    (3088 against 3029 for 3001 samples, lag-1 autocorrelation 0.043 against 0.025), and
+    the two-branch joint fit sat 58 below the truth's — it fitted the slope's error with
+    the creep (η of the 4 s branch 4.7 standard errors off, ε_r 2.2); with the slope
+    fitted, the truth's step loss is 3028, the fit 14 below the truth's (13 parameters),
+    η1 −1.2, ε_r +0.4 standard errors.
 
     `syringe`: how blocked-syringe records are replayed — `"closed"` (the gas law closed
     on the simulated radius, `pressure="gas-law"` of `experiment_from_record`), `"input"`
@@ -703,27 +743,31 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             first = fit_stage(stage, records, start, optimizer=optimizer, max_steps=max(3, max_steps // 3),
                               sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step, rtol=rtol,
                               progress=progress, prior_sigma=prior_sigma, prior=prior or start, fixed=fixed,
-                              jacobian=jacobian, coordinates="log", pressure_offsets=pressure_offsets, syringe=syringe)
+                              jacobian=jacobian, coordinates="log", pressure_offsets=pressure_offsets,
+                              pressure_slopes=pressure_slopes, syringe=syringe)
             fit = fit_stage(stage, records, Tube(first.params, start.geometry), optimizer=optimizer,
                             max_steps=max_steps, sigma_radius=sigma_radius, sigma_current=sigma_current,
                             max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
                             prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed, jacobian=jacobian,
-                            coordinates="linear", pressure_offsets=pressure_offsets, syringe=syringe)
+                            coordinates="linear", pressure_offsets=pressure_offsets,
+                            pressure_slopes=pressure_slopes, syringe=syringe)
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
         else:
             coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                         max_step=max_step, pressure_offsets=pressure_offsets)
+                         max_step=max_step, pressure_offsets=pressure_offsets,
+                         pressure_slopes=pressure_offsets and pressure_slopes)
     data_mask = res.mask
-    n_p, n_off = layout.size(), res.n_offsets
+    n_p, n_off, n_sl = layout.size(), res.n_offsets, res.n_slopes
     members = [e for g in _groups(exps)[1] if g[0].closed_syringe for e in g] if n_off else []
     names = [r.path or r.metadata.get("condition", "record") for r in chosen]
-    off_labels = [f"pressure_offset:{names[next(k for k, e2 in enumerate(exps) if e2 is e)]}" for e in members]
+    rec_names = [names[next(k for k, e2 in enumerate(exps) if e2 is e)] for e in members]
+    off_labels = [f"pressure_offset:{nm}" for nm in rec_names] + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
     labels = layout.labels + off_labels
-    scales = np.concatenate([layout.scales(), np.ones(n_off)])
-    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_off)])
+    scales = np.concatenate([layout.scales(), np.ones(n_off + n_sl)])
+    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_off + n_sl)])
     centre = layout.to_theta((prior or start).params)
     # one compilation of the objective and one of its Jacobian per stage and record shapes,
     # shared by the optimiser, the covariance and the bootstrap (and by later fits of
@@ -742,6 +786,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
     if progress:
         progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
+                 + (" and slope(s)" if n_sl else "")
                  + f", {len(exps)} record(s), start loss {history[0]:.4g}")
     if optimizer in ("lm", "trf"):
         theta, iters = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage)
@@ -761,8 +806,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     th = np.asarray(theta)
     if boot:  # the parameters' refits (the pressure levels' scatter stays in std_log)
         boot["theta"] = [t[:n_p] for t in boot["theta"]]
-    offsets = {lab.split(":", 1)[1]: {"offset_Pa": float(th[n_p + k]), "std_Pa": float(std[n_p + k])}
-               for k, lab in enumerate(off_labels)}
+    offsets = {nm: {"offset_Pa": float(th[n_p + k]), "std_Pa": float(std[n_p + k]),
+                    **({"slope": float(th[n_p + n_off + k]), "slope_std": float(std[n_p + n_off + k])}
+                       if k < n_sl else {})}
+               for k, nm in enumerate(rec_names)}
     return FitResult(stage, params, layout.labels, th[:n_p], loss, int(res_jit(theta).size), iters,
                      time.perf_counter() - t0, std[:n_p], corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(),
                      offsets or None)

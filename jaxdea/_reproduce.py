@@ -628,7 +628,8 @@ def _report(res: dict) -> str:
           "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
           "their gas law fitted to the record's pressure and radius samples: in Θ2 and ρ evaluated at the measured "
           "radius (an input), in the joint refinement closed on the simulated radius as on the rig, with each "
-          "record's pressure level fitted as a nuisance parameter (its σ from the pressure sensor); the Θ1 ramp "
+          "record's pressure level and the law's slope fitted as nuisance parameters (their σ from the pressure "
+          "sensor and the law's regression); the Θ1 ramp "
           "with its smoothed pressure (the sensor noise would otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
           "prior that keeps undetermined parameters in place is left out of them). "
           "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]

@@ -9,7 +9,7 @@ import pytest
 
 import jaxdea
 from jaxdea._campaigns import Condition, perturbed_tube, run_condition
-from jaxdea._identify import experiment_from_record, fit_stage, replay, substeps_for
+from jaxdea._identify import P_ATM, experiment_from_record, fit_stage, replay, substeps_for
 from jaxdea._rig import VirtualRig
 from jaxdea.cli import main
 
@@ -71,6 +71,8 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     assert closed.loss < 1.0 and float(closed.params.eps_r / TRUE.params.eps_r) == pytest.approx(1.0, abs=1e-4)
     (off,) = closed.pressure_offsets.values()
     assert abs(off["offset_Pa"]) < 4 * off["std_Pa"] + 1e-6, off
+    # and the law's slope beside it (noise-free: the regression's, to its floor)
+    assert abs(off["slope"]) < 4 * off["slope_std"] + 1e-8, off
     assert fit.pressure_offsets is None  # the input replay has no level to fit
     boot = fit.bootstrap
     determined = [lab for lab in fit.labels if lab not in fit.unidentifiable]
@@ -120,6 +122,11 @@ def test_syringe_pressure_removes_the_sensor_noise():
     assert float(np.ptp(true_P)) > 20 * sensor  # the step really moves the pressure
     e = experiment_from_record(cr.record)  # "auto": blocked records close the gas law in the replay
     assert e.closed_syringe
+    # the law's slope (the syringe's stiffness) against the true air's, (P_b + P_atm) V_a:
+    # within 4 of the regression's standard error, which the fits use as its prior row
+    b_true = 1.0 / ((float(true_P[0]) + P_ATM) * float(rig.air_volume))
+    assert 1e-4 < float(e.slope_std) < 1e-2, float(e.slope_std)
+    assert abs(float(e.gas[1]) / b_true - 1) < 4 * float(e.slope_std), (float(e.gas[1]) / b_true - 1, float(e.slope_std))
     np.testing.assert_allclose(np.asarray(e.pressure), syringe_pressure(cr.record))
     with pytest.raises(jaxdea.JaxdeaError, match="pressure="):
         experiment_from_record(cr.record, pressure="filtered")
