@@ -11,7 +11,7 @@ records alone, at the rig's sensor noise). Writes identify_virtual_tube-<tag>.js
 prints the table and the validation RMSE against the true model's on the same records.
 
     python experiments/identify_virtual_tube.py [--out DIR] [--tube-seed N] [--seed N] [--noise] [--quick]
-        [--orders 1,2] [--joint-steps N] [--force]
+        [--orders 1,2,3] [--joint-steps N] [--force]
 """
 
 import json
@@ -30,7 +30,7 @@ ap = parser(__doc__)
 ap.add_argument("--noise", action="store_true", help="the rig's default sensor noise (default: noise-free)")
 ap.add_argument("--quick", action="store_true", help="the quick campaigns (20 s ramp, 3 s steps)")
 ap.add_argument("--tube-seed", type=int, default=0, help="seed of the ±10 %% true tube")
-ap.add_argument("--orders", default="1,2", help="numbers of creep branches to try (BIC chooses)")
+ap.add_argument("--orders", default="1,2,3", help="numbers of creep branches to try (BIC chooses)")
 ap.add_argument("--joint-steps", type=int, default=None, help="the joint refinement's step budget (default: reproduce's)")
 args = ap.parse_args()
 tag = ("noisy" if args.noise else "noisefree") + ("-quick" if args.quick else "") + f"-tube{args.tube_seed}"

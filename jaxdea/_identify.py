@@ -658,7 +658,12 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     of K1 against the Yeoh constants is straight there); the other stages in log
     coordinates (a joint refinement in linear ones was measured worse: in the quick
     reproduce run it left the creep branches at 1.9 s and 4.1 s and ε_r 1.3 % off, where
-    log coordinates from the same start recover 0.23 s, 4.3 s and ε_r to 0.01 %); every
+    log coordinates from the same start recover 0.23 s, 4.3 s and ε_r to 0.01 %) —
+    the joint refinement under `"auto"` runs in log coordinates for `max_steps`, then
+    polishes in linear ones for a third of that (measured on the quick noise-free ±10 %
+    tube 0, three branches: from the log fit's loss 5.7 with K1 −62 %, C2 −0.34 %, the
+    linear polish reached 0.46 with K1 +14 %, C2 +0.21 %, C3 −1.7 % in 6 iterations,
+    where 30 more in log reached 3.0 with K1 −52 %); every
     stage in log coordinates with `optimizer="optax"` (a gradient cannot step around a
     refused point). Measured on the full noisy Θ1 ramp of the Table 1 tube, true creep,
     start 20 % off: log alone ran to K1 ≈ 0, C3 +72 % at a loss 659 above the truth's in
@@ -737,6 +742,11 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
                           "cannot step around; use coordinates='log' with optimizer='optax'")
     if coordinates == "auto":
+        common = dict(optimizer=optimizer, max_steps=max_steps, sigma_radius=sigma_radius,
+                      sigma_current=sigma_current, max_step=max_step, rtol=rtol, progress=progress,
+                      prior_sigma=prior_sigma, prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed,
+                      jacobian=jacobian, pressure_offsets=pressure_offsets, pressure_slopes=pressure_slopes,
+                      syringe=syringe)
         if optimizer == "optax":
             coordinates = "log"
         elif stage == "theta1" and any(nm in names for nm in ("Ca", "Cb", "Cg")):
@@ -751,6 +761,12 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
                             prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed, jacobian=jacobian,
                             coordinates="linear", pressure_offsets=pressure_offsets,
                             pressure_slopes=pressure_slopes, syringe=syringe)
+            return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
+                                       seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
+        elif stage == "joint" and any(nm in names for nm in ("Ca", "Cb", "Cg")):
+            first = fit_stage(stage, records, start, **{**common, "coordinates": "log", "bootstrap": 0})
+            fit = fit_stage(stage, records, Tube(first.params, start.geometry),
+                            **{**common, "coordinates": "linear", "max_steps": max(3, max_steps // 3)})
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
         else:
@@ -768,7 +784,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     labels = layout.labels + off_labels
     scales = np.concatenate([layout.scales(), np.ones(n_off + n_sl)])
     theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_off + n_sl)])
-    centre = layout.to_theta((prior or start).params)
+    prior_params = (prior or start).params
+    if np.shape(prior_params.k) != np.shape(start.params.k):  # a prior of another order: its creep from the start
+        prior_params = _with_branches(prior_params, start.params.k, start.params.eta)
+    centre = layout.to_theta(prior_params)
     # one compilation of the objective and one of its Jacobian per stage and record shapes,
     # shared by the optimiser, the covariance and the bootstrap (and by later fits of
     # records of the same shapes)
@@ -959,12 +978,12 @@ def default_start(n_branches: int = 4) -> Tube:
     """A start that is not the truth: Table 1 with every parameter scaled by a fixed,
     documented factor (×1.2 or ×0.8; the Yeoh constants so that the start stays inside
     the cone $C_\\alpha, C_\\beta, C_\\gamma > 0$), and for n < 4 branches the Table 1
-    branches of the most distinct time scales (4.4 s, 0.21 s, 0.67 ms; as `fit_creep_order`). The virtual tubes of the tests are drawn within ±10 % of Table 1,
+    branches in `fit_creep_order`'s order (4.4 s, 0.21 s, 4.2 s). The virtual tubes of the tests are drawn within ±10 % of Table 1,
     so this start is 10–30 % off every true parameter."""
     p = TubeParams()
     if not 1 <= n_branches <= len(_BRANCH_LADDER):
         raise JaxdeaError(f"n_branches = {n_branches} must lie in 1..{len(_BRANCH_LADDER)}")
-    keep = np.sort(np.asarray(_BRANCH_LADDER[:n_branches]))  # the most distinct time scales first
+    keep = np.sort(np.asarray(_BRANCH_LADDER[:n_branches]))  # in the order fit_creep_order adds them
     f = [1.2, 0.8]
     return Tube(TubeParams(p.K1 * 1.2, p.C1 * 1.2, p.C2 * 0.8, p.C3 * 1.2, p.eta0 * 0.8,
                            np.asarray(p.k)[keep] * np.array([f[j % 2] for j in range(len(keep))]),
@@ -972,9 +991,33 @@ def default_start(n_branches: int = 4) -> Tube:
                            p.eps_r * 0.8, p.rho_s * 1.2, p.rho_p * 0.8))
 
 
-# Table 1's branches in the order a growing model adds them: the most distinct time
-# scales first (4.4 s, 0.21 s, 0.67 ms, then the second slow one, 4.2 s)
-_BRANCH_LADDER = (2, 1, 3, 0)
+# Table 1's branches in the order a growing model adds them: 4.4 s, 0.21 s, then the
+# second slow one (4.2 s), then 0.67 ms, which acts at the 1 ms sample interval as a
+# dashpot beside η0 (`reduced_truth`). Measured on the quick noise-free records of ±10 %
+# tube 0 (slow pair 4.04 s and 4.42 s): the truth with its 0.79 ms branch folded into η0
+# (three branches) refits to loss 0.18 with K1 +0.25 %, C2 +0.002 %, where the best two-
+# branch model sits at 0.85 with K1 −98 %, C2 −1.29 % (the merged pair's error moves the
+# elastic constants along the K1 valley)
+_BRANCH_LADDER = (2, 1, 0, 3)
+
+
+def _grow(k, eta, j):
+    """The creep branches of the next order: Table 1's branch j (×1.2 in k, ×0.8 in η, as
+    `default_start`), or, where a fitted branch lies within a factor 2 of its τ, that
+    branch split in two of half its stiffness and τ × 0.85, × 1.15 (a start beside the
+    previous optimum instead of one that double-counts the stiffness)."""
+    table = TubeParams()
+    k_t, eta_t = np.asarray(table.k), np.asarray(table.eta)
+    k, eta = [float(v) for v in k], [float(v) for v in eta]
+    tau_new = eta_t[j] / k_t[j]
+    if k:
+        tau = np.asarray(eta) / np.asarray(k)
+        i = int(np.argmin(np.abs(np.log(tau / tau_new))))
+        if abs(np.log(tau[i] / tau_new)) < np.log(2.0):
+            half = k[i] / 2
+            k[i], eta[i] = half, half * tau[i] * 0.85
+            return k + [half], eta + [half * tau[i] * 1.15]
+    return k + [k_t[j] * 1.2], eta + [eta_t[j] * 0.8]
 
 
 def _with_branches(params: TubeParams, k, eta) -> TubeParams:
@@ -1006,8 +1049,9 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
                     criterion: str = "bic", progress: Callable[[str], None] | None = None, stage: str = "theta2",
                     starts: dict | None = None, **kw) -> OrderResult:
     """Stage Θ2 for n = 1, 2, ... creep branches (the paper tests up to n = 4), each fit
-    warm-started from the previous one plus one new branch (Table 1's next most distinct
-    time scale, scaled ×1.2 in k and ×0.8 in η like `default_start`; never the truth),
+    warm-started from the previous one plus one new branch (`_grow`: Table 1's next
+    time scale, scaled ×1.2 in k and ×0.8 in η like `default_start`, or a fitted branch
+    of nearly that τ split in two; never the truth),
     and the order chosen by the information criterion (`"bic"` or `"aic"`).
 
     Measured on 10 s steps of a ±10 % tube (noise-free): one branch misses the 0.2 s
@@ -1025,14 +1069,11 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     orders = sorted(set(int(n) for n in orders))
     if not orders or orders[0] < 1 or orders[-1] > len(_BRANCH_LADDER):
         raise JaxdeaError(f"orders {orders} must lie in 1..{len(_BRANCH_LADDER)}")
-    table = TubeParams()
-    k_t, eta_t = np.asarray(table.k), np.asarray(table.eta)
     fits, crit = {}, {}
     k, eta = [], []
     params = start.params
     for n in range(1, orders[-1] + 1):
-        j = _BRANCH_LADDER[n - 1]
-        k, eta = list(k) + [k_t[j] * 1.2], list(eta) + [eta_t[j] * 0.8]
+        k, eta = _grow(k, eta, _BRANCH_LADDER[n - 1])
         if n not in orders:
             continue
         tube_n = Tube(_with_branches(params, k, eta), start.geometry)
@@ -1119,8 +1160,13 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     `orders` (e.g. `(1, 2)`): stage Θ2 and the joint refinement fit each number of creep
     branches (`fit_creep_order`) and keep the one BIC chooses; the joint loop starts its
     smallest order from Θ2's fit of that order (with the ρ stage's resistivities), so the
-    order is chosen again where every parameter moves. Without it, the start's branches."""
+    order is chosen again where every parameter moves. Without it, the start's branches.
+
+    Every stage's prior (`fit_stage(prior=)`) is `start` unless `prior` is given."""
     tube = default_start() if start is None else start
+    # every stage's prior is centred on this start, not on the previous stage's result: a
+    # parameter the records cannot determine (K1) stays near it instead of following the chain
+    kw.setdefault("prior", tube)
     fits = []
     max_step = kw.pop("max_step", None)
     theta2_orders = None

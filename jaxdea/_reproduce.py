@@ -100,7 +100,10 @@ class Settings:
     # ramp's lag, computed with the start's creep, moves K1 along its valley in linear
     # coordinates; a joint refinement in linear coordinates lost the 0.2 s branch
     theta1_coordinates: str = "log"
-    joint_coordinates: str = "log"
+    # the joint refinement: log coordinates, then a linear polish (fit_stage's "auto"); measured on
+    # the quick noise-free ±10 % tube 0 (three branches) it took K1 from −62 % to +14 % and C2 from
+    # −0.34 % to +0.21 % in 6 iterations, where log alone crawls along the K1 valley
+    joint_coordinates: str = "auto"
     # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals
     # and optimum, no second derivatives of H (measured on the Θ2 benchmark: 10.8 s against
     # 23.1 s for the exact one, the same loss and ε_r); "exact" for the exact one
@@ -165,7 +168,10 @@ def _campaigns(rig, seed, s, out_dir, overwrite, say):
 def _identification(recs, truth: TubeParams, s, say):
     fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
     start = default_start()
-    kw = dict(max_steps=s.max_steps, progress=None, jacobian=s.jacobian)
+    # the prior of every stage is the start (fit_stage's prior_sigma, one e-fold), not the previous
+    # stage's result: measured on the quick noise-free ±10 % tube 0, a prior that followed the chain
+    # let Θ1 (fitted with the start's creep) take K1 to −94 % and the joint fit to −98 %, C2 −1.29 %
+    kw = dict(max_steps=s.max_steps, progress=None, jacobian=s.jacobian, prior=start)
     # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
     # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
     fix_k1 = ("K1",) if s.hold_k1 else ()

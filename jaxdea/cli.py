@@ -840,7 +840,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(e.g. 1,2; default: the start's branches)")
     p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="log",
                    help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
-                   "(steps out of W > 0 refused); auto (theta1 log, then linear)")
+                   "(steps out of W > 0 refused); auto (theta1 and joint: log, then a linear polish)")
     p.add_argument("--bootstrap", type=int, default=0, metavar="K",
                    help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's noise")

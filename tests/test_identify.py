@@ -188,6 +188,24 @@ def test_reduced_truth_folds_fast_branches_into_eta0_and_merges_equal_time_const
     assert reduced_truth(truth, own)["eta0"] == pytest.approx(59.20)
 
 
+def test_the_order_loop_grows_a_new_time_scale_and_splits_a_near_one():
+    from jaxdea._identify import _BRANCH_LADDER, _grow
+
+    t1 = jaxdea.TubeParams()
+    k, eta = _grow([], [], _BRANCH_LADDER[0])  # the 4.4 s branch, from Table 1 scaled (not a fitted value)
+    k, eta = _grow(k, eta, _BRANCH_LADDER[1])  # 0.21 s: no fitted branch within a factor 2, added
+    np.testing.assert_allclose(k, [550.0 * 1.2, 610.0 * 1.2])
+    np.testing.assert_allclose(eta, [2400.0 * 0.8, 130.0 * 0.8])
+    # the third, Table 1's 4.2 s, lies within a factor 2 of a fitted 4.1 s branch: that one
+    # is split (half the stiffness each, τ × 0.85 and × 1.15), its total stiffness kept
+    k3, eta3 = _grow([1700.0, 580.0], [1700.0 * 4.1, 120.0], _BRANCH_LADDER[2])
+    np.testing.assert_allclose(k3, [850.0, 580.0, 850.0])
+    np.testing.assert_allclose(np.asarray(eta3) / np.asarray(k3), [4.1 * 0.85, 120.0 / 580.0, 4.1 * 1.15])
+    # the fourth, 0.67 ms, is a new time scale again
+    k4, eta4 = _grow(k3, eta3, _BRANCH_LADDER[3])
+    assert k4[-1] == pytest.approx(float(t1.k[3]) * 1.2) and len(k4) == 4
+
+
 def test_linear_coordinates_round_trip_and_refuse_the_outside_of_the_yeoh_cone(records):
     from jaxdea._identify import Layout, fit_values, relative_std
 
