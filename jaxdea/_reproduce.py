@@ -628,7 +628,8 @@ def _report(res: dict) -> str:
     L += ["## Identification (Figs. 5–7)", "",
           f"Staged fit through the simulation from `default_start()` (Table 1 × 1.2 / 0.8, not the truth): Θ1, Θ2 "
           f"(model order by BIC), ρ, then a joint refinement of all parameters on all records for each number of "
-          f"creep branches (the order chosen again there by BIC); forward-mode "
+          f"creep branches (the order chosen again there by BIC; log coordinates, then a polish in linear "
+          f"ones); a weak prior centred on the start for every stage; forward-mode "
           f"Jacobians ({idn.get('jacobian', 'exact')}: " + ("through the integrator's frozen Jacobian, the same residuals "
           "and optimum, no second derivatives of H" if idn.get('jacobian') == "frozen" else "the exact derivative of the "
           "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "

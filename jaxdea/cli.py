@@ -645,8 +645,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Writes DIR/report.md, DIR/report.html (figures inline), DIR/results.json, one PNG per paper figure, "
         "DIR/identified.json and DIR/records/. Refuses to overwrite an earlier run unless --force; other files "
         "in DIR are left alone.",
-        epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (~14 min on 2 cores)\n"
-        "  jaxdea reproduce --quick --out first-look   # short horizons (~4 min)",
+        epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (~15 min on 2 cores)\n"
+        "  jaxdea reproduce --quick --out first-look   # short horizons (~5 min)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="jaxdea-reproduce", metavar="DIR", help="output folder (default jaxdea-reproduce)")
