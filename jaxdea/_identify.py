@@ -742,35 +742,22 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
                           "cannot step around; use coordinates='log' with optimizer='optax'")
     if coordinates == "auto":
-        common = dict(optimizer=optimizer, max_steps=max_steps, sigma_radius=sigma_radius,
-                      sigma_current=sigma_current, max_step=max_step, rtol=rtol, progress=progress,
-                      prior_sigma=prior_sigma, prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed,
-                      jacobian=jacobian, pressure_offsets=pressure_offsets, pressure_slopes=pressure_slopes,
-                      syringe=syringe)
-        if optimizer == "optax":
+        two_phase = (optimizer != "optax" and stage in ("theta1", "joint")
+                     and any(nm in names for nm in ("Ca", "Cb", "Cg")))
+        if not two_phase:
             coordinates = "log"
-        elif stage == "theta1" and any(nm in names for nm in ("Ca", "Cb", "Cg")):
-            first = fit_stage(stage, records, start, optimizer=optimizer, max_steps=max(3, max_steps // 3),
-                              sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step, rtol=rtol,
-                              progress=progress, prior_sigma=prior_sigma, prior=prior or start, fixed=fixed,
-                              jacobian=jacobian, coordinates="log", pressure_offsets=pressure_offsets,
-                              pressure_slopes=pressure_slopes, syringe=syringe)
-            fit = fit_stage(stage, records, Tube(first.params, start.geometry), optimizer=optimizer,
-                            max_steps=max_steps, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                            max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
-                            prior=prior or start, fixed=fixed, bootstrap=bootstrap, seed=seed, jacobian=jacobian,
-                            coordinates="linear", pressure_offsets=pressure_offsets,
-                            pressure_slopes=pressure_slopes, syringe=syringe)
+        else:  # theta1: a third of the steps in log, the rest linear; joint: all in log, a third more linear
+            common = dict(optimizer=optimizer, sigma_radius=sigma_radius, sigma_current=sigma_current,
+                          max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
+                          prior=prior or start, fixed=fixed, jacobian=jacobian, pressure_offsets=pressure_offsets,
+                          pressure_slopes=pressure_slopes, syringe=syringe)
+            short = max(3, max_steps // 3)
+            log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
+            first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
+            fit = fit_stage(stage, records, Tube(first.params, start.geometry), max_steps=lin_steps,
+                            coordinates="linear", bootstrap=bootstrap, seed=seed, **common)
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
-        elif stage == "joint" and any(nm in names for nm in ("Ca", "Cb", "Cg")):
-            first = fit_stage(stage, records, start, **{**common, "coordinates": "log", "bootstrap": 0})
-            fit = fit_stage(stage, records, Tube(first.params, start.geometry),
-                            **{**common, "coordinates": "linear", "max_steps": max(3, max_steps // 3)})
-            return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
-                                       seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
-        else:
-            coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
     res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step, pressure_offsets=pressure_offsets,
