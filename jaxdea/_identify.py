@@ -70,6 +70,11 @@ class Experiment(eqx.Module):
     # the relative standard error of the law's slope b (the regression's): the prior of
     # the record's fitted slope correction
     slope_std: jax.Array | None = None
+    # a smoothed (polynomial) pressure input: the polynomial's basis at the samples [N, m] and
+    # the information of its coefficients from the pressure sensor, R/σ_P with A = QR (rows
+    # `pressure_info @ δ` of a fitted correction δ [Pa] to the coefficients)
+    pressure_basis: jax.Array | None = None
+    pressure_info: jax.Array | None = None
 
 
 P_ATM = 101_325.0  # [Pa], as the rig's default
@@ -127,6 +132,14 @@ def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15)
     with the raw samples, 1.16–1.19 with the 1 s Savitzky–Golay filter (the previous
     default; 1.35–1.39 over the ramp's last fifth: correlated input noise that biased the
     Yeoh constants), 1.003–1.010 with the polynomial (degree 1 chosen on a linear ramp)."""
+    return _smoothed_pressure(record, window, max_degree)[0]
+
+
+def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15):
+    """`smoothed_pressure`, and when the polynomial was used its basis at the samples
+    [N, m] and the information of its coefficients, R/σ_P (A = QR; σ_P the residual's
+    standard deviation): a fit can carry the input's remaining error as m nuisance
+    parameters with that prior (`fit_stage(ramp_pressure=True)`). (P, None, None) otherwise."""
     import scipy.signal
 
     P = np.asarray(record.pressure, float)
@@ -134,7 +147,7 @@ def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15)
     n_s = P.size
     dt = float(np.median(np.diff(t))) if n_s > 1 else 1.0
     if n_s < 8:
-        return P
+        return P, None, None
     x = 2 * (t - t[0]) / max(t[-1] - t[0], 1e-300) - 1
     best = None
     for deg in range(1, min(max_degree, n_s // 4) + 1):
@@ -143,15 +156,17 @@ def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15)
         rss = float(np.sum((P - fit) ** 2))
         bic = n_s * np.log(max(rss / n_s, 1e-300)) + (deg + 1) * np.log(n_s)
         if best is None or bic < best[0]:
-            best = (bic, fit, rss)
-    _, fit, rss = best
+            best = (bic, fit, rss, deg)
+    _, fit, rss, deg = best
     white = float(np.std(np.diff(P, 2))) / np.sqrt(6.0)  # σ of white noise from second differences
     if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
-        return fit
+        A = np.polynomial.chebyshev.chebvander(x, deg)
+        sigma = max(math.sqrt(rss / max(n_s - deg - 1, 1)), 1e-3)  # floored at 1 mPa, as the syringe's level
+        return fit, A, np.linalg.qr(A, mode="r") / sigma
     n = int(round(window / dt)) | 1
     if n < 5 or n_s <= n:
-        return P
-    return scipy.signal.savgol_filter(P, n, 2, mode="interp")
+        return P, None, None
+    return scipy.signal.savgol_filter(P, n, 2, mode="interp"), None, None
 
 
 def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure: str = "auto",
@@ -191,7 +206,7 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     cmask = np.zeros_like(t, bool)
     if has_i and on.size:
         cmask = (t >= t[on[0]]) & (t <= t[on[0]] + rho_window)
-    gas = level_std = slope_std = None
+    gas = level_std = slope_std = basis = info = None
     if pressure in ("syringe", "gas-law"):
         a, b, V, b_rel = _gas_law(record, geometry, P_ATM)
         P = 1.0 / (a + b * V) - P_ATM
@@ -202,13 +217,14 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
             level_std = jnp.asarray(max(float(np.sqrt(np.mean((meas - P) ** 2) / meas.size)), 1e-3))
             slope_std = jnp.asarray(max(b_rel, 1e-9))
     elif pressure == "smoothed":
-        P = smoothed_pressure(record)
+        P, basis, info = _smoothed_pressure(record)
     else:
         P = np.asarray(record.pressure, float)
     return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
                       jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh",
-                      gas, gas is not None, level_std, slope_std)
+                      gas, gas is not None, level_std, slope_std,
+                      None if basis is None else jnp.asarray(basis), None if info is None else jnp.asarray(info))
 
 
 def replay_substeps(ts, max_step: float = 1e-3) -> int:
@@ -222,8 +238,11 @@ def replay_substeps(ts, max_step: float = 1e-3) -> int:
 def _truncate(e: Experiment, n: int) -> Experiment:
     """The first `n` samples of an experiment."""
     n = min(n, e.ts.shape[0])
-    return dataclasses.replace(e, **{f: getattr(e, f)[:n] for f in ("ts", "pressure", "voltage", "radius", "current",
-                                                                    "radius_mask", "current_mask")})
+    cut = {f: getattr(e, f)[:n] for f in ("ts", "pressure", "voltage", "radius", "current", "radius_mask",
+                                          "current_mask")}
+    if e.pressure_basis is not None:
+        cut["pressure_basis"] = e.pressure_basis[:n]
+    return dataclasses.replace(e, **cut)
 
 
 def substeps_for(ts, max_step: float = 1e-3) -> int:
@@ -388,6 +407,36 @@ class Layout:
                           vals.get("eta", base.eta), vals.get("eps_r", base.eps_r), vals.get("rho_s", base.rho_s),
                           vals.get("rho_p", base.rho_p))
 
+    def log_coordinates(self, theta):
+        """θ of this layout in the log layout's coordinates (the same names, log K1, log Cα,
+        log Cβ, log Cγ; entries past `size()` — pressure levels, slopes — unchanged) and
+        the Jacobian of that map, as NumPy arrays; NaN entries outside the cone K1 > 0,
+        Cα, Cβ, Cγ > 0. The identity for a log layout."""
+        th = np.array(theta, float)
+        D = np.eye(th.size)
+        if self.coordinates == "log":
+            return th, D
+        pos = {nm: i for i, nm in enumerate(self._names_per_label()) if nm == "K1" or nm in _YEOH_LABELS}
+        out = th.copy()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if "K1" in pos:
+                i = pos["K1"]
+                out[i], D[i, i] = np.log(th[i] * LINEAR_SCALE["K1"]), 1.0 / th[i]
+            if "Ca" in pos:  # all three (checked in __post_init__)
+                ia, ib, ig = pos["Ca"], pos["Cb"], pos["Cg"]
+                a, b, c = th[ia], th[ib], th[ig]
+                C1, C2, C3 = a * LINEAR_SCALE["C1"], b * LINEAR_SCALE["C2"], c * LINEAR_SCALE["C3"]
+                G = C1 - C2**2 / (4 * C3)  # Cγ
+                out[ia] = 0.5 * np.log(C3)  # log Cα
+                out[ib] = np.log(-C2 / 2) - 0.5 * np.log(C3)  # log Cβ
+                out[ig] = np.log(G)
+                D[ia, ia], D[ia, ib], D[ia, ig] = 0.0, 0.0, 0.5 / c
+                D[ib, ia], D[ib, ib], D[ib, ig] = 0.0, 1.0 / b, -0.5 / c
+                D[ig, ia] = LINEAR_SCALE["C1"] / G
+                D[ig, ib] = -C2 * LINEAR_SCALE["C2"] / (2 * C3) / G
+                D[ig, ig] = C2**2 * LINEAR_SCALE["C3"] / (4 * C3**2) / G
+        return out, D
+
     def feasible(self, theta, base: TubeParams):
         """False outside the cone K1 > 0, Cα, Cβ, Cγ > 0 (W > 0); always True in log coordinates."""
         if self.coordinates == "log":
@@ -404,7 +453,8 @@ def _groups(exps: Sequence[Experiment]):
     """Experiments stacked by (length, hold) for vmap."""
     groups: dict = {}
     for e in exps:
-        groups.setdefault((e.ts.shape[0], e.zoh, e.closed_syringe), []).append(e)
+        m = 0 if e.pressure_basis is None else int(e.pressure_basis.shape[1])
+        groups.setdefault((e.ts.shape[0], e.zoh, e.closed_syringe, m), []).append(e)
     return [jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *g) for g in groups.values()], [
         g for g in groups.values()]
 
@@ -414,21 +464,34 @@ def n_pressure_offsets(groups) -> int:
     return sum(int(g.ts.shape[0]) for g in groups if g.closed_syringe)
 
 
-def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian):
-    # θ = [the layout's parameters, then (optionally) one pressure offset [Pa] per
-    # blocked-syringe record, in group order, then (optionally) one relative slope
-    # correction per such record]; without them the law's level / slope is held
+def n_ramp_coefficients(groups) -> int:
+    """How many polynomial pressure-input coefficients (`Experiment.pressure_basis`) the groups hold."""
+    return sum(int(g.ts.shape[0]) * int(g.pressure_basis.shape[-1]) for g in groups
+               if g.pressure_basis is not None and not g.closed_syringe)
+
+
+def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian,
+                        nuisances=()):
+    # θ = [the layout's parameters, then the nuisance parameters `nuisances` names, each kind
+    # in group order: "offsets" one pressure level [Pa] per blocked-syringe record, "slopes"
+    # one relative slope correction per such record (with "offsets"), "ramp" m corrections [Pa]
+    # of the polynomial coefficients per smoothed pressure input]; a kind left out is held
     n_p = layout.size()
     tube = Tube(layout.from_theta(theta[:n_p], base.params), base.geometry)
     ok = layout.feasible(theta[:n_p], base.params)
     n_c = n_pressure_offsets(groups)
-    extra = theta.shape[0] - n_p  # static: 0, n_c (levels) or 2 n_c (levels and slopes)
-    if extra not in (0, n_c, 2 * n_c):
-        raise JaxdeaError(f"theta has {extra} entries beyond the {n_p} parameters; expected 0, {n_c} or {2 * n_c}")
-    offsets = theta[n_p:n_p + n_c] if extra else None
-    slopes = theta[n_p + n_c:] if extra == 2 * n_c and n_c else None
+    n_off = n_c if "offsets" in nuisances else 0
+    n_sl = n_c if "offsets" in nuisances and "slopes" in nuisances else 0
+    n_r = n_ramp_coefficients(groups) if "ramp" in nuisances else 0
+    extra = theta.shape[0] - n_p  # static
+    if extra != n_off + n_sl + n_r:
+        raise JaxdeaError(f"theta has {extra} entries beyond the {n_p} parameters; expected {n_off + n_sl + n_r} "
+                          f"({n_off} pressure levels, {n_sl} slopes, {n_r} ramp coefficients)")
+    offsets = theta[n_p:n_p + n_off] if n_off else None
+    slopes = theta[n_p + n_off:n_p + n_off + n_sl] if n_sl else None
+    ramp = theta[n_p + n_off + n_sl:] if n_r else None
     out = []
-    i0 = 0
+    i0 = j0 = 0
     for g, sub in zip(groups, subs):
         m = int(g.ts.shape[0])
         dP, ds = jnp.zeros(m), jnp.zeros(m)
@@ -437,6 +500,12 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
             if slopes is not None:
                 ds = slopes[i0:i0 + m]
             i0 += m
+        dc = None
+        if ramp is not None and g.pressure_basis is not None and not g.closed_syringe:
+            k = int(g.pressure_basis.shape[-1])
+            dc = ramp[j0:j0 + m * k].reshape(m, k)
+            j0 += m * k
+            g = dataclasses.replace(g, pressure=g.pressure + jnp.einsum("rnk,rk->rn", g.pressure_basis, dc))
         R, i = jax.vmap(lambda e, d, s: replay(tube, e, sub, "rodas4", freeze_jacobian, d, s))(g, dP, ds)
         if "radius" in signals:
             out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
@@ -446,13 +515,16 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
             out.append(dP / g.level_std)
             if slopes is not None:
                 out.append(ds / g.slope_std)
+        if dc is not None:  # ... and on the ramp's polynomial
+            out.append(jnp.einsum("rjk,rk->rj", g.pressure_info, dc).ravel())
     # outside the cone (W > 0, K1 > 0) the residuals are NaN: the optimisers reject such a step
     return jnp.where(ok, jnp.concatenate(out), jnp.nan)
 
 
 def _objective(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian, centre,
-               prior_sigma):
-    r = _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian)
+               prior_sigma, nuisances=()):
+    r = _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian,
+                            nuisances)
     return r if prior_sigma is None else jnp.concatenate([r, (theta[:centre.shape[0]] - centre) / prior_sigma])
 
 
@@ -463,15 +535,15 @@ _objective_jit = eqx.filter_jit(_objective)
 
 @eqx.filter_jit
 def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian,
-                            centre, prior_sigma):
+                            centre, prior_sigma, nuisances=()):
     return jax.jacfwd(_objective)(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current,
-                                  freeze_jacobian, centre, prior_sigma)
+                                  freeze_jacobian, centre, prior_sigma, nuisances)
 
 
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
                    freeze_jacobian: bool = False, pressure_offsets: bool = False,
-                   pressure_slopes: bool = False) -> Callable:
+                   pressure_slopes: bool = False, ramp_pressure: bool = False) -> Callable:
     """θ ↦ the weighted residual vector over all experiments (masked samples are 0).
     `freeze_jacobian`: its forward-mode Jacobian through the frozen-Jacobian tangent of
     the integrator (the same residuals; a slightly inexact, several times cheaper
@@ -479,15 +551,20 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
     blocked-syringe record (`residuals.n_offsets` of them), each with a residual row
     offset / its standard error (the pressure sensor's information on it).
     `pressure_slopes` (with `pressure_offsets`): then one relative correction of the law's
-    slope per such record, with the regression's standard error as its row."""
+    slope per such record, with the regression's standard error as its row.
+    `ramp_pressure`: then, per record with a polynomial pressure input
+    (`Experiment.pressure_basis`, the smoothed Θ1 ramp), corrections [Pa] of its
+    coefficients (`residuals.n_ramp` in all), with the pressure sensor's information on them
+    as rows (`pressure_info`)."""
     if pressure_slopes and not pressure_offsets:
         raise JaxdeaError("pressure_slopes=True needs pressure_offsets=True (θ holds the levels before the slopes)")
     stacked, members = _groups(exps)
     subs = tuple(max(replay_substeps(e.ts, max_step) for e in m) for m in members)
+    nuisances = _nuisances(pressure_offsets, pressure_slopes, ramp_pressure)
 
     def residuals(theta, _=None):
         return _weighted_residuals(theta, stacked, subs, layout, base, tuple(signals), sigma_radius, sigma_current,
-                                   freeze_jacobian)
+                                   freeze_jacobian, nuisances)
 
     # which entries are measured samples (the others are 0 whatever θ): for the bootstrap
     masks = []
@@ -498,11 +575,19 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
             masks.append(np.asarray(g.current_mask, bool).ravel())
         if g.closed_syringe and pressure_offsets:
             masks.append(np.ones(int(g.ts.shape[0]) * (2 if pressure_slopes else 1), bool))
+        if ramp_pressure and g.pressure_basis is not None and not g.closed_syringe:
+            masks.append(np.ones(int(np.prod(g.pressure_basis.shape[::2])), bool))
     residuals.mask = np.concatenate(masks)
-    residuals.groups, residuals.subs = stacked, subs
+    residuals.groups, residuals.subs, residuals.nuisances = stacked, subs, nuisances
     residuals.n_offsets = n_pressure_offsets(stacked) if pressure_offsets else 0
     residuals.n_slopes = residuals.n_offsets if pressure_slopes else 0
+    residuals.n_ramp = n_ramp_coefficients(stacked) if ramp_pressure else 0
     return residuals
+
+
+def _nuisances(pressure_offsets: bool, pressure_slopes: bool, ramp_pressure: bool) -> tuple:
+    return (("offsets",) if pressure_offsets else ()) + (("slopes",) if pressure_offsets and pressure_slopes else ()) \
+        + (("ramp",) if ramp_pressure else ())
 
 
 # --- results --------------------------------------------------------------------------
@@ -528,6 +613,10 @@ class FitResult:
     bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
     scales: np.ndarray | None = None  # per label: a linear coordinate's scale (value = θ·scale), 0 for log
     pressure_offsets: dict | None = None  # per blocked-syringe record: the fitted level [Pa] and its std
+    # the loss one more Gauss–Newton step would remove, ||U^T r||² at the result (J = U S V^T,
+    # with the prior's rows): ≪ 1 at an optimum, where a parameter's error is its noise; ~1 or
+    # more means the fit stopped a standard error or more short of it (the step budget ran out)
+    decrement: float = float("nan")
 
     @property
     def relative_std(self) -> np.ndarray:
@@ -547,9 +636,22 @@ class FitResult:
             "singular_values": [float(v) for v in self.singular_values],
             "correlation": [[float(c) for c in row] for row in self.correlation],
             "unidentifiable": self.unidentifiable,
+            "gauss_newton_decrement": self.decrement,
             **({"pressure_offsets": self.pressure_offsets} if self.pressure_offsets else {}),
             **({"bootstrap": self.bootstrap} if self.bootstrap else {}),
         }
+
+
+def gauss_newton_decrement(J, r) -> float:
+    """The loss a full Gauss–Newton step from here would remove, ‖Uᵀr‖² with
+    J = U S Vᵀ (numerically zero singular values left out): a convergence measure on
+    the noise's scale — at a least-squares optimum it is 0; 1 means the estimate is about
+    one standard error (along some direction) short of it."""
+    J, r = np.asarray(J, float), np.asarray(r, float)
+    ok = np.all(np.isfinite(J), axis=1) & np.isfinite(r)
+    U, sv, _ = np.linalg.svd(J[ok], full_matrices=False)
+    U = U[:, sv > sv[0] * 1e-12] if sv.size and sv[0] > 0 else U[:, :0]
+    return float(np.sum((U.T @ r[ok]) ** 2))
 
 
 def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, known_noise: bool = True,
@@ -629,7 +731,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
               coordinates: str = "log", pressure_offsets: bool = True, pressure_slopes: bool = True,
-              syringe: str = "auto") -> FitResult:
+              ramp_pressure: bool = True, syringe: str = "auto") -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -695,6 +797,18 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     fitted, the truth's step loss is 3028, the fit 14 below the truth's (13 parameters),
     η1 −1.2, ε_r +0.4 standard errors.
 
+    `ramp_pressure`: a record replayed with a smoothed (polynomial) pressure input — the
+    Θ1 ramp, `smoothed_pressure` — gets corrections of the polynomial's coefficients
+    fitted too, with the pressure sensor's information on them (R/σ_P of the polynomial's
+    regression) as data rows, so the standard errors include the input's own error
+    (errors in variables) and the radius may refine it. Measured on the quick noisy ±10 %
+    tube 0 with the joint refinement linearised at the truth (a Gauss–Newton step from it,
+    which the nonlinear fit matches to 0.05 σ): noise seeds 9 and 10 put the slow branch's
+    η at −3.7 σ and −3.9 σ with the ramp's polynomial held; with the true ramp pressure
+    instead, −1.0 σ and −0.3 σ; over 16 seeds its scatter was 1.8 times its reported
+    standard error. Fitted, its standard error doubles (0.17 % → 0.35 %) and seeds 9, 10
+    sit within 2.2 σ in every parameter (experiments/coverage_joint.py).
+
     `syringe`: how blocked-syringe records are replayed — `"closed"` (the gas law closed
     on the simulated radius, `pressure="gas-law"` of `experiment_from_record`), `"input"`
     (the law at the measured radius drives the replay, `pressure="syringe"`), or
@@ -750,7 +864,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             common = dict(optimizer=optimizer, sigma_radius=sigma_radius, sigma_current=sigma_current,
                           max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
                           prior=prior or start, fixed=fixed, jacobian=jacobian, pressure_offsets=pressure_offsets,
-                          pressure_slopes=pressure_slopes, syringe=syringe)
+                          pressure_slopes=pressure_slopes, ramp_pressure=ramp_pressure, syringe=syringe)
             short = max(3, max_steps // 3)
             log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
             first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
@@ -759,32 +873,49 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
     layout = Layout(names, start.n_branches, coordinates)
-    res = make_residuals(exps, layout, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
+    # the compiled residual and Jacobian are always the log layout's; a linear fit goes
+    # through them by the chain rule (`_via_log_coordinates`), so the two phases of
+    # `coordinates="auto"` share one compilation
+    core = dataclasses.replace(layout, coordinates="log")
+    res = make_residuals(exps, core, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
                          max_step=max_step, pressure_offsets=pressure_offsets,
-                         pressure_slopes=pressure_offsets and pressure_slopes)
+                         pressure_slopes=pressure_offsets and pressure_slopes, ramp_pressure=ramp_pressure)
     data_mask = res.mask
-    n_p, n_off, n_sl = layout.size(), res.n_offsets, res.n_slopes
-    members = [e for g in _groups(exps)[1] if g[0].closed_syringe for e in g] if n_off else []
+    n_p, n_off, n_sl, n_rp = layout.size(), res.n_offsets, res.n_slopes, res.n_ramp
     names = [r.path or r.metadata.get("condition", "record") for r in chosen]
-    rec_names = [names[next(k for k, e2 in enumerate(exps) if e2 is e)] for e in members]
-    off_labels = [f"pressure_offset:{nm}" for nm in rec_names] + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
+
+    def name_of(e):
+        return names[next(k for k, e2 in enumerate(exps) if e2 is e)]
+
+    members = [e for g in _groups(exps)[1] if g[0].closed_syringe for e in g] if n_off else []
+    rec_names = [name_of(e) for e in members]
+    ramps = [e for g in _groups(exps)[1] if g[0].pressure_basis is not None and not g[0].closed_syringe
+             for e in g] if n_rp else []
+    off_labels = ([f"pressure_offset:{nm}" for nm in rec_names] + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
+                  + [f"ramp_pressure:{name_of(e)}:c{j}" for e in ramps for j in range(int(e.pressure_basis.shape[1]))])
     labels = layout.labels + off_labels
-    scales = np.concatenate([layout.scales(), np.ones(n_off + n_sl)])
-    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_off + n_sl)])
+    n_x = n_off + n_sl + n_rp
+    scales = np.concatenate([layout.scales(), np.ones(n_x)])
+    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_x)])
     prior_params = (prior or start).params
     if np.shape(prior_params.k) != np.shape(start.params.k):  # a prior of another order: its creep from the start
         prior_params = _with_branches(prior_params, start.params.k, start.params.eta)
     centre = layout.to_theta(prior_params)
     # one compilation of the objective and one of its Jacobian per stage and record shapes,
     # shared by the optimiser, the covariance and the bootstrap (and by later fits of
-    # records of the same shapes)
-    fixed_args = (res.groups, res.subs, layout, start, tuple(signals), sigma_radius, sigma_current)
+    # records of the same shapes, in either coordinates)
+    fixed_args = (res.groups, res.subs, core, start, tuple(signals), sigma_radius, sigma_current)
+    centre_core = core.to_theta(prior_params)
 
     def res_jit(theta, _=None):
-        return _objective_jit(theta, *fixed_args, False, centre, prior_sigma)
+        return _objective_jit(theta, *fixed_args, False, centre_core, prior_sigma, res.nuisances)
 
     def jac_jit(theta, _=None):
-        return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre, prior_sigma)
+        return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre_core, prior_sigma,
+                                       res.nuisances)
+
+    if layout.coordinates != "log":
+        res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, centre, prior_sigma, data_mask.size)
 
     t0 = time.perf_counter()
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
@@ -792,7 +923,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
     if progress:
         progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
-                 + (" and slope(s)" if n_sl else "")
+                 + (" and slope(s)" if n_sl else "") + (f", {n_rp} ramp pressure coefficient(s)" if n_rp else "")
                  + f", {len(exps)} record(s), start loss {history[0]:.4g}")
     if optimizer in ("lm", "trf"):
         theta, iters = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage)
@@ -802,9 +933,14 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         theta, iters = _optax(res_jit, theta0, max_steps, learning_rate, history, progress, stage)
     else:
         raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
-    loss = float(jnp.sum(res_jit(theta) ** 2))
-    std, corr, sv, bad, _ = uncertainty(res_jit, theta, labels, jacobian=jac_jit, data_rows=data_mask.size,
-                                        scales=scales)
+    r_opt, J_opt = np.asarray(res_jit(theta)), np.asarray(jac_jit(theta))
+    loss = float(r_opt @ r_opt)
+    decrement = gauss_newton_decrement(J_opt, r_opt)
+    if progress and decrement > 1.0:
+        progress(f"{stage}: stopped {decrement:.3g} in loss short of its optimum (the Gauss–Newton decrement): "
+                 f"the estimates may be a standard error or more from it; raise max_steps")
+    std, corr, sv, bad, _ = uncertainty(lambda _: r_opt, theta, labels, jacobian=lambda _: J_opt,
+                                        data_rows=data_mask.size, scales=scales)
     bad = [b for b in bad if b not in off_labels]
     params = layout.from_theta(theta[:n_p], start.params)
     boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, labels, std, bootstrap, seed, optimizer, max_steps,
@@ -816,9 +952,48 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
                     **({"slope": float(th[n_p + n_off + k]), "slope_std": float(std[n_p + n_off + k])}
                        if k < n_sl else {})}
                for k, nm in enumerate(rec_names)}
-    return FitResult(stage, params, layout.labels, th[:n_p], loss, int(res_jit(theta).size), iters,
+    j0 = n_p + n_off + n_sl
+    for e in ramps:  # the ramp's polynomial input, corrected
+        m = int(e.pressure_basis.shape[1])
+        corr_pa = np.asarray(e.pressure_basis) @ th[j0:j0 + m]
+        offsets[name_of(e)] = {"ramp_coefficients_Pa": th[j0:j0 + m].tolist(), "ramp_std_Pa": std[j0:j0 + m].tolist(),
+                               "ramp_correction_rms_Pa": float(np.sqrt(np.mean(corr_pa ** 2)))}
+        j0 += m
+    return FitResult(stage, params, layout.labels, th[:n_p], loss, int(r_opt.size), iters,
                      time.perf_counter() - t0, std[:n_p], corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(),
-                     offsets or None)
+                     offsets or None, decrement)
+
+
+def _via_log_coordinates(layout: Layout, res: Callable, jac: Callable, centre, prior_sigma, n_data: int):
+    """The residual and Jacobian of a fit in `layout`'s (linear) coordinates from the log
+    layout's compiled ones: the data rows are the log residual at
+    `layout.log_coordinates(θ)`, their Jacobian that residual's times the map's Jacobian
+    (the chain rule: the same function and derivative, no second compilation); the weak
+    prior's rows are this layout's own, (θ − centre)/σ in its coordinates, as the direct
+    linear residual has them. Outside the cone every row is NaN (the optimisers refuse the step)."""
+    n_p = layout.size()
+    n_rows = n_data + (0 if prior_sigma is None else n_p)
+    centre = np.asarray(centre, float)
+
+    def residual(theta, _=None):
+        th = np.asarray(theta, float)
+        th_log, _ = layout.log_coordinates(th)
+        if not np.all(np.isfinite(th_log)):
+            return np.full(n_rows, np.nan)
+        r = np.asarray(res(jnp.asarray(th_log)))[:n_data]
+        return r if prior_sigma is None else np.concatenate([r, (th[:n_p] - centre) / prior_sigma])
+
+    def jacobian(theta, _=None):
+        th = np.asarray(theta, float)
+        th_log, D = layout.log_coordinates(th)
+        if not np.all(np.isfinite(th_log)):
+            return np.full((n_rows, th.size), np.nan)
+        J = np.asarray(jac(jnp.asarray(th_log)))[:n_data] @ D
+        if prior_sigma is None:
+            return J
+        return np.concatenate([J, np.eye(n_p, th.size) / prior_sigma])
+
+    return residual, jacobian
 
 
 def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_steps, progress, stage):

@@ -3,13 +3,22 @@ recovers what its records determine, and names what they cannot."""
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
 
 import jaxdea
 from jaxdea._campaigns import Condition, perturbed_tube, run_condition
-from jaxdea._identify import P_ATM, experiment_from_record, fit_stage, replay, substeps_for
+from jaxdea._identify import (
+    P_ATM,
+    _smoothed_pressure,
+    experiment_from_record,
+    fit_stage,
+    replay,
+    smoothed_pressure,
+    substeps_for,
+)
 from jaxdea._rig import VirtualRig
 from jaxdea.cli import main
 
@@ -91,6 +100,10 @@ def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
     assert fit.loss < fit.history[0] * 1e-4
     assert "K1" in fit.unidentifiable  # the longitudinal spring carries ~0.1 % of the load
     assert float(fit.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
+    # the smoothed ramp's polynomial is a nuisance of the fit (its sensor information as rows):
+    # on the noise-free ramp its correction stays within the pressure's 1 Pa quantisation
+    (ramp_fit,) = fit.pressure_offsets.values()
+    assert len(ramp_fit["ramp_coefficients_Pa"]) >= 2 and ramp_fit["ramp_correction_rms_Pa"] < 1.0, ramp_fit
 
 
 def test_stage_needs_the_right_records(records, tmp_path):
@@ -147,8 +160,6 @@ def test_syringe_pressure_removes_the_sensor_noise():
 def test_smoothed_pressure_of_a_ramp_averages_the_sensor_noise():
     """A noisy Θ1 ramp: the polynomial the replay takes for the pressure is ~√N closer
     to the true pressure than the sensor; a ramp with a kink falls back to the filter."""
-    from jaxdea._identify import smoothed_pressure
-
     rig = VirtualRig(tube=TRUE)
     ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 12.0, blocked=False, sample_rate_hz=50.0)
     cr = run_condition(rig, ramp, jax.random.key(5))
@@ -162,6 +173,26 @@ def test_smoothed_pressure_of_a_ramp_averages_the_sensor_noise():
     rec = dataclasses.replace(cr.record, columns={**cr.record.columns, "pressure_Pa": kinked + noise})
     err_k = float(np.sqrt(np.mean((smoothed_pressure(rec) - kinked) ** 2)))
     assert err_k < 0.5 * sensor, (err_k, sensor)
+    assert _smoothed_pressure(rec)[1] is None  # the filter: no polynomial for a fit to correct
+
+
+def test_the_ramp_pressure_information_matches_its_scatter():
+    """The information `_smoothed_pressure` gives a fit on the polynomial's coefficients
+    (rows R/σ_P, the nuisance prior of `fit_stage(ramp_pressure=True)`) says how far the
+    smoothed input is from the true pressure: over 300 sensor-noise draws the error at the
+    ramp's top, in units of its stated standard error, has rms ~1."""
+    rig = VirtualRig(tube=TRUE)
+    ramp = Condition("theta1-ramp", "theta1", 110 * jaxdea.units.MMHG, 0.0, 12.0, blocked=False, sample_rate_hz=50.0)
+    rec = run_condition(rig.noiseless(), ramp, jax.random.key(5)).record
+    true_P = np.asarray(rec.pressure)
+    rng = np.random.default_rng(7)
+    z = []
+    for _ in range(300):
+        noisy = np.round(true_P + 13.3 * rng.standard_normal(true_P.size))  # the rig's sensor: 13.3 Pa, 1 Pa steps
+        P, A, info = _smoothed_pressure(dataclasses.replace(rec, columns={**rec.columns, "pressure_Pa": noisy}))
+        cov = np.linalg.inv(info.T @ info)
+        z.append((P[-1] - true_P[-1]) / np.sqrt(A[-1] @ cov @ A[-1]))
+    assert 0.85 < float(np.sqrt(np.mean(np.square(z)))) < 1.15, np.sqrt(np.mean(np.square(z)))
 
 
 def test_fixed_names_are_checked(records):
@@ -229,6 +260,44 @@ def test_linear_coordinates_round_trip_and_refuse_the_outside_of_the_yeoh_cone(r
         Layout(("Ca", "Cb"), 2, "linear")
     with pytest.raises(jaxdea.JaxdeaError, match="optax"):
         fit_stage("theta1", [records["theta1"]], TRUE, optimizer="optax", coordinates="linear")
+
+
+def test_linear_coordinates_through_the_log_compilation_are_the_direct_ones(records):
+    """A linear-coordinate fit runs on the log layout's compiled residual and Jacobian
+    (the chain rule through `Layout.log_coordinates`): the same rows and derivatives as
+    the linear layout's own residual, NaN outside the Yeoh cone."""
+    from jaxdea._identify import Layout, _truncate, _via_log_coordinates, make_residuals
+
+    p = TRUE.params
+    names = ("K1", "Ca", "Cb", "Cg", "eps_r")
+    lin, log = Layout(names, p.n_branches, "linear"), Layout(names, p.n_branches, "log")
+    exps = [_truncate(experiment_from_record(records["theta1"]), 10)]
+    # the frozen-Jacobian tangent (cheap to compile): the chain rule holds for either
+    direct = make_residuals(exps, lin, TRUE, ("radius",), freeze_jacobian=True)
+    core = make_residuals(exps, log, TRUE, ("radius",), freeze_jacobian=True)
+    centre = lin.to_theta(p)
+    via_r, via_j = _via_log_coordinates(lin, core, eqx.filter_jit(jax.jacfwd(core)), centre, 1.0, direct.mask.size)
+    th = centre * np.array([1.3, 1.02, 0.9, 1.2, 1.01])
+    r_direct = np.concatenate([np.asarray(direct(th)), np.asarray(th - centre)])
+    J_direct = np.concatenate([np.asarray(eqx.filter_jit(jax.jacfwd(direct))(th)), np.eye(5)])
+    assert np.max(np.abs(r_direct[:-5])) > 0.1  # a point off the records' optimum
+    np.testing.assert_allclose(via_r(th), r_direct, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(via_j(th), J_direct, rtol=1e-7, atol=1e-7 * np.max(np.abs(J_direct)))
+    assert np.all(np.isnan(via_r(th.at[1].set(0.1))))  # Cγ < 0
+    assert np.all(np.isnan(via_r(th.at[0].set(-0.1))))  # K1 < 0
+
+
+def test_gauss_newton_decrement_is_the_loss_one_step_removes():
+    from jaxdea._identify import gauss_newton_decrement
+
+    rng = np.random.default_rng(0)
+    J = rng.standard_normal((200, 3)) * np.array([1.0, 1e-3, 30.0])
+    y = rng.standard_normal(200)
+    x_opt = np.linalg.lstsq(J, y, rcond=None)[0]
+    assert gauss_newton_decrement(J, J @ x_opt - y) < 1e-20
+    d = np.array([0.3, -20.0, 0.01])  # a linear problem: the decrement is exactly the loss above the optimum
+    r = J @ (x_opt + d) - y
+    assert gauss_newton_decrement(J, r) == pytest.approx(float(r @ r - (J @ x_opt - y) @ (J @ x_opt - y)), rel=1e-9)
 
 
 def test_standard_errors_leave_the_prior_out():
