@@ -646,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/identified.json and DIR/records/. Refuses to overwrite an earlier run unless --force; other files "
         "in DIR are left alone.",
         epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (~15 min on 2 cores)\n"
-        "  jaxdea reproduce --quick --out first-look   # short horizons (~5 min)",
+        "  jaxdea reproduce --quick --out first-look   # short horizons (~4 min)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="jaxdea-reproduce", metavar="DIR", help="output folder (default jaxdea-reproduce)")
