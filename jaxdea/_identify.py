@@ -612,7 +612,9 @@ class FitResult:
     history: list[float]
     bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
     scales: np.ndarray | None = None  # per label: a linear coordinate's scale (value = θ·scale), 0 for log
-    pressure_offsets: dict | None = None  # per blocked-syringe record: the fitted level [Pa] and its std
+    # per blocked-syringe record: the fitted level [Pa] and its std (and the slope's); per smoothed
+    # ramp record: its polynomial's fitted coefficient corrections [Pa], their stds, the rms correction
+    pressure_offsets: dict | None = None
     # the loss one more Gauss–Newton step would remove, ||U^T r||² at the result (J = U S V^T,
     # with the prior's rows): ≪ 1 at an optimum, where a parameter's error is its noise; ~1 or
     # more means the fit stopped a standard error or more short of it (the step budget ran out)
