@@ -466,8 +466,7 @@ def n_pressure_offsets(groups) -> int:
 
 def n_ramp_coefficients(groups) -> int:
     """How many polynomial pressure-input coefficients (`Experiment.pressure_basis`) the groups hold."""
-    return sum(int(g.ts.shape[0]) * int(g.pressure_basis.shape[-1]) for g in groups
-               if g.pressure_basis is not None and not g.closed_syringe)
+    return sum(int(g.ts.shape[0]) * int(g.pressure_basis.shape[-1]) for g in groups if g.pressure_basis is not None)
 
 
 def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian,
@@ -501,7 +500,7 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
                 ds = slopes[i0:i0 + m]
             i0 += m
         dc = None
-        if ramp is not None and g.pressure_basis is not None and not g.closed_syringe:
+        if ramp is not None and g.pressure_basis is not None:  # only smoothed inputs have one
             k = int(g.pressure_basis.shape[-1])
             dc = ramp[j0:j0 + m * k].reshape(m, k)
             j0 += m * k
@@ -575,10 +574,10 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
             masks.append(np.asarray(g.current_mask, bool).ravel())
         if g.closed_syringe and pressure_offsets:
             masks.append(np.ones(int(g.ts.shape[0]) * (2 if pressure_slopes else 1), bool))
-        if ramp_pressure and g.pressure_basis is not None and not g.closed_syringe:
+        if ramp_pressure and g.pressure_basis is not None:
             masks.append(np.ones(int(np.prod(g.pressure_basis.shape[::2])), bool))
     residuals.mask = np.concatenate(masks)
-    residuals.groups, residuals.subs, residuals.nuisances = stacked, subs, nuisances
+    residuals.groups, residuals.members, residuals.subs, residuals.nuisances = stacked, members, subs, nuisances
     residuals.n_offsets = n_pressure_offsets(stacked) if pressure_offsets else 0
     residuals.n_slopes = residuals.n_offsets if pressure_slopes else 0
     residuals.n_ramp = n_ramp_coefficients(stacked) if ramp_pressure else 0
@@ -889,10 +888,9 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     def name_of(e):
         return names[next(k for k, e2 in enumerate(exps) if e2 is e)]
 
-    members = [e for g in _groups(exps)[1] if g[0].closed_syringe for e in g] if n_off else []
+    members = [e for g in res.members if g[0].closed_syringe for e in g] if n_off else []
     rec_names = [name_of(e) for e in members]
-    ramps = [e for g in _groups(exps)[1] if g[0].pressure_basis is not None and not g[0].closed_syringe
-             for e in g] if n_rp else []
+    ramps = [e for g in res.members if g[0].pressure_basis is not None for e in g] if n_rp else []
     off_labels = ([f"pressure_offset:{nm}" for nm in rec_names] + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
                   + [f"ramp_pressure:{name_of(e)}:c{j}" for e in ramps for j in range(int(e.pressure_basis.shape[1]))])
     labels = layout.labels + off_labels
