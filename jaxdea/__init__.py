@@ -4,11 +4,19 @@ dielectric elastomer actuator (DEA) tube of cardiac assist.
 Importing jaxdea turns on JAX's float64 mode (`jax_enable_x64`): the model's charges
 (~1e-4 C), capacitances (~1e-8 F) and leakage resistances (~1e13 Ω) need it. A run
 started with float64 switched off again raises a clear error.
+
+Importing jaxdea also raises XLA:CPU's small-while-loop threshold, so that each of its
+time loops compiles to one kernel (`jaxdea._xla` has the rules and the opt-out,
+`JAXDEA_XLA_SMALL_LOOPS=0`). Import jaxdea before creating any JAX array.
 """
 
 import importlib.metadata
 
-import jax
+from . import _xla
+
+XLA_OPTION = _xla.apply()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -71,6 +79,7 @@ from ._rig import Amplifier as Amplifier  # noqa: E402
 from ._rig import OpenLoop as OpenLoop
 from ._rig import Sensor as Sensor
 from ._rig import VirtualRig as VirtualRig
+from ._rodas import Rodas4 as Rodas4  # noqa: E402
 from ._simulate import SolverOptions as SolverOptions  # noqa: E402
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate

@@ -23,8 +23,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
+
+from ._linalg import linear_solver
 
 
 class Tableau(NamedTuple):
@@ -88,16 +89,27 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
     the size of the gradient itself, so an optimiser must correct it
     (`jaxdea._tuning._quasi_newton` does so by central differences).
     """
-    tab = TABLEAUS[method]
+    z1, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian)
+    return z1
+
+
+def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian: bool = False):
+    """One Rosenbrock step with tableau `tab`; returns the new state and the list of
+    stage increments $K_i$ (for an embedded error estimate or dense output).
+
+    The linear algebra is `jaxdea._linalg`'s (no LAPACK call), so that a loop of steps
+    compiles to one XLA:CPU kernel.
+    """
     n_stages = tab.M.shape[0]
+    n = z.shape[0]
     t = jnp.asarray(t, z.dtype)
     f0, jvp_z = jax.linearize(lambda zz: f(t, zz, args), z)
-    J = jax.vmap(jvp_z, out_axes=-1)(jnp.eye(z.shape[0], dtype=z.dtype))
+    J = jax.vmap(jvp_z, out_axes=-1)(jnp.eye(n, dtype=z.dtype))
     # the right derivative in t: inputs may kink at the step start (a ramp begins)
     ft = jax.jvp(lambda tt: f(tt, z, args), (t + 1e-9 * h,), (jnp.ones_like(t),))[1]
     if freeze_jacobian:
         J, ft = jax.lax.stop_gradient(J), jax.lax.stop_gradient(ft)
-    lu = jsl.lu_factor(jnp.eye(z.shape[0], dtype=z.dtype) / (h * tab.gamma) - J)
+    solve = linear_solver(jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
     ks = []
     for i in range(n_stages):
         if i == 0:
@@ -108,15 +120,17 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
                 # the stage's tangent through the step-start Jacobian (the value is
                 # unchanged: the added term is J·0); only the parameters' path is traced
                 zc = jax.lax.stop_gradient(zi)
-                fi = f(t + tab.alpha[i] * h, zc, args) + J @ (zi - zc)
+                # an elementwise product, not a dot: a dot would leave the loop's kernel
+                fi = f(t + tab.alpha[i] * h, zc, args) + jnp.sum(J * (zi - zc)[None, :], axis=1)
             else:
                 fi = f(t + tab.alpha[i] * h, zi, args)
         # else: the stage point equals the previous one; reuse its evaluation
         rhs = fi + sum(tab.C[i, j] / h * ks[j] for j in range(i) if tab.C[i, j] != 0.0)
         if tab.gamma_i[i] != 0.0:
             rhs = rhs + h * tab.gamma_i[i] * ft
-        ks.append(jsl.lu_solve(lu, rhs))
-    return z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
+        ks.append(solve(rhs))
+    z1 = z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
+    return z1, ks
 
 
 def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4",

@@ -20,6 +20,18 @@ Scalar = Float[Array, ""]
 State = Float[Array, " state"]
 
 
+def _sum_entries(v) -> Scalar:
+    """The sum of a short vector written out entry by entry: under `vmap` over many
+    states a reduction over a 4-long axis is an order of magnitude slower than the
+    additions, and inside a time loop it is one more kernel."""
+    if v.shape[0] == 0:
+        return jnp.zeros((), v.dtype)
+    out = v[0]
+    for j in range(1, v.shape[0]):
+        out = out + v[j]
+    return out
+
+
 class Kinematics(NamedTuple):
     R: Scalar  # radius at the middle point
     L: Scalar  # length of one longitudinal half
@@ -131,7 +143,7 @@ class Tube(eqx.Module):
         r, p, d, Q = self.split(x)
         return (
             self.elastic_energy(r)
-            + 0.5 * jnp.sum(self.params.k * d**2)
+            + 0.5 * _sum_entries(self.params.k * d**2)
             + p**2 / (2 * self.geometry.m)
             + Q**2 / (2 * self.capacitance(r))
         )
@@ -178,7 +190,7 @@ class Tube(eqx.Module):
         pr, n = self.params, self.n_branches
         d_p, d_d = dH[1], dH[2 : 2 + n]
         r_dot = d_p
-        p_dot = -dH[0] - pr.eta0 * d_p - jnp.sum(d_d) + self.surface(r) * pressure
+        p_dot = -dH[0] - pr.eta0 * d_p - _sum_entries(d_d) + self.surface(r) * pressure
         d_dot = d_p - d_d / pr.eta
         Q_dot = -dH[-1] / self.equivalent_resistance(r) + voltage / self.series_resistance(r)
         return jnp.concatenate([jnp.stack([r_dot, p_dot]), d_dot, Q_dot[None]])

@@ -1,0 +1,125 @@
+"""Small dense linear algebra written out in plain `jnp` operations.
+
+A Rosenbrock step solves one small system (7–12 unknowns) per stage with one
+factorisation per step. `jax.scipy.linalg.lu_factor`/`lu_solve` lower to LAPACK
+custom calls on the CPU, and a loop that contains a custom call is never compiled by
+XLA:CPU into a single kernel: every operation of the loop body is then dispatched on
+its own, which costs more than the arithmetic. Here the factorisation is unrolled at
+trace time over the matrix entries (Doolittle, partial pivoting by selects rather than
+gathers), so a time loop built on it stays one kernel; under `vmap` every entry becomes
+a vector over the batch.
+
+`lu_factor` and `lu_solve` follow the meaning of their `jax.scipy.linalg` namesakes:
+`lu_solve(lu_factor(A), b)` solves $A x = b$.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class LU(NamedTuple):
+    """The factors of a row-permuted matrix $P A = L U$, held entry by entry.
+
+    `a[i][j]` holds $L_{ij}$ below the diagonal (unit diagonal implied) and $U_{ij}$
+    on and above it; `inv_diag[k]` is $1/U_{kk}$; `swaps` lists the conditional row
+    swaps `(k, i, take)` in the order they were made, replayed on a right-hand side.
+    """
+
+    a: list
+    inv_diag: list
+    swaps: list
+
+
+def lu_factor(A, pivot: bool = True) -> LU:
+    """LU factorisation with partial pivoting of a small square matrix `A` (shape
+    `(n, n)`, `n` static). With `pivot=False` no rows are exchanged."""
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ValueError(f"lu_factor needs a square matrix, got shape {A.shape}")
+    a = [[A[i, j] for j in range(n)] for i in range(n)]
+    inv_diag = [None] * n
+    swaps = []
+    for k in range(n):
+        if pivot:
+            best = jnp.abs(a[k][k])
+            for i in range(k + 1, n):
+                cand = jnp.abs(a[i][k])
+                take = cand > best
+                best = jnp.where(take, cand, best)
+                for j in range(n):
+                    a[k][j], a[i][j] = jnp.where(take, a[i][j], a[k][j]), jnp.where(take, a[k][j], a[i][j])
+                swaps.append((k, i, take))
+        inv_diag[k] = 1.0 / a[k][k]
+        for i in range(k + 1, n):
+            factor = a[i][k] * inv_diag[k]
+            a[i][k] = factor
+            for j in range(k + 1, n):
+                a[i][j] = a[i][j] - factor * a[k][j]
+    return LU(a, inv_diag, swaps)
+
+
+def lu_solve(lu: LU, b):
+    """Solve $A x = b$ for a vector `b` of shape `(n,)` with the factors of `lu_factor`."""
+    n = len(lu.inv_diag)
+    y = [b[i] for i in range(n)]
+    for k, i, take in lu.swaps:
+        y[k], y[i] = jnp.where(take, y[i], y[k]), jnp.where(take, y[k], y[i])
+    for i in range(n):
+        for j in range(i):
+            y[i] = y[i] - lu.a[i][j] * y[j]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for j in range(i + 1, n):
+            s = s - lu.a[i][j] * x[j]
+        x[i] = s * lu.inv_diag[i]
+    return jnp.stack(x)
+
+
+def lu_solve_transpose(lu: LU, b):
+    """Solve $A^T x = b$ with the factors of $A$ from `lu_factor`."""
+    n = len(lu.inv_diag)
+    # A^T = U^T L^T P: solve U^T w = b, then L^T v = w, then x = P^T v
+    w = [None] * n
+    for i in range(n):
+        s = b[i]
+        for j in range(i):
+            s = s - lu.a[j][i] * w[j]
+        w[i] = s * lu.inv_diag[i]
+    v = [None] * n
+    for i in reversed(range(n)):
+        s = w[i]
+        for j in range(i + 1, n):
+            s = s - lu.a[j][i] * v[j]
+        v[i] = s
+    for k, i, take in reversed(lu.swaps):
+        v[k], v[i] = jnp.where(take, v[i], v[k]), jnp.where(take, v[k], v[i])
+    return jnp.stack(v)
+
+
+def _matvec(A, x):
+    n = A.shape[0]
+    return jnp.stack([sum(A[i, j] * x[j] for j in range(n)) for i in range(n)])
+
+
+def linear_solver(A, pivot: bool = True):
+    """`solve(b)` $= A^{-1} b$ for repeated right-hand sides, differentiable in `A` and `b`.
+
+    The factorisation is computed once, outside the derivative; derivatives go through
+    `jax.lax.custom_linear_solve` ($\\delta x = A^{-1}(\\delta b - \\delta A\\,x)$, the
+    transpose solve for reverse mode), so a tangent costs a matrix-vector product and one
+    more pair of triangular solves with the same factors, not a differentiated
+    elimination.
+    """
+    lu = lu_factor(jax.lax.stop_gradient(A), pivot)
+
+    def solve(b):
+        return jax.lax.custom_linear_solve(
+            lambda x: _matvec(A, x), b, lambda _, r: lu_solve(lu, r),
+            transpose_solve=lambda _, r: lu_solve_transpose(lu, r))
+
+    return solve
