@@ -1,15 +1,16 @@
-"""Simulation of the open-loop tube with diffrax.
+"""Simulation of the open-loop tube.
 
 Numerics (measured, see `tests/test_simulate.py` and `benchmarks/bench_simulate.py`):
 
 - States are scaled to O(1) (`Tube.state_scale`): $r$ in mm, $p$ in 1e-4 kg·m/s,
   $d_j$ in 0.1 mm, $Q$ in 0.1 mC; tolerances apply to the scaled states.
 - The system is stiff (0.67 ms creep branch, $\\eta_0/m \\approx$ 4000 1/s, 9 ms RC,
-  4 s creep): an L-stable ESDIRK. The default is `Kvaerno3` with a PID step-size
-  controller at rtol = atol = 1e-7 (scaled); SPEC §8 found Kvaerno5 rejecting half of
-  its steps on this problem, a higher order is not faster here.
+  4 s creep): an L-stable method. The default is jaxdea's adaptive RODAS4
+  (`jaxdea._rodas`: no Newton iteration, one factorisation per step, the whole solve
+  one compiled kernel) at rtol = atol = 1e-6 on the scaled states; diffrax's ESDIRKs
+  (`"kvaerno3"` … `"kvaerno5"`, their default rtol = atol = 1e-7) stay as options.
 - The integrator is made to stop at every kink of the inputs (`breakpoints`), e.g. the
-  start and end of the 20 ms voltage ramp.
+  start and end of the 20 ms voltage ramp, and on either side of every jump.
 - For batches (vmap over many tubes) adaptive steps run in lock-step until the
   slowest member finishes; `SolverOptions(dt=...)` gives fixed steps instead, whose
   cost does not depend on the members.
@@ -32,9 +33,12 @@ from ._errors import SimulationError
 from ._inputs import AbstractInput, as_input
 from ._misc import is_traced
 from ._model import Tube
+from ._rodas import MESSAGES as _RODAS_MESSAGES
+from ._rodas import rodas_solve
 from ._statics import equilibrium
 
 _SOLVERS = {
+    "rodas4": None,  # jaxdea's own (`jaxdea._rodas`)
     "kvaerno3": diffrax.Kvaerno3,
     "kvaerno4": diffrax.Kvaerno4,
     "kvaerno5": diffrax.Kvaerno5,
@@ -48,8 +52,10 @@ class SolverOptions(eqx.Module):
 
     **Arguments:**
 
-    - `method`: one of `"kvaerno3"` (default), `"kvaerno4"`, `"kvaerno5"`, `"implicit_euler"`.
-    - `rtol`, `atol`: tolerances of the PID step-size controller on the scaled states.
+    - `method`: `"rodas4"` (default: jaxdea's adaptive Rosenbrock solver), or one of
+      diffrax's `"kvaerno3"`, `"kvaerno4"`, `"kvaerno5"`, `"implicit_euler"`.
+    - `rtol`, `atol`: tolerances of the step-size controller on the scaled states
+      (default 1e-6 for `"rodas4"`, 1e-7 for diffrax's methods).
     - `dt`: if given, fixed steps of this size [s] instead of adaptive ones.
     - `max_steps`: the most steps before the solve fails with `SimulationError`.
     - `adjoint`: how derivatives are taken. `"reverse"` (default): `jax.grad`/`vjp`
@@ -58,12 +64,19 @@ class SolverOptions(eqx.Module):
       own reverse mode through the solver steps, measured 1–3 % off on this model.
     """
 
-    method: str = eqx.field(static=True, default="kvaerno3")
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-7)
+    method: str = eqx.field(static=True, default="rodas4")
+    rtol: float = eqx.field(static=True, default=None)
+    atol: float = eqx.field(static=True, default=None)
     dt: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: str = eqx.field(static=True, default="reverse")
+
+    def __post_init__(self):
+        default = 1e-6 if self.method == "rodas4" else 1e-7
+        if self.rtol is None:
+            self.rtol = default
+        if self.atol is None:
+            self.atol = default
 
     def __check_init__(self):
         if self.method not in _SOLVERS:
@@ -177,20 +190,14 @@ def simulate(
         if n_fixed + 1 > options.max_steps:
             raise SimulationError(f"fixed step dt={options.dt} s over {span} s needs {n_fixed} steps, "
                                   f"more than max_steps={options.max_steps}")
-    if x0 is None and not is_traced((tube, pressure, voltage, ts)):
-        # find the starting equilibrium first, so that a missing one is a StaticsError
+    # without x0 the starting equilibrium is found inside the compiled run; when there is
+    # none (traced arguments aside), it is looked for again to raise a StaticsError
+    concrete = not is_traced((tube, pressure, voltage, ts))
+    traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
+    if x0 is None and concrete and not bool(jnp.all(jnp.isfinite(traj.states[0]))):
         t0 = jnp.asarray(ts[0])
-        x0, found = _equilibrium_or_nan(tube, pressure(t0), voltage(t0))
-        if not bool(found):
-            equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
-    traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
+        equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
     return _check_result(traj, result, options)
-
-
-@eqx.filter_jit
-def _equilibrium_or_nan(tube, P, u):
-    x = equilibrium(tube, P, u, check=False)
-    return x, jnp.all(jnp.isfinite(x))
 
 
 def _check_ts(ts):
@@ -205,10 +212,10 @@ def _check_ts(ts):
 _MAX_REVERSE_INPUT_SIZE = 256
 
 
-def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
-    """The diffrax solve: returns the scaled saved states and (result, steps, rejected)."""
+def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_start=True):
+    """The solve: returns the scaled saved states and (failure code, steps, rejected)."""
     if x0 is None:
-        x0 = equilibrium(tube, pressure(ts[0]), voltage(ts[0]))
+        x0 = equilibrium(tube, pressure(ts[0]), voltage(ts[0]), check=check_start)
     scale = tube.state_scale()
     n = tube.n_state
 
@@ -227,6 +234,15 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
     breakpoints = jnp.sort(jnp.concatenate([pressure.breakpoints(), voltage.breakpoints()]))
     breakpoints = jax.lax.stop_gradient(breakpoints)
     jumps = jax.lax.stop_gradient(jnp.sort(jnp.concatenate([pressure.jumps(), voltage.jumps()])))
+    if options.method == "rodas4":
+        stops = jnp.concatenate([breakpoints, jumps])
+        order = jnp.argsort(stops)
+        is_jump = jnp.concatenate([jnp.zeros(breakpoints.shape, bool), jnp.ones(jumps.shape, bool)])
+        dt = None if options.dt is None else options.dt
+        ys, stats = rodas_solve(rhs, z0, ts, (tube, pressure, voltage), stops=stops[order],
+                                jump_at_stop=is_jump[order], rtol=options.rtol, atol=options.atol,
+                                max_steps=options.max_steps, dt=dt)
+        return ys, (stats.code, stats.num_steps, stats.num_rejected)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
         options.solver(),
@@ -241,11 +257,13 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         max_steps=options.max_steps,
         throw=False,
     )
-    info = (sol.result._value, sol.stats["num_steps"], sol.stats["num_rejected_steps"])
+    code = jnp.where(sol.result._value == diffrax.RESULTS.successful._value, 0,
+                     jnp.where(sol.result._value == diffrax.RESULTS.max_steps_reached._value, 1, 3))
+    info = (code, sol.stats["num_steps"], sol.stats["num_rejected_steps"])
     return sol.ys, info
 
 
-def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_start=True):
     """`_solve` with a reverse-mode rule computed from forward sensitivities.
 
     Reverse-mode autodiff through diffrax's implicit Runge–Kutta steps was measured to
@@ -271,7 +289,7 @@ def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
         if p_d is None:
             p_d, v_d = data
         tube_c, p_c, v_c, x0_c = eqx.combine((tube_d, p_d, v_d, x0_d), static)
-        return _solve(tube_c, p_c, v_c, ts, x0_c, opts, energy, n_fixed)
+        return _solve(tube_c, p_c, v_c, ts, x0_c, opts, energy, n_fixed, check_start)
 
     @jax.custom_vjp
     def ys_of(flat, data, ts):
@@ -297,13 +315,11 @@ def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
 
 
 @eqx.filter_jit
-def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed):
+def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_start=True):
     ts = jnp.asarray(ts, jnp.float64)
-    if options.adjoint == "reverse":
-        zs, (result, num_steps, num_rejected) = _solve_reverse(
-            tube, pressure, voltage, ts, x0, options, energy, n_fixed)
-    else:
-        zs, (result, num_steps, num_rejected) = _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed)
+    solve = _solve_reverse if options.adjoint == "reverse" else _solve
+    zs, (result, num_steps, num_rejected) = solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed,
+                                                  check_start)
     scale = tube.state_scale()
     n = tube.n_state
     xs = zs[:, :n] * scale[None, :]
@@ -338,12 +354,15 @@ def _failure_message(options, code=None) -> str:
     )
 
 
+_FAILURES = {**_RODAS_MESSAGES, 3: "the diffrax solver reported a failure"}
+
+
 def _check_result(traj: Trajectory, result, options) -> Trajectory:
-    ok = result == diffrax.RESULTS.successful._value
+    ok = result == 0
     finite = jnp.all(jnp.isfinite(traj.states))
     if not is_traced((finite, ok)):
         if not bool(ok):
-            raise SimulationError(_failure_message(options, diffrax.RESULTS._index_to_message[int(result)]))
+            raise SimulationError(_failure_message(options, _FAILURES[int(result)]))
         if not bool(finite):
             bad = int(np.flatnonzero(~np.all(np.isfinite(np.asarray(traj.states)), axis=1))[0])
             raise SimulationError(

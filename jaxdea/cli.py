@@ -113,7 +113,7 @@ def cmd_simulate(args) -> int:
         "sample_rate_hz": f"{args.rate:g}" if not args.inputs else rec.metadata.get("sample_rate_hz", ""),
         "tube": args.params or "table1",
         "source": source,
-        "solver": f"{args.method} rtol=atol={args.rtol:g}",
+        "solver": f"{options.method} rtol=atol={options.rtol:g}",
     }
     record = record_from_trajectory(traj, meta)
     write_record(out, record, overwrite=args.force)
@@ -674,8 +674,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_quantity("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
-    p.add_argument("--method", default="kvaerno3", help="ODE solver (default kvaerno3)")
-    p.add_argument("--rtol", type=float, default=1e-7, help="solver tolerance on the scaled states (default 1e-7)")
+    p.add_argument("--method", default="rodas4",
+                   help="ODE solver: rodas4 (default, jaxdea's adaptive Rosenbrock) or diffrax's kvaerno3/4/5")
+    p.add_argument("--rtol", type=float, default=None,
+                   help="solver tolerance on the scaled states (default 1e-6 for rodas4, 1e-7 for kvaerno*)")
     p.add_argument("--allow-pull-in", action="store_true",
                    help="simulate a voltage beyond the static pull-in voltage (the runaway)")
     p.add_argument("--out", required=True, metavar="RUN.csv", help="record to write; the PNG goes next to it")
