@@ -35,6 +35,7 @@ from ._inputs import AbstractInput, as_input
 from ._integrate import rosenbrock_integrate, rosenbrock_step
 from ._misc import is_traced
 from ._model import Tube
+from ._rodas import rodas_solve
 from ._observe import EKF
 from ._rig import AbstractController, Measurement, VirtualRig
 from ._statics import equilibrium, static_voltage
@@ -519,10 +520,13 @@ def _voltage_and_aux(controller, x, aux, t, tube_plant):
 
 def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, rate: float = 1000.0,
                          substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4",
-                         voltage_disturbance=None) -> ClosedLoopRun:
+                         voltage_disturbance=None, rtol: float | None = None) -> ClosedLoopRun:
     """Continuous-time closed loop (the controller inside the vector field; the paper's
     simulations, Figs. 10–14), integrated by fixed-step RODAS4 (`substeps` per output
-    sample at `rate`), differentiable and vmappable.
+    sample at `rate`), differentiable and vmappable. With `rtol` (e.g. 1e-7) it is
+    integrated by the adaptive RODAS4 of `simulate` instead (rtol = atol on the scaled
+    states, landing on the reference's kinks, saved at the samples by dense output):
+    several times fewer steps for a settling loop, exact forward-mode derivatives.
 
     `x0` defaults to the plant's equilibrium at `pressure(0)` with u = 0; `u_limits`
     optionally clips the voltage, e.g. `(0, 10e3)`. `voltage_disturbance` [V] (number
@@ -535,12 +539,13 @@ def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, 
     if isinstance(controller, IDAPBC) and not is_traced(controller):
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
     dist = None if voltage_disturbance is None else as_input(voltage_disturbance)
-    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist)
+    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist,
+                        rtol=rtol)
 
 
 @eqx.filter_jit
 def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method, dist=None,
-                 freeze_jacobian=False):
+                 freeze_jacobian=False, rtol=None):
     if x0 is None:
         x0 = equilibrium(plant, pressure(0.0), 0.0)
     s = plant.state_scale()
@@ -564,8 +569,15 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
         return z_next, z
 
     z0 = jnp.concatenate([x0 / s, aux0])
-    _, zs = jax.lax.scan(step, z0, jnp.arange(n))
     ts = jnp.arange(n) * dt
+    if rtol is None:
+        _, zs = jax.lax.scan(step, z0, jnp.arange(n))
+    else:
+        stops = jnp.sort(jnp.concatenate([controller.reference.breakpoints(), pressure.breakpoints()]
+                                         + ([] if dist is None else [dist.breakpoints()])))
+        zs, stats = rodas_solve(rhs, z0, ts, None, stops=stops, rtol=rtol, atol=rtol, max_steps=max(100_000, 20 * n))
+        # a loop that ran out of steps or blew up ends in NaN (the callers' stability test)
+        zs = jnp.where(stats.code == 0, zs, jnp.nan)
     xs = zs[:, :N] * s[None, :]
     us = jax.vmap(lambda z, t: volt(z[:N] * s, z[N:], t)[0])(zs, ts)
     Hd = (jax.vmap(controller.closed_loop_hamiltonian)(xs, ts) if _same_state(controller, plant)

@@ -29,6 +29,9 @@ from ._params import TubeParams
 from ._statics import equilibrium, prestretch_pressure
 
 SWEEP_PARAMS = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p")
+# the sweeps' loops: adaptive RODAS4 at this tolerance on the scaled states (its metrics
+# agree with the fixed 0.5 ms steps' well below a nanometre; `benchmarks/bench_sweep.py`)
+SWEEP_RTOL = 1e-7
 BREAKDOWN_FIELD = 80e6
 
 
@@ -389,10 +392,13 @@ def _scale_params(params: TubeParams, factors: dict) -> TubeParams:
 
 
 def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, keep_pressure: bool = False,
-                 nominal_pressure=None):
+                 nominal_pressure=None, rtol: float | None = SWEEP_RTOL):
     """Metrics of one IDA-PBC loop as JAX scalars (vmap-able): steady-state error [m]
     (mean |R − R*| over the last 10 %), overshoot [m], peak voltage [V], peak field
-    [V/m], stable (finite and calm tail), cost (30)."""
+    [V/m], stable (finite and calm tail), cost (30).
+
+    The loop is integrated by the adaptive RODAS4 at `rtol` (`simulate_closed_loop`);
+    `rtol=None` gives the scenario's fixed steps instead."""
     # the controller keeps the identified values, the pressure it was designed for included
     P_ctl = prestretch_pressure(model, scenario.prestretch) if nominal_pressure is None else nominal_pressure
     # default: the rig sets the pre-stretch by the measured radius, each plant its own pressure
@@ -401,7 +407,8 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     ctl = IDAPBC(model, ref, P_ctl, C_Q=C_Q, delta=delta)
     n = int(round(scenario.duration * scenario.rate)) + 1
     x0 = equilibrium(plant, P, 0.0, check=False)
-    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4")
+    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4",
+                       rtol=rtol)
     k = max(2, n // 10)
     err = run.radius - scenario.target
     tail = err[-k:]
@@ -419,15 +426,30 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     }
 
 
-@eqx.filter_jit
-def _vmapped(member, batch, args):
+def batch_mode() -> str:
+    """How the members of a batch run on this backend: `"map"` on the CPU (each member
+    its own loop, one after the other on each device: adaptive members do not wait for
+    the slowest, and XLA:CPU gains nothing from running them in lock-step), `"vmap"` on
+    accelerators (lock-step across the batch, which is what a GPU wants)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def _members(member, batch, args):
+    if batch_mode() == "map":
+        return jax.lax.map(lambda b: member(b, *args), batch)
     return jax.vmap(lambda b: member(b, *args))(batch)
 
 
+@eqx.filter_jit
+def _vmapped(member, batch, args):
+    return _members(member, batch, args)
+
+
 def _sharded_vmap(member, batch, args, *, shard: bool = True):
-    """`vmap(member)(batch, *args)` (one compilation per member and shapes), with the
-    batch axis sharded over all devices (padded to a multiple of the device count).
-    Equal to the unsharded result to round-off.
+    """`member(b, *args)` for every `b` of `batch` (one compilation per member and
+    shapes), the batch axis split over all devices (padded to a multiple of the device
+    count); on each device the members run as `batch_mode` says. Equal to the unsharded
+    result to round-off.
 
     Multi-host (after `jax.distributed.initialize()`): `jax.devices()` are then the
     devices of every process; each process builds the same batch (same seed) and puts
@@ -441,9 +463,10 @@ def _sharded_vmap(member, batch, args, *, shard: bool = True):
     padded = jax.tree_util.tree_map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]),
                                     batch)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    spec = jax.sharding.PartitionSpec("batch")
+    sharding = jax.sharding.NamedSharding(mesh, spec)
     placed = jax.tree_util.tree_map(lambda a: jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx]), padded)
-    out = _vmapped(member, placed, args)
+    out = _sharded(member, placed, args, mesh)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -451,23 +474,31 @@ def _sharded_vmap(member, batch, args, *, shard: bool = True):
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
-def _scaled_member(factors, model, params, scenario, C_Q, delta, keep, P_nom):
+@eqx.filter_jit
+def _sharded(member, batch, args, mesh):
+    spec = jax.sharding.PartitionSpec("batch")
+    local = jax.shard_map(lambda b: _members(member, b, args), mesh=mesh, in_specs=spec, out_specs=spec)
+    return local(batch)
+
+
+def _scaled_member(factors, model, params, scenario, C_Q, delta, keep, P_nom, rtol=SWEEP_RTOL):
     plant = Tube(_scale_params(model.params, dict(zip(params, factors))), model.geometry)
-    return loop_metrics(plant, model, scenario, C_Q, delta, keep_pressure=keep, nominal_pressure=P_nom)
+    return loop_metrics(plant, model, scenario, C_Q, delta, keep_pressure=keep, nominal_pressure=P_nom, rtol=rtol)
 
 
 def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
                 C_Q=PAPER_CQ, delta=PAPER_DELTA, keep_pressure: bool = False, params: Sequence[str] = SWEEP_PARAMS,
-                shard: bool = True) -> dict:
+                shard: bool = True, rtol: float | None = SWEEP_RTOL) -> dict:
     """Fig. 14: each of `params` of the plant at −spread and +spread (the controller
-    keeps the nominal values), all 2·len(params) loops in one vmapped call."""
+    keeps the nominal values), all 2·len(params) loops in one compiled call (see
+    `batch_mode`; `rtol` as in `loop_metrics`)."""
     model = Tube() if model is None else model
     factors = np.ones((2 * len(params), len(params)))
     for j in range(len(params)):
         factors[2 * j, j], factors[2 * j + 1, j] = 1 - spread, 1 + spread
     factors = np.vstack([factors, np.ones(len(params))])  # the last member is the nominal plant
     P_nom = prestretch_pressure(model, scenario.prestretch)
-    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom)
+    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom, rtol)
     both = _sharded_vmap(_scaled_member, jnp.asarray(factors), args, shard=shard)
     out = jax.tree_util.tree_map(lambda a: a[:-1], both)
     nominal = jax.tree_util.tree_map(lambda a: a[-1], both)
@@ -478,15 +509,16 @@ def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, s
 
 def monte_carlo(n: int, key, model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
                 C_Q=PAPER_CQ, delta=PAPER_DELTA, params: Sequence[str] = SWEEP_PARAMS, keep_pressure: bool = False,
-                shard: bool = True, chunk: int = 2500, progress: Callable[[str], None] | None = None):
-    """N joint perturbations (each parameter uniform in ±spread), in vmapped chunks of
-    `chunk` loops (each sharded over the devices; `progress` hears of each chunk).
-    Returns the factors and metrics."""
+                shard: bool = True, chunk: int = 2500, progress: Callable[[str], None] | None = None,
+                rtol: float | None = SWEEP_RTOL):
+    """N joint perturbations (each parameter uniform in ±spread), in compiled chunks of
+    `chunk` loops (each sharded over the devices, see `batch_mode`; `progress` hears of
+    each chunk; `rtol` as in `loop_metrics`). Returns the factors and metrics."""
     model = Tube() if model is None else model
     factors = np.asarray(jax.random.uniform(key, (n, len(params)), minval=1 - spread, maxval=1 + spread))
     P_nom = prestretch_pressure(model, scenario.prestretch)
 
-    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom)
+    args = (model, tuple(params), scenario, C_Q, delta, jnp.asarray(keep_pressure), P_nom, rtol)
     outs = []
     t0 = time.perf_counter()
     for i in range(0, n, chunk):
