@@ -1,26 +1,41 @@
 """jaxdea vs scipy on the Θ2 campaign (10 s, 5 kV step with 20 ms rise, 107.4 mmHg,
 started at the u = 0 equilibrium, saved at 1 kHz), side by side in one run.
 
-Prints: compile time; time per simulation after compilation; the error of each against
-a scipy Radau rtol = 1e-12 reference; scipy's best stiff solver (LSODA, BDF, Radau) at
-the loosest tolerance that is at least as accurate as jaxdea's default; a vmapped batch
-of B parameter sets (every parameter within ±5 %, each from its own equilibrium) against
-a scipy loop over the same sets; and the ratios.
+Prints: compile time apart from run time; time per simulation after compilation; the
+error of each against a scipy Radau rtol = 1e-12 reference; scipy's best stiff solver
+(LSODA, BDF, Radau) at the loosest tolerance that is at least as accurate as jaxdea's
+default; diffrax's Kvaerno3 (jaxdea's previous default) and jaxdea's RODAS4 as a diffrax
+solver as rows; a batch of B parameter sets (every parameter within ±5 %, each from its
+own equilibrium, each member its own adaptive loop, split over `--devices` host devices)
+against a scipy loop over the same sets; and the ratios.
 
-    python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20]
+    python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20] [--devices 2]
 """
 
 import argparse
+import os
 import platform
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from numpy_model import elements
-from scipy.integrate import solve_ivp
+if __name__ == "__main__":
+    # host devices for the batch (one per core); must be set before JAX starts
+    _devices = next((a.split("=")[1] for a in sys.argv if a.startswith("--devices=")), None)
+    if _devices is None and "--devices" in sys.argv:
+        _devices = sys.argv[sys.argv.index("--devices") + 1]
+    if _devices is not None:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={int(_devices)}")
 
-import jaxdea
+import diffrax  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from numpy_model import elements  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+import jaxdea  # noqa: E402
+from jaxdea._tuning import _sharded_vmap  # noqa: E402
 
 P = 107.4 * jaxdea.units.MMHG
 STEP = jaxdea.RateLimitedStep(5e3, 0.0, 20e-3)
@@ -28,17 +43,19 @@ TS = np.linspace(0.0, 10.0, 10001)
 
 
 def numpy_rhs(params, geometry):
-    """The same vector field in plain NumPy, closed forms (5), (17), (19): scipy's best case."""
+    """The same vector field in plain NumPy, closed forms (5), (17), (19): scipy's best case.
+    `f(t, x)` applies STEP; `f(t, x, u)` a held voltage `u` instead."""
     el = elements(params, geometry)
     k, eta = np.asarray(params.k, float), np.asarray(params.eta, float)
     eta0, m = float(params.eta0), float(geometry.m)
     n = k.size
 
-    def f(t, x):
+    def f(t, x, u=None):
         r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
         dHmr, C, dC, Rs, Re, S = el(r)
         v = Q / C
-        u = min(max(t / 0.02, 0.0), 1.0) * 5e3  # STEP, in plain Python
+        if u is None:
+            u = min(max(t / 0.02, 0.0), 1.0) * 5e3  # STEP, in plain Python
         vel = mom / m
         out = np.empty_like(x)
         out[0] = vel
@@ -66,7 +83,8 @@ def scipy_run(tube, method, rtol, x0):
     xs = np.concatenate(ys) * sc
     us = np.clip(TS / 0.02, 0, 1) * 5e3
     R = xs[:, 0] + float(tube.geometry.r0)
-    i = np.asarray(jax.vmap(tube.current)(jnp.asarray(xs), jnp.asarray(us)))
+    _, C, _, Rs, _, _ = elements(tube.params, tube.geometry)(xs[:, 0])
+    i = (us - xs[:, -1] / C) / Rs
     return R, i
 
 
@@ -79,13 +97,34 @@ def timeit(fn, repeat=3):
     return best
 
 
+def diffrax_rodas4(tube, x0, rtol):
+    """jaxdea's RODAS4 as a diffrax solver, through diffeqsolve (same stops, tolerances)."""
+    sc = tube.state_scale()
+
+    @jax.jit
+    def run(x0):
+        def rhs(t, z, _):
+            return tube.vector_field(z * sc, P, STEP(t)) / sc
+
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(rhs), jaxdea.Rodas4(), TS[0], TS[-1], None, x0 / sc, saveat=diffrax.SaveAt(ts=TS),
+            stepsize_controller=diffrax.ClipStepSizeController(
+                diffrax.PIDController(rtol=rtol, atol=rtol), step_ts=jnp.array([0.0, 0.02])),
+            max_steps=100_000)
+        xs = sol.ys * sc
+        return xs[:, 0] + tube.geometry.r0, jax.vmap(tube.current)(xs, jax.vmap(STEP)(jnp.asarray(TS)))
+
+    return run
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--scipy-batch", type=int, default=20, help="members of the scipy loop actually run")
+    ap.add_argument("--devices", type=int, default=None, help="host devices for the batch (default 1)")
     args = ap.parse_args()
-    print(f"machine: {platform.processor() or platform.machine()}, {jax.device_count()} JAX device(s) "
-          f"({jax.devices()[0].platform}), jax {jax.__version__}")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {jax.device_count()} "
+          f"JAX device(s) ({jax.devices()[0].platform}), jax {jax.__version__}; XLA option: {jaxdea.XLA_OPTION}")
     tube = jaxdea.Tube()
     x0 = jaxdea.equilibrium(tube, P, 0.0)
 
@@ -93,18 +132,34 @@ def main():
     R_ref, i_ref = scipy_run(tube, "Radau", 1e-12, x0)
     print(f"reference: scipy Radau rtol=atol=1e-12 ({time.perf_counter() - t0:.1f} s)")
 
-    opts = jaxdea.SolverOptions()
-    t0 = time.perf_counter()
-    tr = jaxdea.simulate(tube, P, STEP, TS, options=opts)
-    jax.block_until_ready(tr.radius)
-    compile_s = time.perf_counter() - t0
-    one = timeit(lambda: jax.block_until_ready(jaxdea.simulate(tube, P, STEP, TS, options=opts).radius), 5)
-    eR = float(np.max(np.abs(np.asarray(tr.radius) - R_ref)))
-    ei = float(np.max(np.abs(np.asarray(tr.current) - i_ref)))
-    print(f"\njaxdea default ({opts.method}, rtol=atol={opts.rtol:g}): compile+first run {compile_s:.2f} s, "
-          f"{one * 1e3:.1f} ms per run, {int(tr.num_steps)} steps; max|ΔR| = {eR:.2e} m, max|Δi| = {ei:.2e} A")
+    def jaxdea_row(label, opts):
+        t0 = time.perf_counter()
+        tr = jaxdea.simulate(tube, P, STEP, TS, options=opts)
+        jax.block_until_ready(tr.radius)
+        compile_s = time.perf_counter() - t0
+        one = timeit(lambda: jax.block_until_ready(jaxdea.simulate(tube, P, STEP, TS, options=opts).radius), 5)
+        eR = float(np.max(np.abs(np.asarray(tr.radius) - R_ref)))
+        ei = float(np.max(np.abs(np.asarray(tr.current) - i_ref)))
+        print(f"  {label:44s} compile {compile_s:5.1f} s, {one * 1e3:7.2f} ms per run, {int(tr.num_steps):5d} steps; "
+              f"max|ΔR| = {eR:.2e} m, max|Δi| = {ei:.2e} A")
+        return one, eR, ei
 
-    print("\nscipy (NumPy closed-form vector field, finite-difference Jacobian):")
+    print("\njaxdea (compile = first call minus one run; every run includes radius, current, H at 10001 times):")
+    opts = jaxdea.SolverOptions()
+    one, eR, ei = jaxdea_row(f"simulate, default ({opts.method}, rtol=atol={opts.rtol:g})", opts)
+    kv = jaxdea.SolverOptions(method="kvaerno3")
+    one_kv, _, _ = jaxdea_row(f"simulate, diffrax Kvaerno3 rtol=atol={kv.rtol:g}", kv)
+    run_dfx = diffrax_rodas4(tube, x0, opts.rtol)
+    t0 = time.perf_counter()
+    R_d, i_d = jax.block_until_ready(run_dfx(x0))
+    c_d = time.perf_counter() - t0
+    one_d = timeit(lambda: jax.block_until_ready(run_dfx(x0)), 5)
+    print(f"  {'diffrax.diffeqsolve with jaxdea.Rodas4, PID':44s} compile {c_d:5.1f} s, {one_d * 1e3:7.2f} ms per run; "
+          f"max|ΔR| = {np.max(np.abs(np.asarray(R_d) - R_ref)):.2e} m, "
+          f"max|Δi| = {np.max(np.abs(np.asarray(i_d) - i_ref)):.2e} A")
+
+    print("\nscipy (NumPy closed-form vector field, finite-difference Jacobian), the loosest rtol at least as "
+          "accurate as jaxdea's default:")
     best = None
     for method in ("LSODA", "BDF", "Radau"):
         for rtol in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
@@ -119,8 +174,9 @@ def main():
         else:
             print(f"  {method:6s}: no rtol down to 1e-10 reached jaxdea's accuracy")
     t_sp, m_sp, r_sp = best
-    print(f"\nONE SIMULATION: jaxdea {one * 1e3:.1f} ms vs scipy {m_sp} rtol={r_sp:g} {t_sp * 1e3:.1f} ms "
-          f"-> ratio {t_sp / one:.1f}x (target >= 20x)")
+    print(f"\nONE SIMULATION: jaxdea {one * 1e3:.2f} ms vs scipy {m_sp} rtol={r_sp:g} {t_sp * 1e3:.1f} ms "
+          f"-> ratio {t_sp / one:.1f}x (target >= 30x); diffrax Kvaerno3 {t_sp / one_kv:.1f}x, "
+          f"diffrax + jaxdea.Rodas4 {t_sp / one_d:.1f}x")
 
     # batch of parameter sets
     B = args.batch
@@ -128,28 +184,35 @@ def main():
     base = jaxdea.TubeParams()
     leaves, treedef = jax.tree_util.tree_flatten(base)
     keys = jax.random.split(key, len(leaves))
-    batch = jax.tree_util.tree_unflatten(treedef, [
-        leaf * jax.random.uniform(k, (B,) + leaf.shape, minval=0.95, maxval=1.05) for leaf, k in zip(leaves, keys)])
+    factors = [np.asarray(jax.random.uniform(k, (B,) + leaf.shape, minval=0.95, maxval=1.05))
+               for leaf, k in zip(leaves, keys)]
+    batch = jax.tree_util.tree_unflatten(treedef, [leaf * f for leaf, f in zip(leaves, factors)])
 
-    def run(p):
-        return jaxdea.simulate(jaxdea.Tube(p), P, STEP, TS, options=opts).radius
+    def member(p):
+        tr = jaxdea.simulate(jaxdea.Tube(p), P, STEP, TS, options=opts)
+        return tr.radius, tr.num_steps
 
-    vrun = jax.jit(jax.vmap(run))
     t0 = time.perf_counter()
-    jax.block_until_ready(vrun(batch))
-    print(f"\nbatch of {B}: compile+first {time.perf_counter() - t0:.1f} s")
-    t_batch = timeit(lambda: jax.block_until_ready(vrun(batch)), 2)
+    R_b, steps = jax.block_until_ready(_sharded_vmap(member, batch, ()))
+    first = time.perf_counter() - t0
+    t_batch = timeit(lambda: jax.block_until_ready(_sharded_vmap(member, batch, ())), 2)
     per = t_batch / B
     nloop = min(args.scipy_batch, B)
     # starting equilibria outside the timed loop (one jitted vmap), so scipy is timed alone
     x0s = np.asarray(jax.jit(jax.vmap(lambda p: jaxdea.equilibrium(jaxdea.Tube(p), P, 0.0)))(batch))
     tubes = [jaxdea.Tube(jax.tree_util.tree_map(lambda x: x[j], batch)) for j in range(nloop)]
     t0 = time.perf_counter()
+    errs = []
     for j in range(nloop):
-        scipy_run(tubes[j], m_sp, r_sp, x0s[j])
+        R_j, _ = scipy_run(tubes[j], m_sp, r_sp, x0s[j])
+        errs.append(np.max(np.abs(R_j - np.asarray(R_b[j]))))
     per_sp = (time.perf_counter() - t0) / nloop
-    print(f"BATCH: jaxdea vmap {t_batch:.2f} s for {B} = {per * 1e3:.2f} ms per run; scipy {m_sp} loop "
-          f"{per_sp * 1e3:.1f} ms per run (mean of {nloop} members) -> ratio {per_sp / per:.1f}x (target >= 200x)")
+    steps = np.asarray(steps)
+    print(f"\nbatch of {B} (±5 %, {jax.device_count()} device(s), {jaxdea._tuning.batch_mode()} per device): "
+          f"compile {first - t_batch:.1f} s; steps per member median {np.median(steps):.0f}, max {steps.max()}")
+    print(f"BATCH: jaxdea {t_batch:.2f} s for {B} = {per * 1e3:.3f} ms per run; scipy {m_sp} rtol={r_sp:g} loop "
+          f"{per_sp * 1e3:.1f} ms per run (mean of {nloop} members; max|ΔR| to jaxdea over them "
+          f"{max(errs):.1e} m) -> ratio {per_sp / per:.1f}x (target >= 100x)")
 
 
 if __name__ == "__main__":

@@ -269,7 +269,8 @@ def _heartbeat(rig, activation, heart, wk, n, substeps, x0):
         field = u / tube.kinematics(x[0]).ha
         tripped = tripped | (field > rig.breakdown_field)
         u = jnp.where(tripped, 0.0, u)
-        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, u)
+        # LAPACK: the timing optimisation differentiates this loop in reverse mode
+        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, u, linalg="lapack")
         return (z_next, tripped), (z, u, field, tripped)
 
     z0 = jnp.concatenate([x_init / s, jnp.asarray(Pc_init / Ps)[None]])

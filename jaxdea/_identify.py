@@ -289,7 +289,8 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
     def step(z, k):
         seg = (ts[k], ts[k + 1], exp.pressure[k], exp.pressure[k + 1], exp.voltage[k], exp.voltage[k + 1])
         h = (ts[k + 1] - ts[k]) / substeps
-        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method, freeze_jacobian)
+        # LAPACK: the fits differentiate this loop in every parameter (forward mode)
+        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method, freeze_jacobian, linalg="lapack")
         return z1, z1
 
     _, zs = jax.lax.scan(step, x0 / s, jnp.arange(n - 1))

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 
 from ._linalg import linear_solver
@@ -73,7 +74,8 @@ TABLEAUS = {
 }
 
 
-def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_jacobian: bool = False):
+def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_jacobian: bool = False,
+                    linalg: str = "unrolled"):
     """One Rosenbrock step of $\\dot z = f(t, z, \\text{args})$ from `t` with step `h`.
 
     With `freeze_jacobian`, derivatives *through* the step treat the Jacobian as a
@@ -89,16 +91,28 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
     the size of the gradient itself, so an optimiser must correct it
     (`jaxdea._tuning._quasi_newton` does so by central differences).
     """
-    z1, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian)
+    z1, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian, linalg)
     return z1
 
 
-def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian: bool = False):
+def _lapack_solver(A):
+    lu = jsl.lu_factor(A)
+    return lambda b: jsl.lu_solve(lu, b)
+
+
+LINALG = {"unrolled": linear_solver, "lapack": _lapack_solver}
+
+
+def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian: bool = False,
+                      linalg: str = "unrolled"):
     """One Rosenbrock step with tableau `tab`; returns the new state and the list of
     stage increments $K_i$ (for an embedded error estimate or dense output).
 
-    The linear algebra is `jaxdea._linalg`'s (no LAPACK call), so that a loop of steps
-    compiles to one XLA:CPU kernel.
+    `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU, no LAPACK call, so
+    that a loop of steps compiles to one XLA:CPU kernel — the fast choice for runs.
+    `"lapack"`: `jax.scipy.linalg`'s LU, whose derivatives compile several times faster
+    in long differentiated loops (reverse mode through a heartbeat, forward sensitivities
+    of many parameters), where compilation rather than the run dominates.
     """
     n_stages = tab.M.shape[0]
     n = z.shape[0]
@@ -109,7 +123,7 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
     ft = jax.jvp(lambda tt: f(tt, z, args), (t + 1e-9 * h,), (jnp.ones_like(t),))[1]
     if freeze_jacobian:
         J, ft = jax.lax.stop_gradient(J), jax.lax.stop_gradient(ft)
-    solve = linear_solver(jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
+    solve = LINALG[linalg](jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
     ks = []
     for i in range(n_stages):
         if i == 0:
@@ -134,10 +148,10 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
 
 
 def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4",
-                         freeze_jacobian: bool = False):
+                         freeze_jacobian: bool = False, linalg: str = "unrolled"):
     """`n_steps` steps of size `h` from `(t0, z0)`; returns z at `t0 + n_steps h`."""
 
     def body(i, z):
-        return rosenbrock_step(f, t0 + i * h, z, h, args, method, freeze_jacobian)
+        return rosenbrock_step(f, t0 + i * h, z, h, args, method, freeze_jacobian, linalg)
 
     return jax.lax.fori_loop(0, n_steps, body, z0)

@@ -477,7 +477,9 @@ def _sharded_vmap(member, batch, args, *, shard: bool = True):
 @eqx.filter_jit
 def _sharded(member, batch, args, mesh):
     spec = jax.sharding.PartitionSpec("batch")
-    local = jax.shard_map(lambda b: _members(member, b, args), mesh=mesh, in_specs=spec, out_specs=spec)
+    # check_vma=False: the Jacobian is built from a replicated identity (linearize + vmap)
+    local = jax.shard_map(lambda b: _members(member, b, args), mesh=mesh, in_specs=spec, out_specs=spec,
+                          check_vma=False)
     return local(batch)
 
 

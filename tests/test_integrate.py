@@ -36,3 +36,81 @@ def test_convergence_order(method, order, rhs):
                    - ref).max() for n in (10, 20, 40)]
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert np.all(rates > order - 0.35), (errs, rates)
+
+
+# --- the adaptive RODAS4 (jaxdea._rodas) -------------------------------------------------
+
+from jaxdea._rodas import MAX_STEPS, SUCCESS, Rodas4, rodas_solve  # noqa: E402
+
+TS = np.linspace(0.0, 1.0, 11)
+
+
+def _radau(rhs_np, ts, y0=(1.0, 1.0), **kw):
+    return solve_ivp(rhs_np, (ts[0], ts[-1]), list(y0), method="Radau", rtol=1e-13, atol=1e-14, t_eval=ts,
+                     **kw).y.T
+
+
+@pytest.mark.parametrize("rtol", [1e-5, 1e-8])
+def test_adaptive_meets_its_tolerance(rtol):
+    """The error at the save times (dense output included) is of the order of the
+    tolerance, and shrinks with it."""
+    ref = _radau(NUMPY[f], TS)
+    ys, stats = jax.jit(lambda z: rodas_solve(f, z, TS, None, rtol=rtol, atol=rtol))(jnp.array([1.0, 1.0]))
+    assert int(stats.code) == SUCCESS
+    err = np.abs(np.asarray(ys) - ref).max()
+    assert err < 20 * rtol, err
+
+
+def test_adaptive_lands_on_kinks_and_jumps():
+    """A forcing whose slope jumps (a stop) and one that itself jumps at t = 0.5 (a jump
+    stop: no stage of the step before it sees the new value)."""
+
+    def jumped(t, z, args):
+        return jnp.array([-2.0 * z[0] + jnp.where(t >= 0.5, 1.0, 0.0), -100.0 * (z[1] - z[0])])
+
+    def jumped_np(t, z):
+        return np.array([-2.0 * z[0] + (1.0 if t >= 0.5 else 0.0), -100.0 * (z[1] - z[0])])
+
+    stops = jnp.array([0.5])
+    ref = _radau(NUMPY[kinked], TS, max_step=0.01)
+    ys, _ = rodas_solve(kinked, jnp.array([1.0, 1.0]), TS, None, stops=stops, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ys, ref, atol=2e-8)
+    # the jump: integrate the two halves separately for the reference
+    first = _radau(jumped_np, TS[TS <= 0.5])
+    second = _radau(jumped_np, TS[TS >= 0.5], y0=first[-1])
+    ref = np.concatenate([first, second[1:]])
+    ys, _ = rodas_solve(jumped, jnp.array([1.0, 1.0]), TS, None, stops=stops, jump_at_stop=jnp.array([True]),
+                        rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ys, ref, atol=2e-8)
+
+
+def test_adaptive_failure_codes():
+    _, stats = rodas_solve(f, jnp.array([1.0, 1.0]), TS, None, rtol=1e-10, atol=1e-10, max_steps=5)
+    assert int(stats.code) == MAX_STEPS
+    blowup = lambda t, z, args: z**2  # noqa: E731  (z' = z², z(0) = 1 blows up at t = 1)
+    _, stats = rodas_solve(blowup, jnp.array([1.0]), jnp.array([0.0, 2.0]), None)
+    assert int(stats.code) != SUCCESS
+
+
+def test_adaptive_forward_derivative_matches_finite_differences():
+    def final(a):
+        g = lambda t, z, args: jnp.array([-a * z[0] + jnp.sin(3 * t), -1000.0 * (z[1] - z[0])])  # noqa: E731
+        return rodas_solve(g, jnp.array([1.0, 0.5]), TS, None, rtol=1e-10, atol=1e-10)[0][-1]
+
+    a, h = 1.3, 1e-5
+    d = jax.jacfwd(final)(a)
+    fd = (final(a + h) - final(a - h)) / (2 * h)
+    np.testing.assert_allclose(d, fd, rtol=1e-6)
+
+
+def test_diffrax_solver_matches_jaxdea_loop():
+    import diffrax
+
+    ys, _ = rodas_solve(f, jnp.array([1.0, 1.0]), TS, None, rtol=1e-8, atol=1e-8)
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(f), Rodas4(), 0.0, 1.0, None, jnp.array([1.0, 1.0]),
+                              saveat=diffrax.SaveAt(ts=jnp.asarray(TS)),
+                              stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8))
+    ref = _radau(NUMPY[f], TS)
+    # both at their tolerance against the reference, and the same method
+    assert np.abs(np.asarray(sol.ys) - ref).max() < 1e-6
+    np.testing.assert_allclose(sol.ys, ys, atol=1e-6)
