@@ -238,10 +238,9 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_star
         stops = jnp.concatenate([breakpoints, jumps])
         order = jnp.argsort(stops)
         is_jump = jnp.concatenate([jnp.zeros(breakpoints.shape, bool), jnp.ones(jumps.shape, bool)])
-        dt = None if options.dt is None else options.dt
         ys, stats = rodas_solve(rhs, z0, ts, (tube, pressure, voltage), stops=stops[order],
                                 jump_at_stop=is_jump[order], rtol=options.rtol, atol=options.atol,
-                                max_steps=options.max_steps, dt=dt)
+                                max_steps=options.max_steps, dt=options.dt)
         return ys, (stats.code, stats.num_steps, stats.num_rejected)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
