@@ -271,11 +271,16 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
 
         # the start: at rest on the gas law (a fixed point of r ↦ equilibrium at gas(r),
         # a contraction: the syringe's ~1 Pa/µm against the tube's compliance); from the
-        # law at the measured first radius
-        P_start = exp.pressure[0] + pressure_offset
-        for _ in range(6):
-            P_start = gas(equilibrium(tube, P_start, exp.voltage[0], check=False)[0])
-        x0 = equilibrium(tube, P_start, exp.voltage[0], check=False)
+        # law at the measured first radius (in a loop, so that the equilibrium (the
+        # largest piece of this program) is traced and compiled once)
+        def settle(_, carry):
+            P, _x = carry
+            x = equilibrium(tube, P, exp.voltage[0], check=False)
+            return gas(x[0]), x
+
+        P_start = jnp.asarray(exp.pressure[0] + pressure_offset, jnp.float64)
+        x_start = jnp.zeros(tube.n_state, jnp.float64)
+        _, x0 = jax.lax.fori_loop(0, 7, settle, (P_start, x_start))
     else:
         x0 = equilibrium(tube, exp.pressure[0], exp.voltage[0], check=False)
 
@@ -289,8 +294,7 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
     def step(z, k):
         seg = (ts[k], ts[k + 1], exp.pressure[k], exp.pressure[k + 1], exp.voltage[k], exp.voltage[k + 1])
         h = (ts[k + 1] - ts[k]) / substeps
-        # LAPACK: the fits differentiate this loop in every parameter (forward mode)
-        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method, freeze_jacobian, linalg="lapack")
+        z1 = rosenbrock_integrate(rhs, ts[k], z, h, substeps, seg, method, freeze_jacobian)
         return z1, z1
 
     _, zs = jax.lax.scan(step, x0 / s, jnp.arange(n - 1))
@@ -727,13 +731,67 @@ def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
     return chosen
 
 
+_STATIC_NAMES = ("K1", "C1", "C2", "C3")
+
+
+@eqx.filter_jit
+def _static_basis(start: Tube, r):
+    """At each r: ∂P/∂(K1, C1, C2, C3) of the static pressure (exact: P is linear in them)
+    and ∂P/∂r, at `start`'s values."""
+    q0 = jnp.stack([jnp.asarray(getattr(start.params, nm), jnp.float64) for nm in _STATIC_NAMES])
+
+    def pressure(q, r):
+        params = eqx.tree_at(lambda p: [getattr(p, nm) for nm in _STATIC_NAMES], start.params, list(q))
+        tube = Tube(params, start.geometry)
+        return jax.grad(tube.elastic_energy)(r) / tube.surface(r)
+
+    basis = jax.vmap(jax.jacfwd(pressure), in_axes=(None, 0))(q0, r)
+    stiffness = jax.vmap(jax.grad(pressure, argnums=1), in_axes=(None, 0))(q0, r)
+    return basis, stiffness
+
+
+def static_start(exps: Sequence[Experiment], start: Tube, *, sigma_radius: float = 1e-6) -> TubeParams | None:
+    """The Yeoh constants from the static force balance of slow ramps at u = 0.
+
+    At rest the pressure that holds radius R is $P = \\partial_r H_{mr}(r) / S(r)$
+    (`prestretch_pressure`), and $H_{mr} = K_1 l^2 + V_{ol}(C_1 I + C_2 I^2 + C_3 I^3)$ is
+    linear in $(K_1, C_1, C_2, C_3)$: so is $P$. One weighted linear least-squares
+    solve over the records' samples — each pressure residual divided by the local
+    stiffness $\\partial P/\\partial R$ of `start` and by `sigma_radius`, so that it
+    reads as a radius error in sensor units — gives $C_1, C_2, C_3$, with no
+    simulation and no iteration. $K_1$ is held at `start`'s value: its spring carries
+    a small part of the load, and the linear fit would spend it on the ramp's creep lag,
+    which the static balance leaves out. So this is a start for the dynamic fit, not
+    its result. The basis is the derivative of `Tube.elastic_energy` in the constants.
+
+    Returns None when the solution leaves the cone where W > 0 (then the dynamic fit
+    starts from `start`)."""
+    K1 = float(start.params.K1)
+    rows, rhs = [], []
+    for e in exps:
+        basis, stiffness = _static_basis(start, jnp.asarray(e.radius) - start.geometry.r0)
+        w = np.where(np.asarray(e.radius_mask), 1.0, 0.0) / (sigma_radius * np.abs(np.asarray(stiffness)))
+        rows.append(np.asarray(basis)[:, 1:] * w[:, None])
+        rhs.append((np.asarray(e.pressure) - np.asarray(basis)[:, 0] * K1) * w)
+    A, b = np.concatenate(rows), np.concatenate(rhs)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+        return None
+    col = np.linalg.norm(A, axis=0)
+    col = np.where(col > 0, col, 1.0)
+    C1, C2, C3 = (float(v) for v in np.linalg.lstsq(A / col, b, rcond=None)[0] / col)
+    if not (C3 > 0 and C2 < 0 and C1 > C2 * C2 / (4 * C3)):
+        return None
+    return eqx.tree_at(lambda p: [p.C1, p.C2, p.C3], start.params,
+                       [jnp.asarray(v, jnp.float64) for v in (C1, C2, C3)])
+
+
 def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
               sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
               coordinates: str = "log", pressure_offsets: bool = True, pressure_slopes: bool = True,
-              ramp_pressure: bool = True, syringe: str = "auto") -> FitResult:
+              ramp_pressure: bool = True, syringe: str = "auto", static: bool = False) -> FitResult:
     """Fit one stage from `start` (a `Tube`; its other parameters are held).
 
     `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -752,6 +810,13 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     of the model, several times cheaper to compile and to run; its small error only
     changes the path to the optimum, which the residuals define, and the standard
     errors by as little).
+
+    `static`: stage Θ1 on ramps at u = 0 first solves the static force balance for the
+    Yeoh constants (`static_start`, one linear least-squares solve) and starts the
+    dynamic fit there when that lowers the loss; with `coordinates="auto"` the fit then
+    runs in linear coordinates (the start is close, and the valley of K1 against the
+    Yeoh constants is straight in them) with `optimizer="lm"` served by `"lm-jax"`,
+    whose refused steps at the cone's boundary are retried with more damping.
 
     `coordinates`: how K1 and the Yeoh constants are fitted — `"linear"` (multiples of
     Table 1's values; steps out of the cone Cα, Cβ, Cγ > 0, K1 > 0 are refused, so W > 0
@@ -857,6 +922,15 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if coordinates == "linear" and optimizer == "optax":
         raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
                           "cannot step around; use coordinates='log' with optimizer='optax'")
+    if coordinates == "auto" and optimizer != "optax" and stage == "theta1" and static \
+            and set(STAGE_PARAMS["theta1"]) <= set(names) and all(not np.any(np.asarray(e.voltage)) for e in exps) \
+            and static_start(exps, start, sigma_radius=sigma_radius) is not None:
+        # the static balance brings the start close: linear steps from there. The stage's
+        # optimum often lies on the cone's boundary (Cγ → 0: the Yeoh constants take up
+        # the ramp's creep lag with the creep held), where log coordinates crawl towards
+        # log Cγ = -∞ and MINPACK cannot step around the refused points: jaxdea's LM can
+        coordinates = "linear"
+        optimizer = "lm-jax" if optimizer == "lm" else optimizer
     if coordinates == "auto":
         two_phase = (optimizer != "optax" and stage in ("theta1", "joint")
                      and any(nm in names for nm in ("Ca", "Cb", "Cg")))
@@ -922,6 +996,18 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
         raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
+    if (static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(layout.names)
+            and all(not np.any(np.asarray(e.voltage)) for e in exps)):
+        guess = static_start(exps, start, sigma_radius=sigma_radius)
+        if guess is not None:
+            theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
+            loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
+            if progress:
+                progress(f"{stage}: the static force balance gives C1 {float(guess.C1):.4g}, "
+                         f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g}: loss {loss_s:.4g}"
+                         + ("" if loss_s < history[0] else " (no better than the start: not used)"))
+            if loss_s < history[0]:
+                theta0, history = theta_s, [loss_s]
     if progress:
         progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
                  + (" and slope(s)" if n_sl else "") + (f", {n_rp} ramp pressure coefficient(s)" if n_rp else "")
@@ -937,9 +1023,20 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     r_opt, J_opt = np.asarray(res_jit(theta)), np.asarray(jac_jit(theta))
     loss = float(r_opt @ r_opt)
     decrement = gauss_newton_decrement(J_opt, r_opt)
+    at_boundary = False
+    if "Cg" in layout.names:  # the W > 0 cone's face Cγ = 0, which the optimum may lie on
+        fitted = layout.from_theta(theta[:n_p], start.params)
+        Cg = float(yeoh_to_abc(fitted.C1, fitted.C2, fitted.C3)[2])
+        at_boundary = Cg < 1e-4 * float(fitted.C1)
     if progress and decrement > 1.0:
-        progress(f"{stage}: stopped {decrement:.3g} in loss short of its optimum (the Gauss–Newton decrement): "
-                 f"the estimates may be a standard error or more from it; raise max_steps")
+        if at_boundary:
+            progress(f"{stage}: stopped on the boundary of W > 0 (Cγ = C1 - C2²/(4 C3) ≈ 0), where the unconstrained "
+                     f"Gauss–Newton step ({decrement:.3g} in loss) leaves the cone: the records ask for a softer "
+                     "large-strain response than a Yeoh solid with W > 0 (with the creep held, often the ramp's "
+                     "creep lag: fit it jointly)")
+        else:
+            progress(f"{stage}: stopped {decrement:.3g} in loss short of its optimum (the Gauss–Newton decrement): "
+                     f"the estimates may be a standard error or more from it; raise max_steps")
     std, corr, sv, bad, _ = uncertainty(lambda _: r_opt, theta, labels, jacobian=lambda _: J_opt,
                                         data_rows=data_mask.size, scales=scales)
     bad = [b for b in bad if b not in off_labels]
@@ -1094,7 +1191,9 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
         history.append(loss)
         if progress:
             progress(f"{stage}: LM iteration {iters}: loss {loss:.6g} (lambda {lam:.1e})")
-        if rel < rtol or np.max(np.abs(step)) < 1e-10:
+        # stalled: a relative decrease below 1e-6 (on a boundary of the cone the damping
+        # grows without end while the loss moves in its last digits)
+        if rel < max(rtol, 1e-6) or np.max(np.abs(step)) < 1e-10:
             break
     return theta, iters
 

@@ -110,9 +110,10 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
 
     `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU, no LAPACK call, so
     that a loop of steps compiles to one XLA:CPU kernel — the fast choice for runs.
-    `"lapack"`: `jax.scipy.linalg`'s LU, whose derivatives compile several times faster
-    in long differentiated loops (reverse mode through a heartbeat, forward sensitivities
-    of many parameters), where compilation rather than the run dominates.
+    Forward derivatives (`jvp`, `jacfwd`: the identification's Jacobians) go through it
+    too. `"lapack"`: `jax.scipy.linalg`'s LU, whose *reverse-mode* derivatives compile
+    several times faster in long loops (a heartbeat differentiated by `grad`), where
+    compilation rather than the run dominates.
     """
     n_stages = tab.M.shape[0]
     n = z.shape[0]
