@@ -17,8 +17,10 @@ from jaxdea._identify import (
     fit_stage,
     replay,
     smoothed_pressure,
+    static_start,
     substeps_for,
 )
+from jaxdea._records import Record
 from jaxdea._rig import VirtualRig
 from jaxdea.cli import main
 
@@ -104,6 +106,15 @@ def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
     # on the noise-free ramp its correction stays within the pressure's 1 Pa quantisation
     (ramp_fit,) = fit.pressure_offsets.values()
     assert len(ramp_fit["ramp_coefficients_Pa"]) >= 2 and ramp_fit["ramp_correction_rms_Pa"] < 1.0, ramp_fit
+    # from the static force balance's Yeoh constants, in linear coordinates (the command
+    # line's default): a closer start, the same optimum
+    quick = fit_stage("theta1", [records["theta1"]], with_params(K1=1.2, C1=1.1, C2=0.9, C3=1.1),
+                      max_step=2e-2, max_steps=15, static=True, coordinates="auto")
+    print(f"log: {fit.history[0]:.4g} -> {fit.loss:.4g} in {fit.iterations}; "
+          f"static: {quick.history[0]:.4g} -> {quick.loss:.4g} in {quick.iterations}")
+    assert quick.history[0] < fit.history[0] * 1e-2
+    assert quick.loss < max(2 * fit.loss, fit.history[0] * 1e-6)
+    assert float(quick.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
 
 
 def test_stage_needs_the_right_records(records, tmp_path):
@@ -335,3 +346,20 @@ def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_
     before = out.read_text()
     assert main(args) == 2 and out.read_text() == before  # refuses to overwrite without --force
     assert main(args[:-2] + ["--orders", "1,x", "--out", str(tmp_path / "other.json")]) == 2
+
+
+def test_static_start_solves_the_force_balance_for_the_yeoh_constants():
+    """Radii at rest under a pressure sweep: the linear static solve gives back the Yeoh
+    constants of the tube (K1 held at its value), and refuses a solution outside W > 0."""
+    P = np.linspace(2e3, 16e3, 60)
+    radius = np.asarray(jax.vmap(lambda p: TRUE.radius(jaxdea.equilibrium(TRUE, p)))(P))
+    rec = Record({"time_s": np.linspace(0.0, 59.0, 60), "pressure_Pa": P, "voltage_V": np.zeros(60),
+                  "radius_m": radius})
+    start = jaxdea.Tube(dataclasses.replace(TRUE.params, C1=TRUE.params.C1 * 1.2, C2=TRUE.params.C2 * 0.8,
+                                            C3=TRUE.params.C3 * 1.2), TRUE.geometry)
+    got = static_start([experiment_from_record(rec, pressure="measured")], start)
+    for name in ("C1", "C2", "C3"):
+        np.testing.assert_allclose(float(getattr(got, name)), float(getattr(TRUE.params, name)), rtol=1e-7)
+    # a curve no Yeoh solid with W > 0 gives (the tube inflating under suction): no start
+    suction = Record({**rec.columns, "pressure_Pa": -P})
+    assert static_start([experiment_from_record(suction, pressure="measured")], start) is None
