@@ -21,6 +21,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 from . import units as units  # noqa: E402
+from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
 from ._campaigns import perturbed_tube as perturbed_tube  # noqa: E402
 from ._campaigns import run_campaigns as run_campaigns
 from ._control import IDAPBC as IDAPBC  # noqa: E402

@@ -9,6 +9,7 @@ import sys
 import time
 
 from . import units
+from ._cache import enable_compilation_cache
 from ._errors import JaxdeaError
 
 EPILOG_MAIN = """\
@@ -22,6 +23,8 @@ examples:
   jaxdea heartbeat --rate 75bpm --voltage 4.5kV --lead 30ms --optimize --out heart
 
 Run 'jaxdea COMMAND --help' for the options of one command.
+Compiled programs are kept in ~/.cache/jaxdea/jax, so a repeated command starts at once
+(JAXDEA_COMPILATION_CACHE=DIR moves the folder, JAXDEA_COMPILATION_CACHE=0 turns it off).
 """
 
 
@@ -307,7 +310,7 @@ def cmd_identify(args) -> int:
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
                           max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
                           jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
-                          coordinates=args.coordinates, orders=_orders(args.orders))
+                          coordinates=args.coordinates, orders=_orders(args.orders), static=not args.no_static_start)
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -840,9 +843,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--orders", default=None, metavar="N,N",
                    help="numbers of creep branches to fit in theta2 and the joint refinement, BIC chooses "
                    "(e.g. 1,2; default: the start's branches)")
-    p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="log",
+    p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="auto",
                    help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
-                   "(steps out of W > 0 refused); auto (theta1 and joint: log, then a linear polish)")
+                   "(steps out of W > 0 refused); auto (default; theta1: linear from the ramp's static force "
+                   "balance, or log then linear without one; joint: log, then a linear polish)")
+    p.add_argument("--no-static-start", action="store_true",
+                   help="theta1: do not start from the Yeoh constants of the ramp's static force balance (one "
+                   "linear solve, used when it lowers the loss)")
     p.add_argument("--bootstrap", type=int, default=0, metavar="K",
                    help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's noise")
@@ -901,6 +908,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    enable_compilation_cache()
     try:
         return args.func(args)
     except JaxdeaError as e:

@@ -82,6 +82,25 @@ def test_xla_option_rules():
     assert late == "too-late" and "could not be raised" in err
 
 
+def test_compilation_cache_rules(tmp_path):
+    """The command line's compilation cache: an opt-out, a folder from the environment,
+    and a folder the user configured wins."""
+    mine, other = tmp_path / "mine", tmp_path / "other"
+    code = f"""
+import os, jax, jaxdea
+from jaxdea._cache import ENV
+os.environ[ENV] = "0"
+assert jaxdea.enable_compilation_cache() is None and not jax.config.jax_compilation_cache_dir
+os.environ[ENV] = {str(mine)!r}
+assert jaxdea.enable_compilation_cache() == {str(mine)!r} == jax.config.jax_compilation_cache_dir
+os.environ[ENV] = {str(other)!r}
+assert jaxdea.enable_compilation_cache() == {str(mine)!r}
+print("ok")
+"""
+    assert _import_in_fresh_process({}, code)[0] == "ok"
+    assert mine.is_dir() and not other.exists()
+
+
 def _loops(fn, *args):
     return _xla.loops_outside_kernels(jax.jit(fn).lower(*args).compile().as_text())
 
