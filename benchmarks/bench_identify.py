@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import sys
 import time
 
 import jax
@@ -82,6 +83,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=3.0)
     args = ap.parse_args()
+    sys.stdout.reconfigure(line_buffering=True)  # progress shows when the output goes to a file
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs; jax {jax.__version__}")
     base = jaxdea.Tube(dataclasses.replace(jaxdea.TubeParams(), k=jnp.array([610.0, 1760.0]),
                                            eta=jnp.array([130.0, 1.18])))
@@ -100,6 +102,7 @@ def main():
         t = time.perf_counter()
         fits[jac] = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60, jacobian=jac)  # weak log prior
         times[jac] = time.perf_counter() - t
+        print(f"jaxdea, {jac} Jacobian: {times[jac]:.1f} s incl. compilation, loss {fits[jac].loss:.4e}")
     # a second fit of records of the same shapes reuses the compiled objective and
     # Jacobian (what a lab fitting many records of one protocol pays per fit); measured on
     # the same records so that the iterations are the same: nothing but compiled code is
@@ -108,6 +111,7 @@ def main():
         t = time.perf_counter()
         fits[jac + " warm"] = fit_stage("theta2", recs, start, optimizer="lm", max_steps=60, jacobian=jac)
         times[jac + " warm"] = time.perf_counter() - t
+        print(f"jaxdea, {jac} Jacobian, warm: {times[jac + ' warm']:.1f} s; now scipy (several minutes)")
     fit, t_jax = fits["exact"], times["exact"]
     err_jax = np.exp(fit.theta - truth) - 1
 
