@@ -16,7 +16,6 @@ not compared).
 """
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -53,7 +52,7 @@ print(f"wrote {record_path}: {n} samples, radius {traj.radius[0] * 1e3:.3f} → 
 cmd = [sys.executable, "-m", "jaxdea", "identify", record_path, "--stage", "theta1", "--out", fit_path]
 if args.force:
     cmd.append("--force")
-print("$", " ".join(os.path.relpath(c) if os.path.exists(c) else c for c in cmd), flush=True)
+print("$ jaxdea", " ".join(cmd[3:]), flush=True)
 t0 = time.perf_counter()
 subprocess.run(cmd, check=True)
 seconds = time.perf_counter() - t0
