@@ -922,9 +922,11 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if coordinates == "linear" and optimizer == "optax":
         raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
                           "cannot step around; use coordinates='log' with optimizer='optax'")
-    if coordinates == "auto" and optimizer != "optax" and stage == "theta1" and static \
-            and set(STAGE_PARAMS["theta1"]) <= set(names) and all(not np.any(np.asarray(e.voltage)) for e in exps) \
-            and static_start(exps, start, sigma_radius=sigma_radius) is not None:
+    guess = None  # the static force balance's Yeoh constants, solved once for the whole stage
+    if static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(names) \
+            and all(not np.any(np.asarray(e.voltage)) for e in exps):
+        guess = static_start(exps, start, sigma_radius=sigma_radius)
+    if coordinates == "auto" and optimizer != "optax" and guess is not None:
         # the static balance brings the start close: linear steps from there. The stage's
         # optimum often lies on the cone's boundary (Cγ → 0: the Yeoh constants take up
         # the ramp's creep lag with the creep held), where log coordinates crawl towards
@@ -996,18 +998,15 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
         raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
-    if (static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(layout.names)
-            and all(not np.any(np.asarray(e.voltage)) for e in exps)):
-        guess = static_start(exps, start, sigma_radius=sigma_radius)
-        if guess is not None:
-            theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
-            loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
-            if progress:
-                progress(f"{stage}: the static force balance gives C1 {float(guess.C1):.4g}, "
-                         f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g}: loss {loss_s:.4g}"
-                         + ("" if loss_s < history[0] else " (no better than the start: not used)"))
-            if loss_s < history[0]:
-                theta0, history = theta_s, [loss_s]
+    if guess is not None:
+        theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
+        loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
+        if progress:
+            progress(f"{stage}: the static force balance gives C1 {float(guess.C1):.4g}, "
+                     f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g}: loss {loss_s:.4g}"
+                     + ("" if loss_s < history[0] else " (no better than the start: not used)"))
+        if loss_s < history[0]:
+            theta0, history = theta_s, [loss_s]
     if progress:
         progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
                  + (" and slope(s)" if n_sl else "") + (f", {n_rp} ramp pressure coefficient(s)" if n_rp else "")
@@ -1023,11 +1022,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     r_opt, J_opt = np.asarray(res_jit(theta)), np.asarray(jac_jit(theta))
     loss = float(r_opt @ r_opt)
     decrement = gauss_newton_decrement(J_opt, r_opt)
-    at_boundary = False
-    if "Cg" in layout.names:  # the W > 0 cone's face Cγ = 0, which the optimum may lie on
-        fitted = layout.from_theta(theta[:n_p], start.params)
-        Cg = float(yeoh_to_abc(fitted.C1, fitted.C2, fitted.C3)[2])
-        at_boundary = Cg < 1e-4 * float(fitted.C1)
+    params = layout.from_theta(theta[:n_p], start.params)
+    # on the W > 0 cone's face Cγ = 0, where the stage's optimum may lie
+    at_boundary = "Cg" in layout.names and \
+        float(yeoh_to_abc(params.C1, params.C2, params.C3)[2]) < 1e-4 * float(params.C1)
     if progress and decrement > 1.0:
         if at_boundary:
             progress(f"{stage}: stopped on the boundary of W > 0 (Cγ = C1 - C2²/(4 C3) ≈ 0), where the unconstrained "
@@ -1040,7 +1038,6 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     std, corr, sv, bad, _ = uncertainty(lambda _: r_opt, theta, labels, jacobian=lambda _: J_opt,
                                         data_rows=data_mask.size, scales=scales)
     bad = [b for b in bad if b not in off_labels]
-    params = layout.from_theta(theta[:n_p], start.params)
     boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, labels, std, bootstrap, seed, optimizer, max_steps,
                        progress, stage) if bootstrap else None)
     th = np.asarray(theta)
