@@ -35,9 +35,9 @@ from ._inputs import AbstractInput, as_input
 from ._integrate import rosenbrock_integrate, rosenbrock_step
 from ._misc import is_traced
 from ._model import Tube
-from ._rodas import rodas_solve
 from ._observe import EKF
 from ._rig import AbstractController, Measurement, VirtualRig
+from ._rodas import rodas_solve
 from ._statics import equilibrium, static_voltage
 
 # the paper's tuned values (section 4)
@@ -379,9 +379,8 @@ class Luenberger(eqx.Module):
     nonlinear model (an "extended" Luenberger observer). The linear prediction is the
     paper's; far from the operating point (the loop starts at the pre-stretch with Q = 0,
     where the linearised electrostatic force has the wrong sign) it misleads the
-    controller for the first ~0.1 s — measured on the default (noisy) rig: the radius runs
-    143 µm ahead of a 0.3 s reference to 1.95 cm; with the nonlinear prediction it never
-    gets ahead (the noise-free case is in tests/test_control.py).
+    controller for the first tenth of a second, and the radius runs ahead of the
+    reference; with the nonlinear prediction it does not (tests/test_control.py).
     """
 
     x_op: Float[Array, " n"]
@@ -599,10 +598,8 @@ class SampledController(AbstractController):
     - `law`: an `IDAPBC` or `PID`.
     - `observer`: `Luenberger`, `EKF` or None.
     - `pressure_feedforward`: IDA-PBC only — use the *measured* pressure, low-passed
-      with time constant `pressure_filter` [s] (default 5 ms: the sensor's 13 Pa noise
-      against the lag; measured on the rig at 1.95 cm, 20 ms: 181 µm peak move on a
-      10 mmHg step, 5 ms: 107 µm, 2 ms: 66 µm, with the EKF's radius jitter 0.9, 1.4,
-      1.8 µm), in
+      with time constant `pressure_filter` [s] (default 5 ms: a shorter one follows a
+      step more closely and lets more of the sensor's noise into the voltage), in
       $Q^*(r^*, P(t))$ and in the observer's prediction, instead of the law's assumed
       pressure; with `pressure_rate` (default) also the rate at which that moves the
       target charge, $u \\mathrel{+}= R_s(r)\\,\\partial Q^*/\\partial P\\,\\dot P_f$ (the

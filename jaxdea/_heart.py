@@ -1,4 +1,4 @@
-"""The heartbeat: the tube as a piece of the aorta in a circulation (issue 8).
+"""The heartbeat: the tube as a piece of the aorta in a circulation.
 
 Model. A ventricle ejects a prescribed flow $Q_v(t)$ into the aortic root, where the
 tube sits; behind it a three-element Windkessel (Westerhof): characteristic impedance
@@ -232,8 +232,9 @@ def simulate_heartbeat(rig: VirtualRig, activation: Activation, n_beats: int, *,
     amplifier's range, gain and zero-order hold; the breakdown guard on $u/h_a$).
     Pure and differentiable in every parameter (tube, circulation, activation).
     `x0` = (tube state, P_c) defaults to `initial_state`. One RODAS4 step per sample
-    (`substeps`): against 8 the beat's figures agree to 0.002 % (measured at 75 bpm,
-    4.5 kV); the fast mode $Z_c S^2/m$ (~20 µs) is damped by the L-stable method."""
+    by default (`substeps`); the fast mode $Z_c S^2/m$ (~20 µs) is damped by the
+    L-stable method, and `tests/test_heart.py` compares the beat's figures with finer
+    steps."""
     heart = Heart() if heart is None else heart
     wk = Windkessel() if windkessel is None else windkessel
     if not (isinstance(n_beats, int) and n_beats >= 1):

@@ -86,13 +86,12 @@ def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: flo
     $(P + P_{atm})(V_a + \\Delta V(R)) = $ const, so $1/(P + P_{atm})$ is *linear* in
     the volume $\\Delta V(R)$ the wall sweeps (closed form, `Tube.swept_volume`, from the
     geometry only). A least-squares line through the measured $(\\Delta V(R_k),
-    1/(P_k + P_{atm}))$ gives the pressure at every sample. Measured on a noisy 5 kV step
-    of the rig: 1.3 Pa rms from the true pressure against the sensor's 13.3 Pa (the floor
-    is the laser's 1 µm noise through dP/dR, ~1 Pa/µm; tests/test_identify.py).
+    1/(P_k + P_{atm}))$ gives the pressure at every sample, far below the sensor's
+    noise (its floor is the laser's noise through dP/dR).
 
-    Why: replayed with the measured pressure, the sensor's noise (0.1 mmHg on the rig)
-    enters the model as an input and moves the simulated radius by a few µm, which
-    biases Θ2 and makes its residuals ~3σ (errors in variables). Returns Pa."""
+    Why: replayed with the measured pressure, the sensor's noise enters the model as an
+    input and moves the simulated radius by a few µm, which biases Θ2 (errors in
+    variables). Returns Pa."""
     a, b, V, _ = _gas_law(record, geometry, atmospheric_pressure)
     return 1.0 / (a + b * V) - atmospheric_pressure
 
@@ -127,11 +126,9 @@ def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15)
     (quadratic, `window` seconds) is used instead.
 
     Why: the replayed radius is most sensitive to the pressure at the top of the ramp
-    (the tube softens towards its limit point), where C3 and K1 show. Measured on the rig's
-    0.1 mmHg noise, Table 1 tube, true parameters: weighted radius residual rms 3.5–3.6
-    with the raw samples, 1.16–1.19 with the 1 s Savitzky–Golay filter (the previous
-    default; 1.35–1.39 over the ramp's last fifth: correlated input noise that biased the
-    Yeoh constants), 1.003–1.010 with the polynomial (degree 1 chosen on a linear ramp)."""
+    (the tube softens towards its limit point), where C3 and K1 show; the raw samples, or
+    a moving filter's correlated remainder of their noise, bias the Yeoh constants there,
+    and the polynomial leaves the radius residual at the sensor's white noise."""
     return _smoothed_pressure(record, window, max_degree)[0]
 
 
@@ -184,11 +181,9 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     (`campaign: theta1...`) and `"measured"` otherwise.
 
     Why `"gas-law"`: `"syringe"` evaluates the law at the measured radius, so the laser's
-    noise comes back as a pressure input (~1 Pa/µm) that the simulated radius follows;
-    measured on the quick Θ2 steps of a ±10 % tube at the rig's noise, with the true
-    parameters: weighted residual rms 1.11–1.14 with lag-1 autocorrelation 0.16–0.22,
-    and a fit gained ~430 in loss over the true parameters by fitting that structure
-    (creep branches 4–7 standard errors off)."""
+    noise comes back as a pressure input (~1 Pa/µm) that the simulated radius follows:
+    the residuals of the true parameters are then correlated, and a fit moves the creep
+    branches to follow that structure."""
     if pressure not in ("auto", "measured", "syringe", "gas-law", "smoothed"):
         raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe', 'gas-law' or 'smoothed'")
     if pressure == "auto":
@@ -792,106 +787,65 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
               coordinates: str = "log", pressure_offsets: bool = True, pressure_slopes: bool = True,
               ramp_pressure: bool = True, syringe: str = "auto", static: bool = False) -> FitResult:
-    """Fit one stage from `start` (a `Tube`; its other parameters are held).
+    """Fit one stage of the tube's parameters to records, through their replay.
 
-    `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
-    (default the start), with this standard deviation (1.0 = one e-fold; None: none).
-    A parameter the records carry information about is not moved by it (its data
-    curvature is orders of magnitude larger); one they cannot determine — K1, whose
-    longitudinal spring carries ~0.1 % of the load, or ρ_p — stays near the prior
-    instead of drifting off to exp(−700), and the uncertainty report names it.
+    **Arguments:**
 
-    `fixed`: parameter names of the stage to hold at their start values (e.g. `("K1",)`,
-    which the paper's experiments cannot determine and which otherwise trades against
-    the Yeoh constants).
+    - `stage`: `"theta1"` (K1, C1, C2, C3 on the slow ramp), `"theta2"` (η0, k_j, η_j, ε_r
+      on the voltage steps), `"rho"` (ρ_s, ρ_p on the steps' current) or `"joint"` (all
+      of them on all records).
+    - `records`: the records; each stage takes those of its campaigns.
+    - `start`: a `Tube`; the stage's parameters start there, the others are held.
+    - `optimizer`: `"lm"` (MINPACK's Levenberg–Marquardt), `"trf"`, `"lm-jax"` (jaxdea's
+      Levenberg–Marquardt, which retries refused steps with more damping) or `"optax"`
+      (Adam, then L-BFGS).
+    - `max_steps`: the optimizer's budget of Jacobians.
+    - `sigma_radius`, `sigma_current`: the sensors' noise; the residuals are weighted by
+      them and the standard errors are in their units.
+    - `max_step`: the replay's largest integrator step [s].
+    - `rtol`: the optimizer's relative tolerance on the loss.
+    - `progress`: called with a line of text per iteration.
+    - `learning_rate`: Adam's, for `optimizer="optax"`.
+    - `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
+      (default: the start), with this standard deviation (1.0 = one e-fold; None: none).
+      A parameter the records determine is not moved by it; one they cannot determine
+      (K1, ρ_p) stays near the prior instead of drifting, and the uncertainty report
+      names it. The prior is left out of the reported covariance.
+    - `fixed`: parameter names to hold at their start values (e.g. `("K1",)`).
+    - `bootstrap`, `seed`: K ≥ 2 parametric-bootstrap refits — the fitted model's output
+      plus fresh sensor noise, refitted from the optimum with the same compiled residual
+      and Jacobian; `FitResult.bootstrap` holds their scatter beside the Gauss–Newton
+      errors (a ratio near 1 where the model is locally linear over the noise).
+    - `jacobian`: `"exact"` (forward mode through the discrete replay) or `"frozen"`
+      (through the integrator's frozen-Jacobian tangent: the same residuals, no second
+      derivatives of the model, cheaper to compile and to run).
+    - `coordinates`: how K1 and the Yeoh constants are fitted. `"log"`: log K1, log Cα,
+      log Cβ, log Cγ (W > 0 by construction). `"linear"`: multiples of Table 1's values,
+      every step out of the cone Cα, Cβ, Cγ > 0, K1 > 0 refused. `"auto"`: Θ1 in log
+      coordinates for a third of `max_steps`, then linear (or linear from the static
+      start, below); the joint refinement in log coordinates, then a linear polish for a
+      third of `max_steps`; the other stages in log coordinates. `optimizer="optax"`
+      always runs in log coordinates (a gradient method cannot step around a refused
+      point).
+    - `pressure_offsets`: fit each blocked-syringe record's pressure level as a nuisance
+      parameter, with the pressure sensor's information on it (σ/√N of its samples) as a
+      data row, so the standard errors include it (`FitResult.pressure_offsets`).
+    - `pressure_slopes`: with `pressure_offsets`, the gas law's slope too, one relative
+      correction per record, with the regression's standard error as its data row.
+    - `ramp_pressure`: a record replayed with a smoothed (polynomial) pressure — the Θ1
+      ramp — gets corrections of the polynomial's coefficients fitted, with the pressure
+      sensor's information on them as data rows (errors in variables).
+    - `syringe`: how blocked-syringe records are replayed. `"closed"`: the fitted gas law
+      closed on the simulated radius, the rig's own system. `"input"`: the law evaluated
+      at the measured radius drives the replay, whose loss landscape is easier from a far
+      start. `"auto"`: closed in the joint refinement, input in the other stages.
+    - `static`: Θ1 on ramps at u = 0 first solves the static force balance for the Yeoh
+      constants (`static_start`, one linear least-squares solve) and starts there when
+      that lowers the loss; under `coordinates="auto"` the fit then runs in linear
+      coordinates, with `optimizer="lm"` served by `"lm-jax"`.
 
-    `jacobian`: `"exact"` (forward mode through the discrete replay, the default) or
-    `"frozen"` (through the integrator's frozen-Jacobian tangent: no second derivatives
-    of the model, several times cheaper to compile and to run; its small error only
-    changes the path to the optimum, which the residuals define, and the standard
-    errors by as little).
-
-    `static`: stage Θ1 on ramps at u = 0 first solves the static force balance for the
-    Yeoh constants (`static_start`, one linear least-squares solve) and starts the
-    dynamic fit there when that lowers the loss; with `coordinates="auto"` the fit then
-    runs in linear coordinates (the start is close, and the valley of K1 against the
-    Yeoh constants is straight in them) with `optimizer="lm"` served by `"lm-jax"`,
-    whose refused steps at the cone's boundary are retried with more damping.
-
-    `coordinates`: how K1 and the Yeoh constants are fitted — `"linear"` (multiples of
-    Table 1's values; steps out of the cone Cα, Cβ, Cγ > 0, K1 > 0 are refused, so W > 0
-    holds at every accepted point) or `"log"` (log K1, log Cα, log Cβ, log Cγ, as SPEC §4
-    writes it; the default). `"auto"`: stage Θ1 first in log coordinates for a third of
-    `max_steps` (they bring a far start close: the radius is very nonlinear in C1 near the
-    ramp's top, where linear steps from 20 % off are all refused), then linear (the valley
-    of K1 against the Yeoh constants is straight there); the other stages in log
-    coordinates (a joint refinement in linear ones was measured worse: in the quick
-    reproduce run it left the creep branches at 1.9 s and 4.1 s and ε_r 1.3 % off, where
-    log coordinates from the same start recover 0.23 s, 4.3 s and ε_r to 0.01 %) —
-    the joint refinement under `"auto"` runs in log coordinates for `max_steps`, then
-    polishes in linear ones for a third of that (measured on the quick noise-free ±10 %
-    tube 0, three branches: from the log fit's loss 5.7 with K1 −62 %, C2 −0.34 %, the
-    linear polish reached 0.46 with K1 +14 %, C2 +0.21 %, C3 −1.7 % in 6 iterations,
-    where 30 more in log reached 3.0 with K1 −52 %); every
-    stage in log coordinates with `optimizer="optax"` (a gradient cannot step around a
-    refused point). Measured on the full noisy Θ1 ramp of the Table 1 tube, true creep,
-    start 20 % off: log alone ran to K1 ≈ 0, C3 +72 % at a loss 659 above the truth's in
-    60 evaluations; log for 9 Jacobians then linear reached a loss 6 below the truth's
-    (the noise's optimum) in ~6 more, with every error within 1.7 of its standard errors
-    (C3 −21 % ± 21 %, C2 +1.9 % ± 1.3 %, K1 not determined).
-
-    `pressure_offsets`: a blocked-syringe record (replayed with its gas law closed in the
-    simulation, `experiment_from_record`) gets its pressure level fitted too, a nuisance
-    parameter with the pressure sensor's information on it (its samples' mean: σ/√N,
-    ~0.24 Pa on a 3 s step) as a data row; the parameters' standard errors then include
-    that level's uncertainty (`FitResult.pressure_offsets` reports each). Measured on the
-    quick Θ2 steps of a ±10 % tube at the rig's noise: with the level held at the
-    regression's, the true model's residuals were offset by +0.26 / +0.31 µm before the
-    step (5 σ of a 500-sample mean) and the joint fit moved the elastic constants and the
-    creep to absorb it (η of the 4 s branch 4.7 standard errors off; with the level fitted,
-    the same run: 3.2, its standard error 0.098 → 0.141 %).
-
-    `pressure_slopes` (with `pressure_offsets`): the law's slope too, one relative
-    correction per record about its mean swept volume, with the regression's standard
-    error as its data row (`FitResult.pressure_offsets[...]["slope"]`). The regression
-    sees the pressure sensor's 13.3 Pa against a swing of a few hundred Pa; the replay's
-    radius sees the slope through the syringe's stiffness during the creep. Measured on the
-    quick noisy steps of ±10 % tube 0 (seed 0): with the slope held, the *true* model's
-    loss on the 5 kV step was 59 above its loss with the pressure sensor switched off
-    (3088 against 3029 for 3001 samples, lag-1 autocorrelation 0.043 against 0.025), and
-    the two-branch joint fit sat 58 below the truth's — it fitted the slope's error with
-    the creep (η of the 4 s branch 4.7 standard errors off, ε_r 2.2); with the slope
-    fitted, the truth's step loss is 3028, the fit 14 below the truth's (13 parameters),
-    η1 −1.2, ε_r +0.4 standard errors.
-
-    `ramp_pressure`: a record replayed with a smoothed (polynomial) pressure input — the
-    Θ1 ramp, `smoothed_pressure` — gets corrections of the polynomial's coefficients
-    fitted too, with the pressure sensor's information on them (R/σ_P of the polynomial's
-    regression) as data rows, so the standard errors include the input's own error
-    (errors in variables) and the radius may refine it. Measured on the quick noisy ±10 %
-    tube 0 with the joint refinement linearised at the truth (a Gauss–Newton step from it,
-    which the nonlinear fit matches to 0.05 σ): noise seeds 9 and 10 put the slow branch's
-    η at −3.7 σ and −3.9 σ with the ramp's polynomial held; with the true ramp pressure
-    instead, −1.0 σ and −0.3 σ; over 16 seeds its scatter was 1.8 times its reported
-    standard error. Fitted, its standard error doubles (0.17 % → 0.35 %) and seeds 9, 10
-    sit within 2.2 σ in every parameter (experiments/coverage_joint.py).
-
-    `syringe`: how blocked-syringe records are replayed — `"closed"` (the gas law closed
-    on the simulated radius, `pressure="gas-law"` of `experiment_from_record`), `"input"`
-    (the law at the measured radius drives the replay, `pressure="syringe"`), or
-    `"auto"` (default): closed in the joint refinement, input in the other stages.
-    Why: closed is the rig's own system (white residuals, no noise fed back), but its loss
-    landscape is harder from far: measured on a noise-free 1.2 s, 5 kV step of a
-    two-branch tube (0.21 s, 0.67 ms) from a start 10 % off, Θ2 closed ran into a local
-    minimum (the fast branch's k −95 %, loss 14.5) where the input replay reaches the
-    truth in 8 iterations; the joint refinement starts from the stages' result.
-
-    `bootstrap=K`: a parametric bootstrap of the reported uncertainties — K synthetic
-    data sets, the fitted model's own output plus fresh sensor noise (σ as weighted,
-    `seed`), each refitted from the optimum with the same compiled residual and
-    Jacobian; `FitResult.bootstrap` holds the refits' standard deviations of the log
-    parameters beside the Gauss–Newton `std_log` (their ratio should be near 1 where
-    the model is locally linear over the noise; far from 1 where it is not).
+    **Returns:** a `FitResult`: the fitted tube, the loss and its history, the standard
+    errors, correlations and singular values, and the parameters not determined.
     """
     if stage not in STAGES:
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
@@ -1150,11 +1104,10 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
     (`jax.jacfwd` through the replay); the damping also keeps every step within 5 e-folds
     in log space (a trust region).
 
-    optimistix's `LevenbergMarquardt` was tried first: on the Θ1 problem (Jacobian
-    singular values spread over six decades) its first Gauss–Newton step jumps by ~100
-    in log space and its trust region then needs many rejected steps (each with a new
-    Jacobian) to recover, ~10 s per step on the quick Θ1 record; this loop reaches the
-    optimum in a few accepted steps.
+    Why not optimistix's `LevenbergMarquardt`: on the Θ1 problem (Jacobian singular
+    values spread over six decades) its first Gauss–Newton step jumps by ~100 in log
+    space, and its trust region then needs many rejected steps, each with a new
+    Jacobian, to recover; this loop's damping keeps the steps short from the start.
     """
     theta = jnp.asarray(theta0)
     r = res(theta)
@@ -1237,8 +1190,8 @@ def default_start(n_branches: int = 4) -> Tube:
     """A start that is not the truth: Table 1 with every parameter scaled by a fixed,
     documented factor (×1.2 or ×0.8; the Yeoh constants so that the start stays inside
     the cone $C_\\alpha, C_\\beta, C_\\gamma > 0$), and for n < 4 branches the Table 1
-    branches in `fit_creep_order`'s order (4.4 s, 0.21 s, 4.2 s). The virtual tubes of the tests are drawn within ±10 % of Table 1,
-    so this start is 10–30 % off every true parameter."""
+    branches in `fit_creep_order`'s order (4.4 s, 0.21 s, 4.2 s). Against a tube drawn
+    within ±10 % of Table 1, this start is 10–30 % off every parameter."""
     p = TubeParams()
     if not 1 <= n_branches <= len(_BRANCH_LADDER):
         raise JaxdeaError(f"n_branches = {n_branches} must lie in 1..{len(_BRANCH_LADDER)}")
@@ -1252,11 +1205,7 @@ def default_start(n_branches: int = 4) -> Tube:
 
 # Table 1's branches in the order a growing model adds them: 4.4 s, 0.21 s, then the
 # second slow one (4.2 s), then 0.67 ms, which acts at the 1 ms sample interval as a
-# dashpot beside η0 (`reduced_truth`). Measured on the quick noise-free records of ±10 %
-# tube 0 (slow pair 4.04 s and 4.42 s): the truth with its 0.79 ms branch folded into η0
-# (three branches) refits to loss 0.18 with K1 +0.25 %, C2 +0.002 %, where the best two-
-# branch model sits at 0.85 with K1 −98 %, C2 −1.29 % (the merged pair's error moves the
-# elastic constants along the K1 valley)
+# dashpot beside η0 (`reduced_truth`)
 _BRANCH_LADDER = (2, 1, 0, 3)
 
 
@@ -1313,9 +1262,8 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     of nearly that τ split in two; never the truth),
     and the order chosen by the information criterion (`"bic"` or `"aic"`).
 
-    Measured on 10 s steps of a ±10 % tube (noise-free): one branch misses the 0.2 s
-    creep; two (0.2 s and one at ~4 s) fit to 0.5 σ and determine ε_r to 1e-4; the two
-    ~4 s branches of Table 1 cannot be told apart from 10 s of data.
+    On the paper's records one branch misses the 0.2 s creep, and the two ~4 s branches
+    of Table 1 cannot be told apart from 10 s of data.
 
     `stage="joint"`: the same loop on the joint refinement (every parameter, all
     records), where the order is chosen with the elastic constants free too; `starts`

@@ -85,9 +85,9 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
     forward-mode tangent becomes a linearly implicit (W-method) discretisation of
     the sensitivity equations that needs no second derivatives of `f` and traces only
     the parameters' path through it. On the tube's closed loop a two-parameter
-    gradient then costs ~2 forward runs instead of ~9, with a bias of 5e-5 (3 s
-    horizon) to 1 % (0.4 s) relative far from a stationary point
-    (`tests/test_tuning.py`); near one the bias is of
+    gradient then costs about two forward runs instead of about nine, with a small
+    bias that grows as the horizon shortens (`tests/test_tuning.py`); near a stationary
+    point the bias is of
     the size of the gradient itself, so an optimiser must correct it
     (`jaxdea._tuning._quasi_newton` does so by central differences).
     """

@@ -33,6 +33,10 @@ def _sum_entries(v) -> Scalar:
 
 
 class Kinematics(NamedTuple):
+    """The tube's geometry at a deformation r (SPEC §2): the radius R = r + r0, the length L
+    of one longitudinal half, sin θ = r/L, the stretches λ1, λ2, λ3, the first invariant I,
+    and the active layer's and the electrodes' thicknesses."""
+
     R: Scalar  # radius at the middle point
     L: Scalar  # length of one longitudinal half
     sin_theta: Scalar

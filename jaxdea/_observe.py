@@ -72,8 +72,7 @@ class EKF(eqx.Module):
         - `process_noise`: std of the model error per scaled state per sample (as the
           Luenberger design).
         - `offset_noise` [Pa per sample^½]: random-walk std of $\\Delta P$; it sets how
-          fast the offset is learnt (2 Pa: ~0.1 s on the default rig) against how much
-          noise reaches it.
+          fast the offset is learnt against how much noise reaches it.
         - `offset_std0` [Pa]: prior std of $\\Delta P$ (a 10 % error of the Yeoh constants
           is ~1 kPa at the rig's pre-stretch).
         """

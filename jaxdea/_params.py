@@ -157,6 +157,7 @@ class TubeParams(eqx.Module):
 
 
 DEFAULT_PARAMS = TubeParams()
+"""The paper's Table 1 parameters (four creep branches; ρ_s and ρ_p by role, SPEC §3)."""
 
 
 # --- Yeoh re-parameterisation and log-space transforms ----------------------

@@ -1,6 +1,6 @@
 """Simulation of the open-loop tube.
 
-Numerics (measured, see `tests/test_simulate.py` and `benchmarks/bench_simulate.py`):
+Numerics (tested in `tests/test_simulate.py`, timed in `benchmarks/bench_simulate.py`):
 
 - States are scaled to O(1) (`Tube.state_scale`): $r$ in mm, $p$ in 1e-4 kg·m/s,
   $d_j$ in 0.1 mm, $Q$ in 0.1 mC; tolerances apply to the scaled states.
@@ -61,7 +61,8 @@ class SolverOptions(eqx.Module):
     - `adjoint`: how derivatives are taken. `"reverse"` (default): `jax.grad`/`vjp`
       work, served by exact forward sensitivities (see `_solve_reverse`); `"forward"`:
       `jax.jvp`/`jacfwd` (e.g. for Levenberg–Marquardt); `"checkpoint"`: diffrax's
-      own reverse mode through the solver steps, measured 1–3 % off on this model.
+      own reverse mode through the solver steps, which disagrees with finite differences
+      by percents on this model.
     """
 
     method: str = eqx.field(static=True, default="rodas4")
@@ -265,10 +266,10 @@ def _solve(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_star
 def _solve_reverse(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_start=True):
     """`_solve` with a reverse-mode rule computed from forward sensitivities.
 
-    Reverse-mode autodiff through diffrax's implicit Runge–Kutta steps was measured to
-    be off by 1–3 % on this model (diffrax 0.7.2), while forward mode agrees with
-    finite differences to 1e-9. With a few dozen parameters the full forward Jacobian
-    is cheap, so `jax.grad` is served by it: exact, and vmap-able.
+    Reverse-mode autodiff through diffrax's implicit Runge–Kutta steps disagrees with
+    finite differences by percents on this model, while forward mode agrees with them.
+    With a few dozen parameters the full forward Jacobian is cheap, so `jax.grad` is
+    served by it: exact, and vmap-able.
     """
     dyn, static = eqx.partition((tube, pressure, voltage, x0), eqx.is_inexact_array)
     # long sampled inputs (a replayed record) are data here: their gradient would
