@@ -15,6 +15,9 @@ import importlib.metadata
 from . import _xla
 
 XLA_OPTION = _xla.apply()
+"""What importing jaxdea did with XLA:CPU's small-while-loop option: `"set"`, `"user"`
+(already in `XLA_FLAGS`), `"opted-out"` (`JAXDEA_XLA_SMALL_LOOPS=0`), `"not-needed"`
+(a jaxlib whose XLA:CPU needs no option) or `"too-late"` (JAX's backend had started)."""
 
 import jax  # noqa: E402
 
@@ -95,6 +98,85 @@ from ._tuning import cost30 as cost30
 from ._tuning import fig14_sweep as fig14_sweep
 from ._tuning import monte_carlo as monte_carlo
 from ._tuning import tune as tune
+
+__all__ = [
+    "abc_to_yeoh",
+    "AbstractInput",
+    "Activation",
+    "Amplifier",
+    "beat_metrics",
+    "Constant",
+    "ControlError",
+    "cost30",
+    "DEFAULT_PARAMS",
+    "default_start",
+    "EKF",
+    "enable_compilation_cache",
+    "equilibrium",
+    "equilibrium_charge",
+    "fig14_sweep",
+    "fit_creep_order",
+    "fit_stage",
+    "from_log",
+    "Geometry",
+    "Heart",
+    "IDAPBC",
+    "identify",
+    "JaxdeaError",
+    "Kinematics",
+    "load_params",
+    "LogParams",
+    "Luenberger",
+    "monte_carlo",
+    "OpenLoop",
+    "optimise_timing",
+    "OverwriteError",
+    "ParameterError",
+    "perturbed_tube",
+    "PID",
+    "PiecewiseLinear",
+    "prestretch_pressure",
+    "pull_in",
+    "Ramp",
+    "RateLimitedStep",
+    "read_record",
+    "Record",
+    "record_from_trajectory",
+    "RecordError",
+    "reproduce",
+    "Rodas4",
+    "run_campaigns",
+    "run_on_rig",
+    "SampledController",
+    "save_params",
+    "Scenario",
+    "Sensor",
+    "simulate",
+    "simulate_closed_loop",
+    "simulate_heartbeat",
+    "SimulationError",
+    "SmoothStep",
+    "SolverOptions",
+    "static_curve",
+    "static_voltage",
+    "StaticsError",
+    "step_metrics",
+    "Sum",
+    "target_charge",
+    "to_log",
+    "Trajectory",
+    "Tube",
+    "TubeParams",
+    "tune",
+    "units",
+    "validation_rmse",
+    "VirtualRig",
+    "Windkessel",
+    "write_record",
+    "XLA_OPTION",
+    "yeoh_to_abc",
+    "ZeroOrderHold",
+]
 
 try:
     __version__ = importlib.metadata.version("jaxdea")
