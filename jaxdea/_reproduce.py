@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import base64
 import dataclasses
-import html
 import json
 import math
 import os
-import re
 import time
 from collections.abc import Callable
 
@@ -87,26 +85,17 @@ class Settings:
     quick_campaigns: bool = False
     orders: tuple[int, ...] = (1, 2)
     max_steps: int = 15
-    # per order: the joint refinement chooses the order (fit_creep_order(stage="joint")). Measured
-    # on the full run: 35 steps instead of 20 (+280 s) lowered the loss by 65 (of 34685) and
-    # moved the determined estimates by ≤ 0.32 percentage points (η of the branches 5–12 σ off both ways)
-    joint_steps: int = 20
+    joint_steps: int = 20  # per order: the joint refinement chooses the order (fit_creep_order(stage="joint"))
     rho_stage: bool = True  # the quick run leaves ρ to the joint refinement
-    hold_k1: bool = False  # True holds K1 at its start (measured: worse, the start is 20 % off)
-    # the fits' coordinates for K1 and the Yeoh constants (fit_stage's `coordinates`): log, as
-    # SPEC §4. Measured on the quick run: "auto" for Θ1 (log, then linear: it reaches the Θ1
-    # stage's own optimum, which log alone may miss) gave K1 +328 %, ε_r +0.04 % (6.8 σ) and a
-    # 2.3 µm validation RMSE at 120 mmHg, against −87 %, +0.010 % (1.8 σ), 1.3 µm in log: the
-    # ramp's lag, computed with the start's creep, moves K1 along its valley in linear
-    # coordinates; a joint refinement in linear coordinates lost the 0.2 s branch
+    hold_k1: bool = False  # True holds K1 at its start value (the start is 20 % off)
+    # the fits' coordinates for K1 and the Yeoh constants (fit_stage's `coordinates`). Θ1 in log
+    # coordinates, as SPEC §4: with the start's creep the ramp's lag moves K1 along its valley in
+    # linear ones. The joint refinement: log, then a linear polish, where log alone crawls along
+    # the K1 valley
     theta1_coordinates: str = "log"
-    # the joint refinement: log coordinates, then a linear polish (fit_stage's "auto"); measured on
-    # the quick noise-free ±10 % tube 0 (three branches) it took K1 from −62 % to +14 % and C2 from
-    # −0.34 % to +0.21 % in 6 iterations, where log alone crawls along the K1 valley
     joint_coordinates: str = "auto"
-    # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals
-    # and optimum, no second derivatives of H (measured on the Θ2 benchmark: 10.8 s against
-    # 23.1 s for the exact one, the same loss and ε_r); "exact" for the exact one
+    # the fits' Jacobian through the integrator's frozen-Jacobian tangent: the same residuals and
+    # optimum, no second derivatives of H; "exact" for the exact one
     jacobian: str = "frozen"
     loop_duration: float = 3.0  # Figs. 10, 11
     tune_duration: float = 3.0
@@ -169,8 +158,8 @@ def _identification(recs, truth: TubeParams, s, say):
     fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
     start = default_start()
     # the prior of every stage is the start (fit_stage's prior_sigma, one e-fold), not the previous
-    # stage's result: measured on the quick noise-free ±10 % tube 0, a prior that followed the chain
-    # let Θ1 (fitted with the start's creep) take K1 to −94 % and the joint fit to −98 %, C2 −1.29 %
+    # stage's result: a prior that followed the chain let Θ1, fitted with the start's creep, take K1
+    # towards 0, where its log-coordinate gradient vanishes
     kw = dict(max_steps=s.max_steps, progress=None, jacobian=s.jacobian, prior=start)
     # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
     # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
@@ -581,6 +570,7 @@ def _report(res: dict) -> str:
     idn, t2, ida, cq, tun, pid, sw, ob = (res[k] for k in ("identification", "table2", "idapbc", "cq_delta",
                                                            "tuning", "pid", "sweep", "observer"))
     L = ["# jaxdea reproduce: the paper on the virtual rig", "",
+         f"Command: `{res['command']}`", "",
          f"jaxdea {res['version']}, {res['mode']} run, seed {res['seed']}, {res['seconds']:.0f} s on "
          f"{res['machine']}. Every number below is measured in this run and is in `results.json`; "
          "the records are in `records/`, the identified parameter file is `identified.json`.", "",
@@ -794,42 +784,31 @@ def _report(res: dict) -> str:
 
 
 def markdown_to_html(md: str, base_dir: str) -> str:
-    """The report's small Markdown subset (headings, tables, paragraphs, images, bold,
-    code) as one HTML page with the images inlined, so it opens anywhere."""
-    def inline(t):
-        t = html.escape(t)
-        t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
-        return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+    """The report as one HTML page (CommonMark with tables, by markdown-it-py) with its
+    figures inlined as data URIs, so it opens anywhere."""
+    from markdown_it import MarkdownIt
 
-    out = ["<!doctype html><html><head><meta charset='utf-8'><title>jaxdea reproduce</title><style>"
-           "body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
-           "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;font-size:90%}"
-           "img{max-width:100%}</style></head><body>"]
-    lines = md.splitlines()
-    i = 0
-    while i < len(lines):
-        ln = lines[i]
-        if ln.startswith("#"):
-            level = len(ln) - len(ln.lstrip("#"))
-            out.append(f"<h{level}>{inline(ln[level:].strip())}</h{level}>")
-        elif ln.startswith("|"):
-            rows = []
-            while i < len(lines) and lines[i].startswith("|"):
-                rows.append([c.strip() for c in lines[i].strip().strip("|").split("|")])
-                i += 1
-            out.append("<table><tr>" + "".join(f"<th>{inline(c)}</th>" for c in rows[0]) + "</tr>")
-            out += ["<tr>" + "".join(f"<td>{inline(c)}</td>" for c in r) + "</tr>" for r in rows[2:]]
-            out.append("</table>")
-            continue
-        elif (m := re.match(r"!\[(.*)\]\((.+)\)", ln)):
-            with open(os.path.join(base_dir, m.group(2)), "rb") as f:
-                data = base64.b64encode(f.read()).decode()
-            out.append(f"<p><img alt='{html.escape(m.group(1))}' src='data:image/png;base64,{data}'></p>")
-        elif ln.strip():
-            out.append(f"<p>{inline(ln)}</p>")
-        i += 1
-    out.append("</body></html>")
-    return "\n".join(out) + "\n"
+    mdit = MarkdownIt("commonmark", {"html": False}).enable("table")
+    default_image = mdit.renderer.rules.get("image")
+
+    def image(renderer, tokens, idx, options, env):
+        token = tokens[idx]
+        src = token.attrGet("src") or ""
+        if not src.startswith(("data:", "http:", "https:")):
+            with open(os.path.join(base_dir, src), "rb") as f:
+                token.attrSet("src", "data:image/png;base64," + base64.b64encode(f.read()).decode())
+        return default_image(tokens, idx, options, env)
+
+    mdit.add_render_rule("image", image)
+    return ("<!doctype html><html><head><meta charset='utf-8'><title>jaxdea reproduce</title><style>"
+            "body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
+            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;font-size:90%}"
+            "img{max-width:100%}</style></head><body>\n" + mdit.render(md) + "</body></html>\n")
+
+
+def _command(quick: bool, seed: int, settings) -> str:
+    cmd = "jaxdea reproduce" + (" --quick" if quick else "") + f" --seed {seed}"
+    return cmd if settings is None else cmd + " (with settings given in Python)"
 
 
 # --- the workflow -------------------------------------------------------------------------
@@ -931,6 +910,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     step("report")
     res = {
         "jaxdea_reproduce": 1, "version": __version__, "mode": "quick" if quick else "full", "seed": seed,
+        "command": _command(quick, seed, settings),
         "machine": f"{os.cpu_count()} CPU core(s), JAX {jax.__version__} on {jax.default_backend()}",
         "settings": dataclasses.asdict(s), "truth": params_to_dict(truth.params),
         "identification": idn, "table2": table2, "idapbc": ida, "cq_delta": cq, "tuning": tuning, "pid": pid,

@@ -144,3 +144,57 @@ def test_report_states_the_measured_numbers(run):
     assert re.search(r"most sensitive parameter \(Fig\. 14\) \| ε_r \| eps_r", md)
     assert f"{res['sweep']['most_sensitive']}" in md
     assert os.path.basename(str(out / "fig14_robustness.png")) in md
+
+
+def _chromium():
+    import shutil
+
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if path := shutil.which(name):
+            return path
+    from helpers import required_tool_missing
+
+    required_tool_missing("Chromium", "install Debian's `chromium` package (.ci/run does)")
+
+
+def _headless(browser, *args, timeout=120):
+    import subprocess
+
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             "--hide-scrollbars", "--virtual-time-budget=10000"]
+    return subprocess.run([browser, *flags, *args], capture_output=True, text=True, timeout=timeout, check=True)
+
+
+def test_report_html_renders_in_chromium_with_every_figure(run, tmp_path):
+    """Open `report.html` in headless Chromium: every figure decodes (no broken images),
+    the page has its text, and a screenshot of it is not blank (saved as a test artefact)."""
+    from helpers import artifact_dir
+    from matplotlib.image import imread
+
+    from jaxdea._reproduce import FIGURES
+
+    out, _ = run
+    browser = _chromium()
+    probe = ("<script>window.addEventListener('load', () => { const im = [...document.images];"
+             " document.title = 'images=' + im.length + ' broken=' +"
+             " im.filter(i => !(i.complete && i.naturalWidth > 0)).length +"
+             " ' text=' + document.body.innerText.length; });</script>")
+    page = (out / "report.html").read_text()
+    assert page.count("</body>") == 1
+    check = tmp_path / "check.html"
+    check.write_text(page.replace("</body>", probe + "</body>"))
+    dom = _headless(browser, f"--user-data-dir={tmp_path / 'profile-a'}", "--dump-dom", check.as_uri()).stdout
+    m = re.search(r"<title>images=(\d+) broken=(\d+) text=(\d+)</title>", dom)
+    assert m, f"the page's load handler did not run; the DOM starts: {dom[:300]!r}"
+    images, broken, text = map(int, m.groups())
+    assert images == len(FIGURES) and broken == 0, (images, broken)
+    assert text > 2000, text
+    shot = artifact_dir() / "report-html.png"
+    shot.unlink(missing_ok=True)
+    _headless(browser, f"--user-data-dir={tmp_path / 'profile-b'}", f"--screenshot={shot}",
+              "--window-size=1280,2000", (out / "report.html").as_uri())
+    pixels = imread(shot)[..., :3]
+    assert pixels.shape[:2] == (2000, 1280)
+    # a page with text, tables and figures, not a blank or single-colour one
+    assert pixels.std() > 0.05 and (pixels.mean(axis=-1) < 0.5).mean() > 0.005
