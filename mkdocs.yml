@@ -62,6 +62,8 @@ nav:
       - Beyond the paper: beyond-the-paper.md
       - Numerics: numerics.md
   - Notebooks:
+      - Identification: notebooks/identification.ipynb
+      - Robustness: notebooks/robustness.ipynb
       - Tuning: notebooks/tuning.ipynb
   - A reproduce run: reproduce/report.md
   - Benchmarks: benchmarks.md
