@@ -84,12 +84,10 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
     \\partial_p F\\,\\delta p$): the values are unchanged (to round-off), and a
     forward-mode tangent becomes a linearly implicit (W-method) discretisation of
     the sensitivity equations that needs no second derivatives of `f` and traces only
-    the parameters' path through it. On the tube's closed loop a two-parameter
-    gradient then costs about two forward runs instead of about nine, with a small
-    bias that grows as the horizon shortens (`tests/test_tuning.py`); near a stationary
-    point the bias is of
-    the size of the gradient itself, so an optimiser must correct it
-    (`jaxdea._tuning._quasi_newton` does so by central differences).
+    the parameters' path through it. On the tube's closed loop the gradient's bias is
+    small and grows as the horizon shortens (`tests/test_tuning.py`); near a
+    stationary point it is of the size of the gradient itself, so an optimiser must
+    correct it (`jaxdea._tuning._quasi_newton` does so by central differences).
     """
     z1, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian, linalg)
     return z1

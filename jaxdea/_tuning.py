@@ -101,7 +101,7 @@ _cost_jit = eqx.filter_jit(controller_cost)
 def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenario):
     """Value and gradient in one forward-mode pass (few parameters: forward mode carries
     all tangents at once and compiles several times faster than reverse mode through
-    the scan), with the frozen-Jacobian tangent: ~2 forward runs, not ~9."""
+    the scan), with the frozen-Jacobian tangent (no higher derivatives of H)."""
 
     def value(lv):
         v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True)
