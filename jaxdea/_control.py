@@ -564,9 +564,7 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
 
     def step(z, k):
         t = k * dt
-        # the tuner's gradients (frozen Jacobian) compile faster with LAPACK
-        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, None, method, freeze_jacobian,
-                                      linalg="lapack" if freeze_jacobian else "unrolled")
+        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, None, method, freeze_jacobian)
         return z_next, z
 
     z0 = jnp.concatenate([x0 / s, aux0])
