@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -28,14 +29,40 @@ Compiled programs are kept in ~/.cache/jaxdea/jax, so a repeated command starts 
 """
 
 
-def _quantity(dimension):
+def _quantity(dimension, *, minimum: float | None = None, strict: bool = False):
+    """A value with a unit of `dimension`, checked at parse time: finite, and at least
+    (`strict`: above) `minimum` where one is given."""
+
     def parse(text):
         try:
-            return units.parse(text, dimension)
+            value = units.parse(text, dimension)
         except units.UnitError as e:
             raise argparse.ArgumentTypeError(str(e)) from None
+        return _check_range(text, value, minimum, strict)
 
     parse.__name__ = dimension
+    return parse
+
+
+def _check_range(text, value, minimum, strict):
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite value")
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        raise argparse.ArgumentTypeError(f"{text!r} must be {'>' if strict else '>='} {minimum:g}")
+    return value
+
+
+def _number(*, minimum: float | None = None, strict: bool = False, integer: bool = False):
+    """A plain number (a gain, a count), finite and at least (`strict`: above) `minimum`."""
+
+    def parse(text):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if integer else 'a number'}") from None
+        return _check_range(text, value, minimum, strict)
+
+    parse.__name__ = "integer" if integer else "number"
     return parse
 
 
@@ -152,13 +179,13 @@ def _si_or_unit(dimension):
 
     def parse(text):
         try:
-            return float(text)
+            value = float(text)
         except ValueError:
-            pass
-        try:
-            return units.parse(text, dimension)
-        except units.UnitError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
+            try:
+                value = units.parse(text, dimension)
+            except units.UnitError as e:
+                raise argparse.ArgumentTypeError(str(e)) from None
+        return _check_range(text, value, 0.0, True)
 
     parse.__name__ = dimension
     return parse
@@ -506,11 +533,14 @@ def cmd_sweep(args) -> int:
 
 
 def _percent(text):
-    t = text.strip()
+    """A spread as a percentage with its sign: `10%`, in [0 %, 100 %)."""
     try:
-        return float(t[:-1]) / 100 if t.endswith("%") else float(t)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a fraction or a percentage (e.g. 10%)") from None
+        value = units.parse(text, "fraction")
+    except units.UnitError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a percentage: write it with %, e.g. 10%") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must lie in [0%, 100%)")
+    return value
 
 
 def cmd_rig(args) -> int:
@@ -671,15 +701,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="constant pressure (default 107.4mmHg: pre-stretch to R = 1.85 cm)")
     p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("5kV"),
                    help="step amplitude (default 5kV)")
-    p.add_argument("--rise", type=_quantity("time"), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
-    p.add_argument("--step-at", type=_quantity("time"), default=0.0, help="start of the step (default 0s)")
-    p.add_argument("--duration", type=_quantity("time"), default=units.parse("10s"), help="length of the run (default 10s)")
-    p.add_argument("--rate", type=_quantity("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
+    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
+    p.add_argument("--step-at", type=_quantity("time", minimum=0.0), default=0.0, help="start of the step (default 0s)")
+    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("10s"), help="length of the run (default 10s)")
+    p.add_argument("--rate", type=_quantity("frequency", minimum=0.0, strict=True), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
     p.add_argument("--method", default="rodas4",
                    help="ODE solver: rodas4 (default, jaxdea's adaptive Rosenbrock) or diffrax's kvaerno3/4/5")
-    p.add_argument("--rtol", type=float, default=None,
+    p.add_argument("--rtol", type=_number(minimum=0.0, strict=True), default=None,
                    help="solver tolerance on the scaled states (default 1e-6 for rodas4, 1e-7 for kvaerno*)")
     p.add_argument("--allow-pull-in", action="store_true",
                    help="simulate a voltage beyond the static pull-in voltage (the runaway)")
@@ -739,17 +769,17 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc")
-    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"), help="target radius R*")
-    p.add_argument("--prestretch", type=_quantity("length"), default=units.parse("1.85cm"),
+    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"), help="target radius R*")
+    p.add_argument("--prestretch", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.85cm"),
                    help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
-    p.add_argument("--rise", type=_quantity("time"), default=units.parse("0.3s"), help="rise of the reference")
-    p.add_argument("--step-at", type=_quantity("time"), default=0.0, help="start of the reference (default 0s)")
-    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"))
+    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("0.3s"), help="rise of the reference")
+    p.add_argument("--step-at", type=_quantity("time", minimum=0.0), default=0.0, help="start of the reference (default 0s)")
+    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"))
     p.add_argument("--cq", type=_si_or_unit("capacitance"), default=2.9973e-7, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
     p.add_argument("--delta", type=_si_or_unit("resistance"), default=9.3064e4, help="IDA-PBC delta [Ohm]")
-    p.add_argument("--kp", type=float, default=3e7, help="PID proportional gain [V/m]")
-    p.add_argument("--ki", type=float, default=9e8, help="PID integral gain [V/(m s)]")
-    p.add_argument("--kd", type=float, default=9e4, help="PID derivative gain [V s/m]")
+    p.add_argument("--kp", type=_number(minimum=0.0), default=3e7, help="PID proportional gain [V/m]")
+    p.add_argument("--ki", type=_number(minimum=0.0), default=9e8, help="PID integral gain [V/(m s)]")
+    p.add_argument("--kd", type=_number(minimum=0.0), default=9e4, help="PID derivative gain [V s/m]")
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
     p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
     p.add_argument("--mode", choices=["continuous", "rig"], default="continuous")
@@ -764,15 +794,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "of Remark 6; needs their estimates: --observer ekf or none)")
     p.add_argument("--integral", action="store_true",
                    help="IDA-PBC: integral action on the passive output (Remark 8; rejects voltage disturbances)")
-    p.add_argument("--integral-bandwidth", type=float, default=10.0,
+    p.add_argument("--integral-bandwidth", type=_number(minimum=0.0, strict=True), default=10.0,
                    help="natural frequency of the integral loop [rad/s] (default 10)")
     p.add_argument("--pressure-feedforward", action="store_true",
                    help="IDA-PBC: Q*(r*, P) from the measured (low-passed) pressure instead of the pre-stretch one")
     p.add_argument("--pressure-step", type=_quantity("pressure"), default=0.0,
                    help="disturbance: change the plant's pressure by this much (e.g. 10mmHg)")
-    p.add_argument("--pressure-step-at", type=_quantity("time"), default=units.parse("1.5s"),
+    p.add_argument("--pressure-step-at", type=_quantity("time", minimum=0.0), default=units.parse("1.5s"),
                    help="start of the pressure change (default 1.5s)")
-    p.add_argument("--pressure-step-rise", type=_quantity("time"), default=units.parse("20ms"),
+    p.add_argument("--pressure-step-rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"),
                    help="its duration (default 20ms; e.g. 10s for a slow drift)")
     p.add_argument("--voltage-offset", type=_quantity("voltage"), default=0.0,
                    help="continuous mode: a matched disturbance added to the voltage (e.g. 200V)")
@@ -798,19 +828,19 @@ def build_parser() -> argparse.ArgumentParser:
         "  jaxdea heartbeat --rate 100bpm --beats 10 --optimize --steps 30 --out heart100",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--rate", type=_quantity("frequency"), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
+    p.add_argument("--rate", type=_quantity("frequency", minimum=0.0, strict=True), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
     p.add_argument("--stroke-volume", type=_quantity("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
-    p.add_argument("--beats", type=int, default=10, help="number of beats (default 10)")
+    p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
     p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("4.5kV"), help="peak voltage")
-    p.add_argument("--lead", type=_quantity("time"), default=units.parse("30ms"),
+    p.add_argument("--lead", type=_quantity("time", minimum=0.0), default=units.parse("30ms"),
                    help="voltage on this long before the start of ejection (default 30ms)")
-    p.add_argument("--lag", type=_quantity("time"), default=0.0,
+    p.add_argument("--lag", type=_quantity("time", minimum=0.0), default=0.0,
                    help="voltage off this long after the end of ejection (default 0ms)")
-    p.add_argument("--rise", type=_quantity("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
-    p.add_argument("--fall", type=_quantity("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
+    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="ramp up (default 20ms)")
+    p.add_argument("--fall", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="ramp down (default 20ms)")
     p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
-    p.add_argument("--steps", type=int, default=30, help="Adam steps of --optimize (default 30)")
+    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
     p.add_argument("--tube", metavar="FILE", help="the tube's parameters (JSON); default Table 1")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--force", action="store_true", help="overwrite earlier heartbeat outputs in DIR")
@@ -833,7 +863,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all")
     p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")
     p.add_argument("--start", metavar="FILE", help="starting parameters (default: Table 1 scaled by 1.2/0.8)")
-    p.add_argument("--max-steps", type=int, default=60)
+    p.add_argument("--max-steps", type=_number(minimum=1, integer=True), default=60)
     p.add_argument("--fix", action="append", default=[], metavar="NAME",
                    help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
                    "paper's experiments)")
@@ -863,21 +893,21 @@ def build_parser() -> argparse.ArgumentParser:
                "  jaxdea tune --controller pid --duration 1s --start-kp 3e6 --out pid.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"))
-    p.add_argument("--prestretch", type=_quantity("length"), default=units.parse("1.85cm"))
-    p.add_argument("--rise", type=_quantity("time"), default=units.parse("0.3s"))
-    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"), help="t_f of cost (30)")
+    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"))
+    p.add_argument("--prestretch", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.85cm"))
+    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("0.3s"))
+    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"), help="t_f of cost (30)")
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
                    help="idapbc: tune C_Q and delta (the paper's problem); pid: tune kp, ki, kd")
     p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
     p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4)
-    p.add_argument("--start-kp", type=float, default=3e6, help="PID start, V/m")
-    p.add_argument("--start-ki", type=float, default=9e7, help="PID start, V/(m s)")
-    p.add_argument("--start-kd", type=float, default=3e3, help="PID start, V s/m")
+    p.add_argument("--start-kp", type=_number(minimum=0.0, strict=True), default=3e6, help="PID start, V/m")
+    p.add_argument("--start-ki", type=_number(minimum=0.0, strict=True), default=9e7, help="PID start, V/(m s)")
+    p.add_argument("--start-kd", type=_number(minimum=0.0, strict=True), default=3e3, help="PID start, V s/m")
     p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs",
                    help="gradient method: L-BFGS with a line search (default) or optax Adam")
-    p.add_argument("--steps", type=int, default=60, help="iterations (Nelder-Mead: at most 4x as many evaluations)")
+    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=60, help="iterations (Nelder-Mead: at most 4x as many evaluations)")
     p.add_argument("--out", required=True, metavar="TUNED.json")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_tune)
@@ -889,10 +919,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--spread", type=_percent, default=0.1)
-    p.add_argument("--samples", type=int, default=0, help="Monte-Carlo joint perturbations (0: none)")
+    p.add_argument("--samples", type=_number(minimum=0, integer=True), default=0, help="Monte-Carlo joint perturbations (0: none)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--target", type=_quantity("length"), default=units.parse("1.95cm"))
-    p.add_argument("--duration", type=_quantity("time"), default=units.parse("3s"))
+    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"))
+    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"))
     p.add_argument("--keep-pressure", action="store_true",
                    help="keep the nominal pressure for every plant (default: re-set it to the same start radius)")
     p.add_argument("--sensitivities", action="store_true", help="also the local gradients of the metrics")

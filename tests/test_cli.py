@@ -120,3 +120,27 @@ def test_control_writes_record_with_reference_and_metrics(tmp_path, capsys):
     assert main(["control", "--target", "1.80cm", "--out", str(tmp_path / "x.csv")]) == 2
     assert "unreachable" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["sweep", "--spread", "10", "--out", "x"], "write it with %"),
+    (["sweep", "--spread", "nan%", "--out", "x"], "not a percentage"),
+    (["sweep", "--spread", "150%", "--out", "x"], "[0%, 100%)"),
+    (["rig", "theta2", "--spread=-10%", "--out", "x"], "[0%, 100%)"),
+    (["sweep", "--samples=-5", "--out", "x"], "must be >= 0"),
+    (["tune", "--duration", "0s", "--out", "x.json"], "must be > 0"),
+    (["simulate", "--duration=-1s", "--out", "x.csv"], "must be > 0"),
+    (["control", "--kp", "nan", "--out", "x.csv"], "not a finite value"),
+    (["control", "--cq=-1nF", "--out", "x.csv"], "must be > 0"),
+    (["heartbeat", "--beats", "0", "--out", "x"], "must be >= 1"),
+    (["tune", "--steps", "2.5", "--out", "x.json"], "not an integer"),
+])
+def test_bad_values_are_refused_when_parsed_naming_the_value_and_the_range(args, message, capsys, tmp_path,
+                                                                             monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert not list(tmp_path.iterdir())  # refused before any work: nothing written
