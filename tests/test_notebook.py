@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from jaxdea.cli import main
 
@@ -66,8 +67,9 @@ def test_cli_tune_pid_writes_history_and_refuses_to_overwrite(tmp_path, capsys):
     before = out.read_bytes()
     assert main(args) == 2 and "refusing to overwrite" in capsys.readouterr().err
     assert out.read_bytes() == before
-    assert main(["tune", "--controller", "pid", "--start-kp", "-1", "--out", str(tmp_path / "bad.json")]) == 2
-    assert "must be finite and > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:  # refused when parsed, before any work
+        main(["tune", "--controller", "pid", "--start-kp=-1", "--out", str(tmp_path / "bad.json")])
+    assert bad.value.code == 2 and "'-1' must be > 0" in capsys.readouterr().err
 
 
 def test_identification_notebook_recovers_the_rig_tube(monkeypatch):
