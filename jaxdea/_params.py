@@ -234,7 +234,20 @@ def params_to_dict(params: TubeParams) -> dict[str, Any]:
 
 
 def params_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> TubeParams:
-    missing = [k for k in (*_SCALAR_KEYS, "k", "eta") if k not in data]
+    import difflib
+
+    names = (*_SCALAR_KEYS, "k", "eta")
+    # other keys are kept for what identification adds; one that looks like a parameter's
+    # name but is not it is a misspelling, not an extra
+    for key in data:
+        if key in names:
+            continue
+        close = [n for n in names if n.lower() == str(key).lower()] or difflib.get_close_matches(
+            str(key), names, n=1, cutoff=0.75)
+        if close:
+            raise RecordError(f"{source}: key {key!r} is not a parameter; did you mean {close[0]!r}? "
+                              f"(parameters: {', '.join(names)})")
+    missing = [k for k in names if k not in data]
     if missing:
         raise RecordError(f"{source}: parameter file lacks key(s) {missing}; "
                           f"required: {list(_SCALAR_KEYS) + ['k', 'eta']} (SI units)")

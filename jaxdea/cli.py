@@ -98,7 +98,7 @@ def cmd_simulate(args) -> int:
     from ._simulate import SolverOptions, simulate
 
     out, png = _out_paths(args.out, args.force)
-    params = load_params(args.params) if args.params else TubeParams()
+    params = load_params(args.params) if args.params is not None else TubeParams()
     tube = Tube(params)
     if args.inputs:
         rec = read_record(args.inputs)
@@ -163,7 +163,7 @@ def cmd_statics(args) -> int:
     from ._params import TubeParams, load_params
     from ._statics import equilibrium, pull_in
 
-    tube = Tube(load_params(args.params) if args.params else TubeParams())
+    tube = Tube(load_params(args.params) if args.params is not None else TubeParams())
     x = equilibrium(tube, args.pressure, args.voltage)
     R = float(x[0] + tube.geometry.r0)
     print(f"equilibrium at P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')}: "
@@ -221,7 +221,7 @@ def cmd_control(args) -> int:
     if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
         raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
     paths = _out_paths(args.out, args.force, (".png", ".json"))
-    model = Tube(load_params(args.params) if args.params else TubeParams())
+    model = Tube(load_params(args.params) if args.params is not None else TubeParams())
     plant = Tube(load_params(args.tube) if args.tube else model.params)
     # the pre-stretch is set by the measured radius (SPEC §5): the plant's own pressure
     P = float(prestretch_pressure(plant, args.prestretch))

@@ -104,3 +104,25 @@ def test_bad_parameter_value_in_file(tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(RecordError, match="eta0"):
         jaxdea.load_params(path)
+
+
+def test_a_misspelt_key_is_refused_with_a_suggestion_and_extras_are_kept(tmp_path):
+    from jaxdea._params import params_to_dict
+
+    data = params_to_dict(TubeParams())
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps({**data, "identification": {"records": ["a.csv"]}}))
+    assert float(jaxdea.load_params(good).eps_r) == float(TubeParams().eps_r)  # extra keys are kept aside
+    for wrong, right in (("Eps_r", "eps_r"), ("rho-s", "rho_s"), ("ETA0", "eta0")):
+        bad = tmp_path / f"{wrong}.json"
+        bad.write_text(json.dumps({**data, wrong: 3.0}))
+        with pytest.raises(RecordError, match=f"key '{wrong}' is not a parameter; did you mean '{right}'"):
+            jaxdea.load_params(bad)
+
+
+def test_an_empty_params_path_is_an_error_not_table1(tmp_path, capsys):
+    from jaxdea.cli import main
+
+    assert main(["simulate", "--params", "", "--duration", "0.1s", "--out", str(tmp_path / "r.csv")]) == 2
+    assert "no such parameter file" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
