@@ -304,11 +304,9 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
 # log Cα, log Cβ, log Cγ. The static response is linear in (K1, C1, C2, C3), so
 # `coordinates="linear"` fits them as multiples of Table 1's values and keeps W > 0 by
 # refusing every step that leaves the cone Cα, Cβ, Cγ > 0, K1 > 0 (the residuals are NaN
-# there: Levenberg–Marquardt rejects the step and shrinks its trust region). Measured on the full noisy
-# Θ1 ramp (Table 1 tube, true creep, start 20 % off, K1 held): in log-Cα/Cβ/Cγ coordinates the
-# fit's valley is curved — MINPACK's LM needed 228 Jacobians to come within 31 of the
-# truth's loss (C3 +10.7 %), and the 50 a 15-step budget allows left C3 +74 %; with K1
-# free it ran to K1 = 1e-6 of the truth (in log K1, K1 → 0 is a false stationary point).
+# there: Levenberg–Marquardt rejects the step and shrinks its trust region). In log-Cα/Cβ/Cγ
+# coordinates the Θ1 valley of K1 against the Yeoh constants is curved, and in log K1, K1 → 0
+# is a false stationary point (the gradient in log K1 is K1 times the gradient in K1).
 LINEAR_SCALE = {"K1": 854.34, "C1": 294.28e3, "C2": -26.09e3, "C3": 0.76e3}  # Table 1
 _YEOH_LABELS = {"Ca": "C1", "Cb": "C2", "Cg": "C3"}  # the Yeoh block's labels in linear coordinates
 
@@ -1077,8 +1075,7 @@ def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_
 def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
     """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
     (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
-    scaled by the Jacobian's columns. Measured on the quick Θ1 record: both reach the
-    same optimum in 45–81 Jacobians, where optimistix's LM stalled (see `_lm`)."""
+    scaled by the Jacobian's columns (optimistix's LM is not used: see `_lm`)."""
     import scipy.optimize
 
     count = [0]

@@ -6,6 +6,7 @@ pytree: it can be differentiated, vmapped over and fitted.
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -234,8 +235,6 @@ def params_to_dict(params: TubeParams) -> dict[str, Any]:
 
 
 def params_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> TubeParams:
-    import difflib
-
     names = (*_SCALAR_KEYS, "k", "eta")
     # other keys are kept for what identification adds; one that looks like a parameter's
     # name but is not it is a misspelling, not an extra
@@ -250,7 +249,7 @@ def params_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> TubePar
     missing = [k for k in names if k not in data]
     if missing:
         raise RecordError(f"{source}: parameter file lacks key(s) {missing}; "
-                          f"required: {list(_SCALAR_KEYS) + ['k', 'eta']} (SI units)")
+                          f"required: {list(names)} (SI units)")
     values = {}
     for key in _SCALAR_KEYS:
         v = data[key]

@@ -44,6 +44,14 @@ def _quantity(dimension, *, minimum: float | None = None, strict: bool = False):
     return parse
 
 
+def _positive(dimension):
+    return _quantity(dimension, minimum=0.0, strict=True)
+
+
+def _nonnegative(dimension):
+    return _quantity(dimension, minimum=0.0)
+
+
 def _check_range(text, value, minimum, strict):
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite value")
@@ -107,10 +115,6 @@ def cmd_simulate(args) -> int:
         voltage = PiecewiseLinear(ts, rec.voltage)
         source = f"replay of {args.inputs}"
     else:
-        if args.duration <= 0:
-            raise JaxdeaError(f"--duration {args.duration} s must be > 0")
-        if args.rate <= 0:
-            raise JaxdeaError(f"--rate {args.rate} Hz must be > 0")
         n = int(round(args.duration * args.rate))
         ts = np.arange(n + 1) / args.rate
         pressure = Constant(args.pressure)
@@ -701,10 +705,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="constant pressure (default 107.4mmHg: pre-stretch to R = 1.85 cm)")
     p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("5kV"),
                    help="step amplitude (default 5kV)")
-    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
-    p.add_argument("--step-at", type=_quantity("time", minimum=0.0), default=0.0, help="start of the step (default 0s)")
-    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("10s"), help="length of the run (default 10s)")
-    p.add_argument("--rate", type=_quantity("frequency", minimum=0.0, strict=True), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
+    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
+    p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the step (default 0s)")
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("10s"), help="length of the run (default 10s)")
+    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
     p.add_argument("--method", default="rodas4",
@@ -769,12 +773,12 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc")
-    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"), help="target radius R*")
-    p.add_argument("--prestretch", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.85cm"),
+    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"), help="target radius R*")
+    p.add_argument("--prestretch", type=_positive("length"), default=units.parse("1.85cm"),
                    help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
-    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("0.3s"), help="rise of the reference")
-    p.add_argument("--step-at", type=_quantity("time", minimum=0.0), default=0.0, help="start of the reference (default 0s)")
-    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"))
+    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("0.3s"), help="rise of the reference")
+    p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the reference (default 0s)")
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"))
     p.add_argument("--cq", type=_si_or_unit("capacitance"), default=2.9973e-7, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
     p.add_argument("--delta", type=_si_or_unit("resistance"), default=9.3064e4, help="IDA-PBC delta [Ohm]")
     p.add_argument("--kp", type=_number(minimum=0.0), default=3e7, help="PID proportional gain [V/m]")
@@ -800,9 +804,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="IDA-PBC: Q*(r*, P) from the measured (low-passed) pressure instead of the pre-stretch one")
     p.add_argument("--pressure-step", type=_quantity("pressure"), default=0.0,
                    help="disturbance: change the plant's pressure by this much (e.g. 10mmHg)")
-    p.add_argument("--pressure-step-at", type=_quantity("time", minimum=0.0), default=units.parse("1.5s"),
+    p.add_argument("--pressure-step-at", type=_nonnegative("time"), default=units.parse("1.5s"),
                    help="start of the pressure change (default 1.5s)")
-    p.add_argument("--pressure-step-rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"),
+    p.add_argument("--pressure-step-rise", type=_nonnegative("time"), default=units.parse("20ms"),
                    help="its duration (default 20ms; e.g. 10s for a slow drift)")
     p.add_argument("--voltage-offset", type=_quantity("voltage"), default=0.0,
                    help="continuous mode: a matched disturbance added to the voltage (e.g. 200V)")
@@ -828,17 +832,17 @@ def build_parser() -> argparse.ArgumentParser:
         "  jaxdea heartbeat --rate 100bpm --beats 10 --optimize --steps 30 --out heart100",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--rate", type=_quantity("frequency", minimum=0.0, strict=True), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
+    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
     p.add_argument("--stroke-volume", type=_quantity("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
     p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
     p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("4.5kV"), help="peak voltage")
-    p.add_argument("--lead", type=_quantity("time", minimum=0.0), default=units.parse("30ms"),
+    p.add_argument("--lead", type=_nonnegative("time"), default=units.parse("30ms"),
                    help="voltage on this long before the start of ejection (default 30ms)")
-    p.add_argument("--lag", type=_quantity("time", minimum=0.0), default=0.0,
+    p.add_argument("--lag", type=_nonnegative("time"), default=0.0,
                    help="voltage off this long after the end of ejection (default 0ms)")
-    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="ramp up (default 20ms)")
-    p.add_argument("--fall", type=_quantity("time", minimum=0.0), default=units.parse("20ms"), help="ramp down (default 20ms)")
+    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
+    p.add_argument("--fall", type=_nonnegative("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
     p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
     p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
     p.add_argument("--tube", metavar="FILE", help="the tube's parameters (JSON); default Table 1")
@@ -893,10 +897,10 @@ def build_parser() -> argparse.ArgumentParser:
                "  jaxdea tune --controller pid --duration 1s --start-kp 3e6 --out pid.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"))
-    p.add_argument("--prestretch", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.85cm"))
-    p.add_argument("--rise", type=_quantity("time", minimum=0.0), default=units.parse("0.3s"))
-    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"), help="t_f of cost (30)")
+    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"))
+    p.add_argument("--prestretch", type=_positive("length"), default=units.parse("1.85cm"))
+    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("0.3s"))
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="t_f of cost (30)")
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
                    help="idapbc: tune C_Q and delta (the paper's problem); pid: tune kp, ki, kd")
     p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
@@ -921,8 +925,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spread", type=_percent, default=0.1)
     p.add_argument("--samples", type=_number(minimum=0, integer=True), default=0, help="Monte-Carlo joint perturbations (0: none)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--target", type=_quantity("length", minimum=0.0, strict=True), default=units.parse("1.95cm"))
-    p.add_argument("--duration", type=_quantity("time", minimum=0.0, strict=True), default=units.parse("3s"))
+    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"))
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"))
     p.add_argument("--keep-pressure", action="store_true",
                    help="keep the nominal pressure for every plant (default: re-set it to the same start radius)")
     p.add_argument("--sensitivities", action="store_true", help="also the local gradients of the metrics")
