@@ -4,10 +4,10 @@ started at the u = 0 equilibrium, saved at 1 kHz), side by side in one run.
 Prints: compile time apart from run time; time per simulation after compilation; the
 error of each against a scipy Radau rtol = 1e-12 reference; scipy's best stiff solver
 (LSODA, BDF, Radau) at the loosest tolerance that is at least as accurate as jaxdea's
-default; diffrax's Kvaerno3 (jaxdea's previous default) and jaxdea's RODAS4 as a diffrax
-solver as rows; a batch of B parameter sets (every parameter within ±5 %, each from its
+default; diffrax's Kvaerno3 and jaxdea's RODAS4 as a diffrax solver as rows, every row
+timed in the same interleaved rounds; a batch of B parameter sets (every parameter within ±5 %, each from its
 own equilibrium, each member its own adaptive loop, split over `--devices` host devices)
-against a scipy loop over the same sets; and the ratios.
+against a scipy loop over the same sets, in alternating rounds; and the ratios.
 
     python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20] [--devices 2]
 """
@@ -122,6 +122,7 @@ def main():
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--scipy-batch", type=int, default=20, help="members of the scipy loop actually run")
     ap.add_argument("--devices", type=int, default=None, help="host devices for the batch (default 1)")
+    ap.add_argument("--rounds", type=int, default=15, help="interleaved timing rounds of the single run")
     args = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {jax.device_count()} "
           f"JAX device(s) ({jax.devices()[0].platform}), jax {jax.__version__}; XLA option: {jaxdea.XLA_OPTION}")
@@ -132,51 +133,70 @@ def main():
     R_ref, i_ref = scipy_run(tube, "Radau", 1e-12, x0)
     print(f"reference: scipy Radau rtol=atol=1e-12 ({time.perf_counter() - t0:.1f} s)")
 
-    def jaxdea_row(label, opts):
-        t0 = time.perf_counter()
-        tr = jaxdea.simulate(tube, P, STEP, TS, options=opts)
-        jax.block_until_ready(tr.radius)
-        compile_s = time.perf_counter() - t0
-        one = timeit(lambda: jax.block_until_ready(jaxdea.simulate(tube, P, STEP, TS, options=opts).radius), 5)
-        eR = float(np.max(np.abs(np.asarray(tr.radius) - R_ref)))
-        ei = float(np.max(np.abs(np.asarray(tr.current) - i_ref)))
-        print(f"  {label:44s} compile {compile_s:5.1f} s, {one * 1e3:7.2f} ms per run, {int(tr.num_steps):5d} steps; "
-              f"max|ΔR| = {eR:.2e} m, max|Δi| = {ei:.2e} A")
-        return one, eR, ei
+    def jaxdea_outputs(opts):
+        def out():
+            tr = jaxdea.simulate(tube, P, STEP, TS, options=opts)
+            return jax.block_until_ready((tr.radius, tr.current))
+        return out
 
-    print("\njaxdea (compile = first call minus one run; every run includes radius, current, H at 10001 times):")
+    def accuracy(R, i):
+        return float(np.max(np.abs(np.asarray(R) - R_ref))), float(np.max(np.abs(np.asarray(i) - i_ref)))
+
     opts = jaxdea.SolverOptions()
-    one, eR, ei = jaxdea_row(f"simulate, default ({opts.method}, rtol=atol={opts.rtol:g})", opts)
     kv = jaxdea.SolverOptions(method="kvaerno3")
-    one_kv, _, _ = jaxdea_row(f"simulate, diffrax Kvaerno3 rtol=atol={kv.rtol:g}", kv)
     run_dfx = diffrax_rodas4(tube, x0, opts.rtol)
-    t0 = time.perf_counter()
-    R_d, i_d = jax.block_until_ready(run_dfx(x0))
-    c_d = time.perf_counter() - t0
-    one_d = timeit(lambda: jax.block_until_ready(run_dfx(x0)), 5)
-    print(f"  {'diffrax.diffeqsolve with jaxdea.Rodas4, PID':44s} compile {c_d:5.1f} s, {one_d * 1e3:7.2f} ms per run; "
-          f"max|ΔR| = {np.max(np.abs(np.asarray(R_d) - R_ref)):.2e} m, "
-          f"max|Δi| = {np.max(np.abs(np.asarray(i_d) - i_ref)):.2e} A")
+    default = f"simulate, default ({opts.method}, rtol=atol={opts.rtol:g})"
+    kvaerno = f"simulate, diffrax Kvaerno3 rtol=atol={kv.rtol:g}"
+    dfx = "diffrax.diffeqsolve with jaxdea.Rodas4, PID"
+    rows = {default: jaxdea_outputs(opts), kvaerno: jaxdea_outputs(kv),
+            dfx: lambda: jax.block_until_ready(run_dfx(x0))}
+    compile_s, err = {}, {}
+    for label, run in rows.items():
+        t0 = time.perf_counter()
+        R, i = run()
+        compile_s[label] = time.perf_counter() - t0 - timeit(run, 3)
+        err[label] = accuracy(R, i)
+    eR, ei = err[default]
+    steps = int(jaxdea.simulate(tube, P, STEP, TS, options=opts).num_steps)
 
     print("\nscipy (NumPy closed-form vector field, finite-difference Jacobian), the loosest rtol at least as "
           "accurate as jaxdea's default:")
-    best = None
+    candidates = []
     for method in ("LSODA", "BDF", "Radau"):
         for rtol in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
             R, i = scipy_run(tube, method, rtol, x0)
             e1, e2 = np.max(np.abs(R - R_ref)), np.max(np.abs(i - i_ref))
             if e1 <= eR and e2 <= ei:
-                t = timeit(lambda: scipy_run(tube, method, rtol, x0), 2)
-                print(f"  {method:6s} rtol={rtol:g}: {t * 1e3:8.1f} ms; max|ΔR| = {e1:.2e} m, max|Δi| = {e2:.2e} A")
-                if best is None or t < best[0]:
-                    best = (t, method, rtol)
+                label = f"scipy {method} rtol={rtol:g}"
+                rows[label] = (lambda method=method, rtol=rtol: scipy_run(tube, method, rtol, x0))
+                err[label] = (e1, e2)
+                candidates.append(label)
                 break
         else:
             print(f"  {method:6s}: no rtol down to 1e-10 reached jaxdea's accuracy")
-    t_sp, m_sp, r_sp = best
-    print(f"\nONE SIMULATION: jaxdea {one * 1e3:.2f} ms vs scipy {m_sp} rtol={r_sp:g} {t_sp * 1e3:.1f} ms "
-          f"-> ratio {t_sp / one:.1f}x (target >= 30x); diffrax Kvaerno3 {t_sp / one_kv:.1f}x, "
-          f"diffrax + jaxdea.Rodas4 {t_sp / one_d:.1f}x")
+
+    # every row timed in the same rounds, so that a change in the machine's speed during
+    # the run falls on all of them alike; the best round of each
+    rounds = {label: [] for label in rows}
+    for _ in range(args.rounds):
+        for label, run in rows.items():
+            t0 = time.perf_counter()
+            run()
+            rounds[label].append(time.perf_counter() - t0)
+    best = {label: min(v) for label, v in rounds.items()}
+    print(f"\none 10 s run, best of {args.rounds} interleaved rounds (compile = first call minus one run; jaxdea's "
+          "runs return radius and current at 10001 times):")
+    for label in rows:
+        extra = f"compile {compile_s[label]:5.1f} s, " if label in compile_s else " " * 19
+        n = f", {steps} steps" if label == default else ""
+        print(f"  {label:46s} {extra}{best[label] * 1e3:8.2f} ms per run{n}; max|ΔR| = {err[label][0]:.2e} m, "
+              f"max|Δi| = {err[label][1]:.2e} A")
+    sp = min(candidates, key=best.get)
+    one, t_sp = best[default], best[sp]
+    m_sp, r_sp = sp.split()[1], float(sp.split("rtol=")[1])
+    print(f"\nONE SIMULATION: jaxdea {one * 1e3:.2f} ms vs {sp} {t_sp * 1e3:.1f} ms "
+          f"-> ratio {t_sp / one:.1f}x (target >= 30x); diffrax Kvaerno3 {t_sp / best[kvaerno]:.1f}x, "
+          f"diffrax + jaxdea.Rodas4 {t_sp / best[dfx]:.1f}x")
 
     # batch of parameter sets
     B = args.batch
@@ -193,21 +213,28 @@ def main():
         return tr.radius, tr.num_steps
 
     t0 = time.perf_counter()
-    R_b, steps = jax.block_until_ready(_sharded_vmap(member, batch, ()))
+    R_b, steps_b = jax.block_until_ready(_sharded_vmap(member, batch, ()))
     first = time.perf_counter() - t0
-    t_batch = timeit(lambda: jax.block_until_ready(_sharded_vmap(member, batch, ())), 2)
-    per = t_batch / B
     nloop = min(args.scipy_batch, B)
     # starting equilibria outside the timed loop (one jitted vmap), so scipy is timed alone
     x0s = np.asarray(jax.jit(jax.vmap(lambda p: jaxdea.equilibrium(jaxdea.Tube(p), P, 0.0)))(batch))
     tubes = [jaxdea.Tube(jax.tree_util.tree_map(lambda x: x[j], batch)) for j in range(nloop)]
-    t0 = time.perf_counter()
-    errs = []
-    for j in range(nloop):
-        R_j, _ = scipy_run(tubes[j], m_sp, r_sp, x0s[j])
-        errs.append(np.max(np.abs(R_j - np.asarray(R_b[j]))))
-    per_sp = (time.perf_counter() - t0) / nloop
-    steps = np.asarray(steps)
+
+    def scipy_loop():
+        return [scipy_run(tubes[j], m_sp, r_sp, x0s[j])[0] for j in range(nloop)]
+
+    t_batch = t_loop = np.inf
+    for _ in range(2):  # interleaved rounds, the best of each
+        t0 = time.perf_counter()
+        jax.block_until_ready(_sharded_vmap(member, batch, ()))
+        t_batch = min(t_batch, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        R_sp = scipy_loop()
+        t_loop = min(t_loop, time.perf_counter() - t0)
+    errs = [np.max(np.abs(R_sp[j] - np.asarray(R_b[j]))) for j in range(nloop)]
+    per = t_batch / B
+    per_sp = t_loop / nloop
+    steps = np.asarray(steps_b)
     print(f"\nbatch of {B} (±5 %, {jax.device_count()} device(s), {jaxdea._tuning.batch_mode()} per device): "
           f"compile {first - t_batch:.1f} s; steps per member median {np.median(steps):.0f}, max {steps.max()}")
     print(f"BATCH: jaxdea {t_batch:.2f} s for {B} = {per * 1e3:.3f} ms per run; scipy {m_sp} rtol={r_sp:g} loop "

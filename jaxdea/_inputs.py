@@ -21,6 +21,12 @@ def _concrete(x):
     return None if is_traced(x) else np.asarray(x)
 
 
+def _scalar(x):
+    """A float64 scalar: a NumPy one when `x` is concrete (no device transfer per
+    input built), else the traced value."""
+    return jnp.asarray(x, jnp.float64) if is_traced(x) else np.asarray(x, np.float64)
+
+
 class AbstractInput(eqx.Module):
     """A scalar signal of time."""
 
@@ -45,7 +51,7 @@ class Constant(AbstractInput):
     value: Float[Array, ""]
 
     def __init__(self, value):
-        self.value = jnp.asarray(value, jnp.float64)
+        self.value = _scalar(value)
 
     def __call__(self, t):
         return self.value + 0.0 * t
@@ -60,10 +66,10 @@ class Ramp(AbstractInput):
     end: Float[Array, ""]
 
     def __init__(self, t_start, t_end, start, end):
-        self.t_start = jnp.asarray(t_start, jnp.float64)
-        self.t_end = jnp.asarray(t_end, jnp.float64)
-        self.start = jnp.asarray(start, jnp.float64)
-        self.end = jnp.asarray(end, jnp.float64)
+        self.t_start = _scalar(t_start)
+        self.t_end = _scalar(t_end)
+        self.start = _scalar(start)
+        self.end = _scalar(end)
 
     def __check_init__(self):
         t0, t1 = _concrete(self.t_start), _concrete(self.t_end)
@@ -83,7 +89,7 @@ def RateLimitedStep(amplitude, t_on=0.0, rise=20e-3, base=0.0) -> Ramp:
     (the paper's 20 ms voltage "step")."""
     if isinstance(rise, (int, float)) and rise <= 0:
         raise ParameterError(f"rise time {rise} s must be > 0")
-    return Ramp(t_on, jnp.asarray(t_on) + rise, base, amplitude)
+    return Ramp(t_on, t_on + rise, base, amplitude)
 
 
 class PiecewiseLinear(AbstractInput):

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from ._linalg import linear_solver
+from ._linalg import growth, linear_solver, lu_factor
 
 
 class Tableau(NamedTuple):
@@ -89,27 +89,48 @@ def rosenbrock_step(f: Callable, t, z, h, args, method: str = "rodas4", freeze_j
     stationary point it is of the size of the gradient itself, so an optimiser must
     correct it (`jaxdea._tuning._quasi_newton` does so by central differences).
     """
-    z1, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian, linalg)
+    z1, _, _ = rosenbrock_stages(f, t, z, h, args, TABLEAUS[method], freeze_jacobian, linalg)
     return z1
 
 
 def _lapack_solver(A):
     lu = jsl.lu_factor(A)
-    return lambda b: jsl.lu_solve(lu, b)
+    return lambda b: jsl.lu_solve(lu, b), jnp.asarray(True)
 
 
-LINALG = {"unrolled": linear_solver, "lapack": _lapack_solver}
+def _unrolled_solver(A):
+    return linear_solver(A), jnp.asarray(True)
+
+
+# the largest growth an unpivoted factorisation may have (its rounding errors then stay
+# below about 1e-9 of the matrix's entries, far below the step's own error)
+MAX_GROWTH = 1e6
+
+
+def _unpivoted_solver(A):
+    A0 = jax.lax.stop_gradient(A)
+    lu = lu_factor(A0, pivot=False)
+    rho = growth(lu, A0)
+    return linear_solver(A, lu=lu), jnp.isfinite(rho) & (rho <= MAX_GROWTH)
+
+
+LINALG = {"unrolled": _unrolled_solver, "lapack": _lapack_solver, "unpivoted": _unpivoted_solver}
 
 
 def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian: bool = False,
                       linalg: str = "unrolled"):
-    """One Rosenbrock step with tableau `tab`; returns the new state and the list of
-    stage increments $K_i$ (for an embedded error estimate or dense output).
+    """One Rosenbrock step with tableau `tab`; returns the new state, the list of
+    stage increments $K_i$ (for an embedded error estimate or dense output), and
+    whether the step's linear algebra was sound.
 
-    `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU, no LAPACK call, so
-    that a loop of steps compiles to one XLA:CPU kernel — the fast choice for runs.
-    Forward derivatives (`jvp`, `jacfwd`: the identification's Jacobians) go through it
-    too. `"lapack"`: `jax.scipy.linalg`'s LU, whose *reverse-mode* derivatives compile
+    `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU with partial
+    pivoting, no LAPACK call, so that a loop of steps compiles to one XLA:CPU kernel —
+    the fast choice for runs. Forward derivatives (`jvp`, `jacfwd`: the identification's
+    Jacobians) go through it too. `"unpivoted"`: the same without row exchanges, whose
+    selects are a quarter of a step's work; the step reports itself unsound when the
+    elimination's growth (`jaxdea._linalg.growth`) exceeds `MAX_GROWTH`, for an adaptive
+    solver to reject it (a shorter step makes $1/(h\\gamma) - J$ diagonally dominant).
+    `"lapack"`: `jax.scipy.linalg`'s LU, whose *reverse-mode* derivatives compile
     several times faster in long loops (a heartbeat differentiated by `grad`), where
     compilation rather than the run dominates.
     """
@@ -122,7 +143,7 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
     ft = jax.jvp(lambda tt: f(tt, z, args), (t + 1e-9 * h,), (jnp.ones_like(t),))[1]
     if freeze_jacobian:
         J, ft = jax.lax.stop_gradient(J), jax.lax.stop_gradient(ft)
-    solve = LINALG[linalg](jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
+    solve, sound = LINALG[linalg](jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
     ks = []
     for i in range(n_stages):
         if i == 0:
@@ -143,7 +164,7 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
             rhs = rhs + h * tab.gamma_i[i] * ft
         ks.append(solve(rhs))
     z1 = z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
-    return z1, ks
+    return z1, ks, sound
 
 
 def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4",

@@ -106,16 +106,37 @@ def _matvec(A, x):
     return jnp.stack([sum(A[i, j] * x[j] for j in range(n)) for i in range(n)])
 
 
-def linear_solver(A, pivot: bool = True):
+def growth(lu: LU, A):
+    """$\\max|L| \\max|U| / \\max|A|$: the factor by which the elimination can have
+    amplified the rounding errors of `A` (Wilkinson's growth factor, with the
+    multipliers). Partial pivoting keeps it below $2^{n-1}$; without pivoting it is
+    unbounded and must be checked."""
+    n = len(lu.inv_diag)
+    big_l = max_entry([jnp.abs(lu.a[i][j]) for i in range(n) for j in range(i)] or [jnp.zeros((), A.dtype)])
+    big_u = max_entry([jnp.abs(lu.a[i][j]) for i in range(n) for j in range(i, n)])
+    big_a = max_entry([jnp.abs(A[i, j]) for i in range(n) for j in range(n)])
+    return jnp.maximum(big_l, 1.0) * big_u / big_a
+
+
+def max_entry(values):
+    """The largest of a list of scalars, as a chain of elementwise maxima."""
+    out = values[0]
+    for v in values[1:]:
+        out = jnp.maximum(out, v)
+    return out
+
+
+def linear_solver(A, pivot: bool = True, lu: LU | None = None):
     """`solve(b)` $= A^{-1} b$ for repeated right-hand sides, differentiable in `A` and `b`.
 
     The factorisation is computed once, outside the derivative; derivatives go through
     `jax.lax.custom_linear_solve` ($\\delta x = A^{-1}(\\delta b - \\delta A\\,x)$, the
     transpose solve for reverse mode), so a tangent costs a matrix-vector product and one
     more pair of triangular solves with the same factors, not a differentiated
-    elimination.
+    elimination. `lu`: the factors of `A` when they are already at hand.
     """
-    lu = lu_factor(jax.lax.stop_gradient(A), pivot)
+    if lu is None:
+        lu = lu_factor(jax.lax.stop_gradient(A), pivot)
 
     def solve(b):
         return jax.lax.custom_linear_solve(

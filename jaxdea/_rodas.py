@@ -14,6 +14,9 @@ $K_6$, which is the error estimate. Around it:
 - derivatives: the step sizes and the accept/reject decisions are taken outside the
   derivative (`stop_gradient`), so forward mode (`jax.jvp`, `jax.jacfwd`) gives the
   exact derivative of the discrete scheme that was run, with one pass;
+- linear algebra: adaptive steps factorise $1/(h\\gamma) - J$ without row exchanges
+  and reject a step whose elimination grew too much (`jaxdea._integrate.MAX_GROWTH`);
+  the shorter step that follows is closer to diagonal dominance;
 - failure: out of steps, or a step size that underflowed (a blow-up), comes back as a
   code that `simulate` turns into a `SimulationError`.
 
@@ -122,6 +125,9 @@ def rodas_solve(
     t_save = jax.lax.stop_gradient(ts)
     span = t1 - t0
     fixed = dt is not None
+    # adaptive steps factorise without row exchanges and reject a step whose elimination
+    # grew too much; fixed steps cannot be rejected, so they pivot
+    linalg = "unrolled" if fixed else "unpivoted"
     if fixed:
         h_start = jnp.asarray(dt, dtype)
     elif h0 is not None:
@@ -172,10 +178,11 @@ def rodas_solve(
         # before a jump, the stages stay one rounding unit short of it
         h_eval = jnp.where(lands & jump & (end == stop), jnp.nextafter(end, t) - t, h)
         h_eval = jax.lax.stop_gradient(h_eval)
-        z1, ks = rosenbrock_stages(f, t, z, h_eval, args, tab)
+        z1, ks, sound = rosenbrock_stages(f, t, z, h_eval, args, tab, linalg=linalg)
         scale = atol + rtol * jnp.maximum(jnp.abs(z), jnp.abs(z1))
         err = jax.lax.stop_gradient(_rms(ks[-1] / scale))
-        finite = jnp.isfinite(err) & jax.lax.stop_gradient(jnp.all(jnp.isfinite(z1)))
+        # an unsound factorisation is rejected like a blow-up: the step shrinks
+        finite = jnp.isfinite(err) & jax.lax.stop_gradient(jnp.all(jnp.isfinite(z1))) & sound
         if fixed:
             accept = finite
         else:
@@ -278,7 +285,7 @@ class Rodas4(diffrax.AbstractAdaptiveSolver):
             return jax.flatten_util.ravel_pytree(terms.vf(t, unravel(z), a))[0]
 
         h = t1 - t0
-        z1, ks = rosenbrock_stages(f, t0, flat, h, args, TABLEAUS["rodas4"])
+        z1, ks, _ = rosenbrock_stages(f, t0, flat, h, args, TABLEAUS["rodas4"])
         d1 = sum(DENSE_1[j] * ks[j] for j in range(5))
         d2 = sum(DENSE_2[j] * ks[j] for j in range(5))
         dense_info = dict(y0=y0, y1=unravel(z1), d1=unravel(d1), d2=unravel(d2))

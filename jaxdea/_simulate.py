@@ -118,10 +118,10 @@ class Trajectory(eqx.Module):
     """A simulated run, sampled at `ts`.
 
     `states[i]` is $x(t_i)$; `radius` is $R = r + r_0$, `current` the amplifier
-    current, `pressure`/`voltage` the inputs, `hamiltonian` $H(x(t_i))$. With
-    `energy=True` the run also carries the energy supplied through the pressure port
-    (`work_pressure`) and the voltage port (`work_voltage`) and the energy dissipated
-    (`dissipated`), integrated from `ts[0]`.
+    current, `pressure`/`voltage` the inputs. With `energy=True` the run also carries
+    the energy balance: `hamiltonian` $H(x(t_i))$, the energy supplied through the
+    pressure port (`work_pressure`) and the voltage port (`work_voltage`) and the energy
+    dissipated (`dissipated`), integrated from `ts[0]`.
     """
 
     ts: Float[Array, " times"]
@@ -130,9 +130,9 @@ class Trajectory(eqx.Module):
     current: Float[Array, " times"]
     pressure: Float[Array, " times"]
     voltage: Float[Array, " times"]
-    hamiltonian: Float[Array, " times"]
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
+    hamiltonian: Float[Array, " times"] | None = None
     work_pressure: Float[Array, " times"] | None = None
     work_voltage: Float[Array, " times"] | None = None
     dissipated: Float[Array, " times"] | None = None
@@ -162,7 +162,8 @@ def simulate(
     - `ts`: increasing save times [s].
     - `x0`: initial state; default the equilibrium at the inputs' values at `ts[0]`.
     - `options`: `SolverOptions`.
-    - `energy`: also integrate the port works and the dissipation (energy balance).
+    - `energy`: also carry $H$ along the run and integrate the port works and the
+      dissipation (the energy balance).
 
     **Returns:** a `Trajectory`. Raises `SimulationError` if the solver fails (out of
     steps, non-finite states); under `jax.jit`/`vmap` the same check is an
@@ -194,11 +195,22 @@ def simulate(
     # without x0 the starting equilibrium is found inside the compiled run; when there is
     # none (traced arguments aside), it is looked for again to raise a StaticsError
     concrete = not is_traced((tube, pressure, voltage, ts))
-    traj, result = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
-    if x0 is None and concrete and not bool(jnp.all(jnp.isfinite(traj.states[0]))):
+    traj, status = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
+    if is_traced(status):
+        failed = (status[0] != 0) | (status[1] >= 0)
+        states = eqx.error_if(traj.states, failed, _failure_message(options))
+        return eqx.tree_at(lambda t: t.states, traj, states)
+    code, first_bad = (int(v) for v in np.asarray(status))  # one transfer from the device
+    if x0 is None and first_bad == 0:
         t0 = jnp.asarray(ts[0])
         equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
-    return _check_result(traj, result, options)
+    if code != 0:
+        raise SimulationError(_failure_message(options, _FAILURES[code]))
+    if first_bad >= 0:
+        raise SimulationError(
+            f"jaxdea.simulate: the state became non-finite at t = {float(traj.ts[first_bad]):.6g} s "
+            f"(save index {first_bad}); " + _failure_message(options))
+    return traj
 
 
 def _check_ts(ts):
@@ -328,7 +340,8 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_s
     extra = {}
     if energy:
         W = zs[:, n:] * _ENERGY_SCALE
-        extra = dict(work_pressure=W[:, 0], work_voltage=W[:, 1], dissipated=W[:, 2])
+        extra = dict(hamiltonian=jax.vmap(tube.hamiltonian)(xs), work_pressure=W[:, 0], work_voltage=W[:, 1],
+                     dissipated=W[:, 2])
     traj = Trajectory(
         ts=ts,
         states=xs,
@@ -336,12 +349,14 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_s
         current=jax.vmap(tube.current)(xs, us),
         pressure=Ps,
         voltage=us,
-        hamiltonian=jax.vmap(tube.hamiltonian)(xs),
         num_steps=num_steps,
         num_rejected=num_rejected,
         **extra,
     )
-    return traj, result
+    # the solver's code, and the first save index with a non-finite state (-1: none)
+    finite = jnp.all(jnp.isfinite(xs), axis=1)
+    first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
+    return traj, jnp.stack([jnp.asarray(result, jnp.int32), first_bad.astype(jnp.int32)])
 
 
 def _failure_message(options, code=None) -> str:
@@ -357,17 +372,3 @@ def _failure_message(options, code=None) -> str:
 _FAILURES = {**_RODAS_MESSAGES, 3: "the diffrax solver reported a failure"}
 
 
-def _check_result(traj: Trajectory, result, options) -> Trajectory:
-    ok = result == 0
-    finite = jnp.all(jnp.isfinite(traj.states))
-    if not is_traced((finite, ok)):
-        if not bool(ok):
-            raise SimulationError(_failure_message(options, _FAILURES[int(result)]))
-        if not bool(finite):
-            bad = int(np.flatnonzero(~np.all(np.isfinite(np.asarray(traj.states)), axis=1))[0])
-            raise SimulationError(
-                f"jaxdea.simulate: the state became non-finite at t = {float(traj.ts[bad]):.6g} s "
-                f"(save index {bad}); " + _failure_message(options))
-        return traj
-    states = eqx.error_if(traj.states, ~(ok & finite), _failure_message(options))
-    return eqx.tree_at(lambda t: t.states, traj, states)

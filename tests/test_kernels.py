@@ -14,7 +14,8 @@ from helpers import P_PRESTRETCH, TUBE
 import jaxdea
 from jaxdea import _xla
 from jaxdea._control import _closed_loop
-from jaxdea._linalg import linear_solver, lu_factor, lu_solve, lu_solve_transpose
+from jaxdea._integrate import LINALG, MAX_GROWTH
+from jaxdea._linalg import growth, linear_solver, lu_factor, lu_solve, lu_solve_transpose
 
 
 def _matrices():
@@ -36,6 +37,27 @@ def test_lu_solves_like_lapack(A):
     xt = lu_solve_transpose(lu, jnp.asarray(b))
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9, atol=0)
     np.testing.assert_allclose(xt, np.linalg.solve(A.T, b), rtol=1e-9, atol=0)
+
+
+def test_unpivoted_factorisation_reports_its_growth():
+    """Without row exchanges a Rosenbrock matrix $1/(h\\gamma) - J$ with a large step can
+    need an elimination that amplifies rounding errors; the unpivoted solver says so
+    (for the adaptive solver to reject the step), and where it accepts it solves like
+    LAPACK."""
+    rng = np.random.default_rng(2)
+    J = rng.standard_normal((7, 7))
+    b = jnp.arange(1.0, 8.0)
+    solve, sound = LINALG["unpivoted"](jnp.asarray(1e3 * np.eye(7) - J))  # a short step
+    assert bool(sound)
+    np.testing.assert_allclose(solve(b), np.linalg.solve(1e3 * np.eye(7) - J, b), rtol=1e-12)
+    A = np.array(1e3 * np.eye(7) - J)
+    A[0, 0] = 1e-12  # a near-zero leading pivot: the multipliers explode
+    assert float(growth(lu_factor(jnp.asarray(A), pivot=False), jnp.asarray(A))) > MAX_GROWTH
+    assert not bool(LINALG["unpivoted"](jnp.asarray(A))[1])
+    A[0, 0] = 0.0
+    assert not bool(LINALG["unpivoted"](jnp.asarray(A))[1])
+    # partial pivoting keeps the growth small on the same matrix
+    assert float(growth(lu_factor(jnp.asarray(A)), jnp.asarray(A))) < 2.0**6
 
 
 def test_linear_solver_derivatives():
