@@ -5,7 +5,7 @@ Prints: compile time apart from run time; time per simulation after compilation;
 error of each against a scipy Radau rtol = 1e-12 reference; scipy's best stiff solver
 (LSODA, BDF, Radau) at the loosest tolerance that is at least as accurate as jaxdea's
 default; diffrax's Kvaerno3 and jaxdea's RODAS4 as a diffrax solver as rows, every row
-timed in the same interleaved rounds; a batch of B parameter sets (every parameter within ±5 %, each from its
+timed in the same interleaved rounds (of back-to-back blocks); a batch of B parameter sets (every parameter within ±5 %, each from its
 own equilibrium, each member its own adaptive loop, split over `--devices` host devices)
 against a scipy loop over the same sets, in alternating rounds; and the ratios.
 
@@ -176,16 +176,20 @@ def main():
             print(f"  {method:6s}: no rtol down to 1e-10 reached jaxdea's accuracy")
 
     # every row timed in the same rounds, so that a change in the machine's speed during
-    # the run falls on all of them alike; the best round of each
+    # the run falls on all of them alike. In a round each row runs back to back for about
+    # 50 ms (a block), so that every row is timed in its steady state, as a fit or a sweep
+    # runs it; the time per run is the best block's mean
+    block = {label: max(1, round(0.05 / timeit(run, 2))) for label, run in rows.items()}
     rounds = {label: [] for label in rows}
     for _ in range(args.rounds):
         for label, run in rows.items():
             t0 = time.perf_counter()
-            run()
-            rounds[label].append(time.perf_counter() - t0)
+            for _ in range(block[label]):
+                run()
+            rounds[label].append((time.perf_counter() - t0) / block[label])
     best = {label: min(v) for label, v in rounds.items()}
-    print(f"\none 10 s run, best of {args.rounds} interleaved rounds (compile = first call minus one run; jaxdea's "
-          "runs return radius and current at 10001 times):")
+    print(f"\none 10 s run, best of {args.rounds} interleaved rounds of ~50 ms blocks per row (compile = first call "
+          "minus one run; jaxdea's runs return radius and current at 10001 times):")
     for label in rows:
         extra = f"compile {compile_s[label]:5.1f} s, " if label in compile_s else " " * 19
         n = f", {steps} steps" if label == default else ""
@@ -239,7 +243,8 @@ def main():
           f"compile {first - t_batch:.1f} s; steps per member median {np.median(steps):.0f}, max {steps.max()}")
     print(f"BATCH: jaxdea {t_batch:.2f} s for {B} = {per * 1e3:.3f} ms per run; scipy {m_sp} rtol={r_sp:g} loop "
           f"{per_sp * 1e3:.1f} ms per run (mean of {nloop} members; max|ΔR| to jaxdea over them "
-          f"{max(errs):.1e} m) -> ratio {per_sp / per:.1f}x (target >= 100x)")
+          f"{max(errs):.1e} m) -> ratio {per_sp / per:.1f}x (target >= 100x); scipy's loop runs on one core, "
+          f"jaxdea's batch on {jax.device_count()} device(s): {per_sp / per / jax.device_count():.1f}x per device")
 
 
 if __name__ == "__main__":

@@ -353,9 +353,13 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_s
         num_rejected=num_rejected,
         **extra,
     )
-    # the solver's code, and the first save index with a non-finite state (-1: none)
-    finite = jnp.all(jnp.isfinite(xs), axis=1)
-    first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
+    # the solver's code, and the first save index with a non-finite state (-1: none).
+    # jaxdea's RODAS4 accepts only finite steps, so after it only the start can be bad
+    if options.method == "rodas4":
+        first_bad = jnp.where(jnp.all(jnp.isfinite(xs[0])), -1, 0)
+    else:
+        finite = jnp.all(jnp.isfinite(xs), axis=1)
+        first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
     return traj, jnp.stack([jnp.asarray(result, jnp.int32), first_bad.astype(jnp.int32)])
 
 
