@@ -38,6 +38,7 @@ from ._control import simulate_closed_loop as simulate_closed_loop
 from ._control import step_metrics as step_metrics
 from ._control import target_charge as target_charge
 from ._errors import JaxdeaError as JaxdeaError  # noqa: E402
+from ._errors import OutputError as OutputError
 from ._errors import OverwriteError as OverwriteError
 from ._errors import ParameterError as ParameterError
 from ._errors import RecordError as RecordError
@@ -130,6 +131,7 @@ __all__ = [
     "monte_carlo",
     "OpenLoop",
     "optimise_timing",
+    "OutputError",
     "OverwriteError",
     "ParameterError",
     "perturbed_tube",

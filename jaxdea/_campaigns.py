@@ -24,7 +24,7 @@ import numpy as np
 
 from ._errors import JaxdeaError, OverwriteError, ParameterError
 from ._inputs import Constant, Ramp, RateLimitedStep
-from ._misc import write_text
+from ._misc import check_output_folder, write_text
 from ._model import Tube
 from ._params import TubeParams, params_to_dict
 from ._records import Record, write_record
@@ -202,7 +202,9 @@ def _output_names(conds: Sequence[Condition], figures: bool = True) -> list[str]
 
 
 def check_outputs(out_dir: str, conds: Sequence[Condition], *, overwrite: bool = False, figures: bool = True) -> None:
-    """Refuse early (before any run) when `out_dir` already holds one of the files."""
+    """Refuse early (before any run) when `out_dir` cannot hold the outputs or already
+    holds one of the files."""
+    check_output_folder(out_dir)
     if overwrite or not os.path.isdir(out_dir):
         return
     existing = [n for n in _output_names(conds, figures) if os.path.exists(os.path.join(out_dir, n))]

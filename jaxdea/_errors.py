@@ -23,3 +23,8 @@ class RecordError(JaxdeaError, ValueError):
 
 class OverwriteError(JaxdeaError, FileExistsError):
     """Refusing to overwrite an existing file without being asked to."""
+
+
+class OutputError(JaxdeaError, OSError):
+    """An output that cannot be written: its folder is missing or not writable, it is a
+    folder, or two outputs of one run share a name."""

@@ -534,7 +534,7 @@ def heartbeat_study(rig: VirtualRig, *, heart: Heart | None = None, windkessel: 
 def plot_heartbeat(path: str, study: dict, *, overwrite: bool = False) -> None:
     """Aortic pressure, voltage and the tube's extra volume over the last two beats for
     each activation, and the optimisation's history."""
-    from ._misc import check_overwrite
+    from ._misc import check_overwrite, save_figure
     from ._plot import _plt
 
     check_overwrite(path, overwrite)
@@ -568,8 +568,7 @@ def plot_heartbeat(path: str, study: dict, *, overwrite: bool = False) -> None:
         axes[3].set_ylabel("heart work saved per J")
         axes[3].set_title("gradient optimisation of the timing (objective: periodic beat)", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, overwrite=overwrite, dpi=110)
 
 
 def save_heartbeat_csv(path: str, study: dict, *, overwrite: bool = False) -> None:

@@ -1397,7 +1397,7 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
 
 def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) -> None:
     """Measured against simulated radius (and current) of one record (cf. Figs. 5b, 6b, 7, 9)."""
-    from ._misc import check_overwrite
+    from ._misc import check_overwrite, save_figure
     from ._plot import _plt
 
     check_overwrite(path, overwrite)
@@ -1420,5 +1420,4 @@ def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) 
     for a in axes[:, 0]:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, overwrite=overwrite, dpi=120)

@@ -1,10 +1,11 @@
 """Small helpers shared by the modules."""
 
 import os
+import tempfile
 
 import jax
 
-from ._errors import OverwriteError
+from ._errors import OutputError, OverwriteError
 
 
 def is_traced(tree) -> bool:
@@ -18,9 +19,90 @@ def check_overwrite(path: str, overwrite: bool) -> None:
         raise OverwriteError(f"{path} exists; refusing to overwrite it (use --force / overwrite=True)")
 
 
-def write_text(path: str, text: str, *, overwrite: bool = False) -> None:
-    """Write a file, refusing to replace an existing one unless `overwrite` (the exclusive
-    open also refuses a file that appeared after the check)."""
+def _temporary_beside(path: str) -> str:
+    """A fresh name in `path`'s folder, with its extension (for writers that read it)."""
+    folder, name = os.path.split(os.path.abspath(path))
+    stem, ext = os.path.splitext(name)
+    fd, tmp = tempfile.mkstemp(prefix=f".{stem}.", suffix=f".partial{ext}", dir=folder)
+    os.close(fd)
+    return tmp
+
+
+def write_atomically(path: str, write, *, overwrite: bool = False) -> None:
+    """Call `write(tmp)` to write a temporary file beside `path`, then give it `path`'s
+    name in one step: a reader never sees a half-written file, and a failure or an
+    interrupt leaves no file behind. Without `overwrite` an existing file is refused, also
+    one that appeared while `write` ran."""
     check_overwrite(path, overwrite)
-    with open(path, "w" if overwrite else "x") as f:
-        f.write(text)
+    tmp = _temporary_beside(path)
+    try:
+        write(tmp)
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)  # fails if path exists
+            except FileExistsError:
+                raise OverwriteError(f"{path} appeared while it was being written; refusing to overwrite it "
+                                     "(use --force / overwrite=True)") from None
+            except OSError:  # a file system without hard links
+                check_overwrite(path, overwrite)
+                os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_text(path: str, text: str, *, overwrite: bool = False) -> None:
+    """Write a text file atomically (`write_atomically`), refusing to replace an existing
+    one unless `overwrite`."""
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    write_atomically(path, write, overwrite=overwrite)
+
+
+def save_figure(fig, path: str, *, overwrite: bool = False, dpi: int = 120) -> None:
+    """Save a Matplotlib figure atomically (`write_atomically`) and close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        write_atomically(path, lambda tmp: fig.savefig(tmp, dpi=dpi), overwrite=overwrite)
+    finally:
+        plt.close(fig)
+
+
+def check_output_folder(out_dir: str) -> None:
+    """Check, before any work, that `out_dir` can hold a run's outputs: a writable folder,
+    or a name whose parent folder exists (it is then created)."""
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise OutputError(f"--out {out_dir} is a file; give a folder (it is created if missing)")
+    parent = os.path.dirname(os.path.abspath(out_dir))
+    if not os.path.isdir(out_dir) and not os.path.isdir(parent):
+        raise OutputError(f"--out {out_dir}: folder {parent} does not exist")
+    folder = out_dir if os.path.isdir(out_dir) else parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"--out {out_dir}: folder {folder} is not writable")
+
+
+def check_outputs(paths, *, overwrite: bool = False) -> None:
+    """Check, before any work, that a command can write every file in `paths`: no two
+    the same, none a folder, each folder existing and writable, none existing unless
+    `overwrite`. Raises `OutputError` (or `OverwriteError`) naming the path."""
+    seen = {}
+    for p in paths:
+        key = os.path.normcase(os.path.abspath(p))
+        if key in seen:
+            raise OutputError(f"{p}: two outputs of this run would have the same name ({seen[key]!r} and {p!r}); "
+                              "rename one of the inputs")
+        seen[key] = p
+        if os.path.isdir(p):
+            raise OutputError(f"{p} is a folder; give a file name")
+        folder = os.path.dirname(os.path.abspath(p))
+        if not os.path.isdir(folder):
+            raise OutputError(f"{p}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise OutputError(f"{p}: folder {folder} is not writable")
+        check_overwrite(p, overwrite)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._misc import check_overwrite
+from ._misc import check_overwrite, save_figure
 
 
 def _plt():
@@ -43,8 +43,7 @@ def plot_record(record, path: str, title: str | None = None, *, overwrite: bool 
     if title:
         axes[0].set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, overwrite=overwrite, dpi=120)
 
 
 def plot_runs(path, runs: dict, title: str, energy: bool = False) -> None:
@@ -72,5 +71,4 @@ def plot_runs(path, runs: dict, title: str, energy: bool = False) -> None:
     for a in axes:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, overwrite=True, dpi=110)

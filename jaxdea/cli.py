@@ -12,6 +12,7 @@ import time
 from . import units
 from ._cache import enable_compilation_cache
 from ._errors import JaxdeaError
+from ._misc import check_output_folder, check_outputs, save_figure
 
 EPILOG_MAIN = """\
 examples:
@@ -80,13 +81,7 @@ def _out_paths(out: str, force: bool, suffixes=(".png",)):
     if ext.lower() != ".csv":
         raise JaxdeaError(f"--out {out!r} must end in .csv (a record); its figure goes next to it")
     paths = [out] + [stem + s for s in suffixes]
-    if not force:
-        existing = [p for p in paths if os.path.exists(p)]
-        if existing:
-            raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        raise JaxdeaError(f"--out {out!r}: folder {parent} does not exist")
+    check_outputs(paths, overwrite=force)
     return paths
 
 
@@ -329,9 +324,15 @@ def cmd_identify(args) -> int:
         raise JaxdeaError(f"--out {args.out!r} must end in .json (a parameter file)")
     stem = args.out[:-5]
     report = stem + "-report.md"
-    for p in (args.out, report):
-        if os.path.exists(p) and not args.force:
-            raise JaxdeaError(f"{p} exists; refusing to overwrite (add --force)")
+    names = {}
+    for p in args.records:
+        name = os.path.splitext(os.path.basename(p))[0]
+        if name in names:
+            raise JaxdeaError(f"records {names[name]} and {p} share the name {name!r}, so their figures "
+                              f"({stem}-{name}.png) would collide; rename one")
+        names[name] = p
+    figures = [f"{stem}-{name}.png" for name in names]
+    check_outputs([args.out, report, *figures], overwrite=args.force)
     records = [read_record(p) for p in args.records]
     stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
     start = Tube(load_params(args.start)) if args.start else None
@@ -375,9 +376,7 @@ def cmd_identify(args) -> int:
             cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
             lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
     figs = []
-    for r in records:
-        name = os.path.splitext(os.path.basename(r.path))[0]
-        png = f"{stem}-{name}.png"
+    for r, png in zip(records, figures):
         plot_fit(tube, r, png, overwrite=args.force)
         figs.append(png)
     lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
@@ -403,9 +402,7 @@ def _json_out(out: str, force: bool):
     if not out.endswith(".json"):
         raise JaxdeaError(f"--out {out!r} must end in .json; the PNG goes next to it")
     paths = [out, out[:-5] + ".png"]
-    existing = [p for p in paths if os.path.exists(p)]
-    if existing and not force:
-        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    check_outputs(paths, overwrite=force)
     return paths
 
 
@@ -449,7 +446,7 @@ def cmd_tune(args) -> int:
         a.legend()
     axes[0].set_title("tuning history (cf. Fig. 12)")
     fig.tight_layout()
-    fig.savefig(png, dpi=120)
+    save_figure(fig, png, overwrite=args.force)
     _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
                      "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
                      "results": {m: {**r.values, "values": r.values, "cost": r.cost,
@@ -470,12 +467,11 @@ def cmd_sweep(args) -> int:
 
     # multi-host (after jax.distributed.initialize()): every process computes, process 0 writes
     lead = jax.process_index() == 0
-    if lead:
-        os.makedirs(args.out, exist_ok=True)
     paths = [os.path.join(args.out, n) for n in ("sweep.json", "fig14.png", "monte_carlo.png")]
-    existing = [p for p in paths if os.path.exists(p)]
-    if lead and existing and not args.force:
-        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    if lead:
+        check_output_folder(args.out)
+        os.makedirs(args.out, exist_ok=True)
+        check_outputs(paths, overwrite=args.force)
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
     _progress(f"Fig. 14 sweep: 7 parameters at ±{args.spread * 100:g} % on {len(jax.devices())} device(s)")
@@ -500,7 +496,7 @@ def cmd_sweep(args) -> int:
     ax.legend()
     fig.tight_layout()
     if lead:
-        fig.savefig(paths[1], dpi=120)
+        save_figure(fig, paths[1], overwrite=args.force)
     plt.close(fig)
     if args.samples:
         _progress(f"Monte Carlo: {args.samples} joint perturbations (seed {args.seed})")
@@ -525,7 +521,7 @@ def cmd_sweep(args) -> int:
         fig.suptitle(f"Monte Carlo, {args.samples} plants within ±{args.spread * 100:g} %")
         fig.tight_layout()
         if lead:
-            fig.savefig(paths[2], dpi=120)
+            save_figure(fig, paths[2], overwrite=args.force)
         plt.close(fig)
     if args.sensitivities:
         result["sensitivities"] = sensitivities(scenario=sc)
@@ -623,9 +619,9 @@ def cmd_heartbeat(args) -> int:
 
     names = ("heartbeat.json", "heartbeat.csv", "heartbeat.png")
     paths = [os.path.join(args.out, n) for n in names]
-    existing = [p for p in paths if os.path.exists(p)]
-    if existing and not args.force:
-        raise JaxdeaError(f"{', '.join(existing)} exist(s); refusing to overwrite (add --force)")
+    check_output_folder(args.out)
+    if os.path.isdir(args.out):
+        check_outputs(paths, overwrite=args.force)
     if args.beats < 2:
         raise JaxdeaError(f"--beats {args.beats} must be >= 2 (the last two beats show whether the run is periodic)")
     if args.steps < 0:
@@ -945,12 +941,16 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     try:
         return args.func(args)
-    except JaxdeaError as e:
+    except (JaxdeaError, ValueError) as e:
         print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:
-        print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
+    except OSError as e:  # permission, missing folder, is-a-directory, disk full...
+        where = f": {e.filename}" if e.filename else ""
+        print(f"jaxdea {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"jaxdea {args.command}: interrupted (no file was left half-written)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -144,3 +144,78 @@ def test_bad_values_are_refused_when_parsed_naming_the_value_and_the_range(args,
     err = capsys.readouterr().err
     assert message in err, err
     assert not list(tmp_path.iterdir())  # refused before any work: nothing written
+
+
+def _setup_outputs(tmp_path):
+    (tmp_path / "afile").write_text("mine")
+    (tmp_path / "folder.json").mkdir()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    rec = jaxdea.Record({"time_s": np.arange(3) * 1e-3, "pressure_Pa": np.full(3, 1.4e4),
+                         "voltage_V": np.zeros(3), "radius_m": np.full(3, 0.0188)})
+    for d in ("a", "b"):
+        jaxdea.write_record(tmp_path / d / "r.csv", rec)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["tune", "--out", "nodir/t.json"], "folder"),
+    (["tune", "--out", "folder.json"], "is a folder"),
+    (["sweep", "--samples", "0", "--out", "afile"], "is a file"),
+    (["heartbeat", "--out", "afile"], "is a file"),
+    (["rig", "theta1", "--quick", "--out", "afile"], "is a file"),
+    (["reproduce", "--quick", "--out", "afile"], "is a file"),
+    (["reproduce", "--quick", "--out", "nodir/run"], "does not exist"),
+    (["identify", "a/r.csv", "b/r.csv", "--stage", "theta1", "--out", "p.json"], "share the name 'r'"),
+    (["identify", "a/r.csv", "--stage", "theta1", "--out", "nodir/p.json"], "does not exist"),
+    (["simulate", "--inputs", "a", "--out", "s.csv"], "Is a directory: a"),
+    (["simulate", "--params", "a", "--out", "s.csv"], "Is a directory: a"),
+])
+def test_output_and_input_paths_are_checked_before_any_work(args, message, capsys, tmp_path, monkeypatch):
+    """A path that cannot be written or read ends the command at once with one line
+    naming it, and nothing is written."""
+    monkeypatch.chdir(tmp_path)
+    _setup_outputs(tmp_path)
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+
+
+def test_writes_are_atomic_and_leave_nothing_on_failure(tmp_path):
+    """A writer that fails halfway leaves neither the file nor a temporary one; a file
+    that appears meanwhile is not overwritten."""
+    from jaxdea._misc import write_atomically, write_text
+
+    def broken(tmp):
+        with open(tmp, "w") as f:
+            f.write("half")
+        raise RuntimeError("disk on fire")
+
+    with pytest.raises(RuntimeError):
+        write_atomically(str(tmp_path / "x.json"), broken)
+    assert not list(tmp_path.iterdir())
+
+    def sneaky(tmp):
+        (tmp_path / "y.json").write_text("someone else's")
+        with open(tmp, "w") as f:
+            f.write("mine")
+
+    with pytest.raises(jaxdea.OverwriteError, match="appeared"):
+        write_atomically(str(tmp_path / "y.json"), sneaky)
+    assert (tmp_path / "y.json").read_text() == "someone else's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["y.json"]
+    write_text(str(tmp_path / "y.json"), "replaced", overwrite=True)
+    assert (tmp_path / "y.json").read_text() == "replaced"
+
+
+def test_an_unfinished_reproduce_folder_is_replaced_without_force(tmp_path):
+    """A reproduce run marks its folder until it has finished: the outputs of a run that
+    failed or was interrupted do not block the rerun, a finished run's do."""
+    from jaxdea._reproduce import INCOMPLETE, check_outputs
+
+    (tmp_path / "report.md").write_text("an earlier run")
+    with pytest.raises(jaxdea.OverwriteError, match="refusing to overwrite"):
+        check_outputs(str(tmp_path), False)
+    (tmp_path / INCOMPLETE).write_text("")
+    check_outputs(str(tmp_path), False)
