@@ -219,3 +219,24 @@ def test_an_unfinished_reproduce_folder_is_replaced_without_force(tmp_path):
         check_outputs(str(tmp_path), False)
     (tmp_path / INCOMPLETE).write_text("")
     check_outputs(str(tmp_path), False)
+
+
+def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "rig"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxdea", "rig", "theta1", "--quick", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and "rig campaigns" not in (line := proc.stderr.readline()):
+        assert line, "the command ended before it started its work"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    assert not [p for p in tmp_path.rglob("*") if ".partial" in p.name]
+    from jaxdea._campaigns import check_outputs, conditions
+
+    check_outputs(str(out), conditions("theta1", quick=True))  # the rerun is not refused
