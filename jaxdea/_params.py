@@ -273,10 +273,14 @@ def load_params(path: str | os.PathLike) -> TubeParams:
     """Read a parameter file (JSON, SI units, SPEC §7)."""
     path = os.fspath(path)
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8-sig") as f:
             data = json.load(f)
     except FileNotFoundError:
         raise RecordError(f"{path}: no such parameter file") from None
+    except IsADirectoryError:
+        raise RecordError(f"{path}: is a folder, not a parameter file") from None
+    except UnicodeDecodeError as e:
+        raise RecordError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise RecordError(f"{path}: line {e.lineno}: not valid JSON ({e.msg})") from None
     if not isinstance(data, dict):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -65,7 +66,11 @@ class Record:
         return name in self.columns
 
 
-def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: int = 1) -> None:
+def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: int = 1, *,
+              trusted=(), warn: bool = False) -> None:
+    """Check a record's columns. The magnitude checks (a radius in cm, a voltage in kV, a
+    pressure in mmHg) skip the columns in `trusted` (their units were given), and with
+    `warn` they warn instead of raising."""
     missing = [c for c in REQUIRED if c not in columns]
     if missing:
         raise RecordError(f"{where}: line {max(first_data_line - 1, 1)}: missing required column(s) "
@@ -84,29 +89,68 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
         i = int(bad[0]) + 1
         raise RecordError(f"{where}: line {first_data_line + i}: time_s = {t[i]!r} does not increase "
                           f"(previous {t[i - 1]!r}); time must be strictly increasing")
+    for problem in _magnitude_problems(columns, where, first_data_line):
+        name, message = problem
+        if name in trusted:
+            continue
+        if warn:
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+        else:
+            raise RecordError(message)
+
+
+def _magnitude_problems(columns, where, first_data_line):
+    """Columns whose values look like another unit than the record's SI one."""
     R = columns["radius_m"]
     i = int(np.argmax(np.abs(R - 0.0145)))
     if not (1e-3 < R[i] < 0.1):
         hint = " (a radius of 1.85 means someone wrote cm)" if 0.1 <= abs(R[i]) < 100 else ""
-        raise RecordError(f"{where}: line {first_data_line + i}: radius_m = {R[i]!r} is not a plausible "
-                          f"radius in metres (expected 0.001–0.1 m){hint}; convert, or read with "
-                          "units={'radius_m': 'cm'}")
+        yield "radius_m", (f"{where}: line {first_data_line + i}: radius_m = {R[i]!r} is not a plausible "
+                           f"radius in metres (expected 0.001–0.1 m){hint}; convert, or read with "
+                           "units={'radius_m': 'cm'}")
     u = columns["voltage_V"]
     vmax = float(np.max(np.abs(u)))
     if 0 < vmax <= 20:
         i = int(np.argmax(np.abs(u)))
-        raise RecordError(f"{where}: line {first_data_line + i}: voltage_V peaks at {u[i]!r} V, which looks "
-                          "like kV (a DEA runs at kilovolts); read with units={'voltage_V': 'kV'}")
+        yield "voltage_V", (f"{where}: line {first_data_line + i}: voltage_V peaks at {u[i]!r} V, which looks "
+                            "like kV (a DEA runs at kilovolts); read with units={'voltage_V': 'kV'}, or "
+                            "units={'voltage_V': 'V'} if it is volts")
     P = columns["pressure_Pa"]
     pmax = float(np.max(np.abs(P)))
     if 0 < pmax <= 500:
         i = int(np.argmax(np.abs(P)))
-        raise RecordError(f"{where}: line {first_data_line + i}: pressure_Pa peaks at {P[i]!r} Pa, which "
-                          "looks like mmHg or kPa; read with units={'pressure_Pa': 'mmHg'}")
+        yield "pressure_Pa", (f"{where}: line {first_data_line + i}: pressure_Pa peaks at {P[i]!r} Pa, which "
+                              "looks like mmHg or kPa; read with units={'pressure_Pa': 'mmHg'}, or "
+                              "units={'pressure_Pa': 'Pa'} if it is pascals")
+
+
+def _read_lines(path: str, encoding: str | None) -> list[str]:
+    """The file's lines: UTF-8 (a leading byte-order mark, as Excel writes, is dropped)
+    unless `encoding` names another; a file that is not in it is refused with the line."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        raise RecordError(f"{path}: no such record") from None
+    except IsADirectoryError:
+        raise RecordError(f"{path}: is a folder, not a record") from None
+    except PermissionError:
+        raise RecordError(f"{path}: not readable (permission denied)") from None
+    try:
+        return data.decode(encoding or "utf-8-sig").splitlines()
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        hint = ("; if it was written as Latin-1/Windows-1252 (e.g. Excel's plain 'CSV'), read it with "
+                "encoding='cp1252' (jaxdea: --encoding cp1252)") if encoding is None else ""
+        raise RecordError(f"{path}: line {line}: byte {data[e.start:e.start + 1]!r} is not "
+                          f"{encoding or 'UTF-8'}{hint}") from None
+    except LookupError:
+        raise RecordError(f"{path}: unknown encoding {encoding!r}") from None
 
 
 def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
-                units: Mapping[str, str] | None = None, rename: Mapping[str, str] | None = None) -> Record:
+                units: Mapping[str, str] | None = None, rename: Mapping[str, str] | None = None,
+                encoding: str | None = None) -> Record:
     """Read and validate a record.
 
     **Arguments:**
@@ -117,19 +161,15 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
       `{"radius_m": "mm", "voltage_V": "kV"}` (values are converted to SI).
     - `rename`: header names of a lab export mapped to the record's, e.g.
       `{"R [mm]": "radius_m", "U [kV]": "voltage_V"}` (applied before `units`).
+    - `encoding`: the file's text encoding; default UTF-8, with or without the byte-order
+      mark Excel writes (`"cp1252"` for Excel's plain CSV on Windows).
 
     Raises `RecordError` naming the file, the line and the problem.
     """
     from . import units as _units
 
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            lines = f.read().splitlines()
-    except FileNotFoundError:
-        raise RecordError(f"{path}: no such record") from None
-    except UnicodeDecodeError as e:
-        raise RecordError(f"{path}: not a text file ({e.reason})") from None
+    lines = _read_lines(path, encoding)
     metadata: dict[str, str] = {}
     header_line = None
     for i, line in enumerate(lines, start=1):
@@ -184,7 +224,7 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
         factor = _units.parse(f"1{unit}", dim)
         columns[name] = columns[name] * factor
     first = rows[0][0] if rows else header_line + 1
-    _validate(columns, path, first)
+    _validate(columns, path, first, trusted=set(units or ()))
     return Record(columns=columns, metadata=metadata, path=path)
 
 
@@ -196,7 +236,7 @@ def write_record(path: str | os.PathLike, record: Record, *, overwrite: bool = F
     """Write a record in the SPEC §7 format (full float precision: reading it back
     gives the same numbers). Refuses to replace an existing file unless `overwrite`."""
     path = os.fspath(path)
-    _validate(record.columns, path)
+    _validate(record.columns, path, warn=True)  # never discard a finished run
     meta = {"jaxdea-record": "1", **record.metadata}
     out = [f"# {k}: {v}" for k, v in meta.items()]
     names = list(record.columns)

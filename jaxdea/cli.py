@@ -104,7 +104,7 @@ def cmd_simulate(args) -> int:
     params = load_params(args.params) if args.params is not None else TubeParams()
     tube = Tube(params)
     if args.inputs:
-        rec = read_record(args.inputs)
+        rec = read_record(args.inputs, encoding=args.encoding)
         ts = np.asarray(rec.time)
         pressure = PiecewiseLinear(ts, rec.pressure)
         voltage = PiecewiseLinear(ts, rec.voltage)
@@ -333,7 +333,7 @@ def cmd_identify(args) -> int:
         names[name] = p
     figures = [f"{stem}-{name}.png" for name in names]
     check_outputs([args.out, report, *figures], overwrite=args.force)
-    records = [read_record(p) for p in args.records]
+    records = [read_record(p, encoding=args.encoding) for p in args.records]
     stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
     start = Tube(load_params(args.start)) if args.start else None
     fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
@@ -707,6 +707,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
+    p.add_argument("--encoding", default=None, metavar="NAME",
+                   help="the record's text encoding (default UTF-8, with or without a byte-order mark; "
+                        "cp1252 for Excel's plain CSV)")
     p.add_argument("--method", default="rodas4",
                    help="ODE solver: rodas4 (default, jaxdea's adaptive Rosenbrock) or diffrax's kvaerno3/4/5")
     p.add_argument("--rtol", type=_number(minimum=0.0, strict=True), default=None,
@@ -859,6 +862,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("records", nargs="+", metavar="RECORD")
+    p.add_argument("--encoding", default=None, metavar="NAME",
+                   help="the records' text encoding (default UTF-8, with or without a byte-order mark; "
+                        "cp1252 for Excel's plain CSV)")
     p.add_argument("--out", required=True, metavar="PARAMS.json")
     p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all")
     p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")

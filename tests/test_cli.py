@@ -167,8 +167,8 @@ def _setup_outputs(tmp_path):
     (["reproduce", "--quick", "--out", "nodir/run"], "does not exist"),
     (["identify", "a/r.csv", "b/r.csv", "--stage", "theta1", "--out", "p.json"], "share the name 'r'"),
     (["identify", "a/r.csv", "--stage", "theta1", "--out", "nodir/p.json"], "does not exist"),
-    (["simulate", "--inputs", "a", "--out", "s.csv"], "Is a directory: a"),
-    (["simulate", "--params", "a", "--out", "s.csv"], "Is a directory: a"),
+    (["simulate", "--inputs", "a", "--out", "s.csv"], "a: is a folder, not a record"),
+    (["simulate", "--params", "a", "--out", "s.csv"], "a: is a folder, not a parameter file"),
 ])
 def test_output_and_input_paths_are_checked_before_any_work(args, message, capsys, tmp_path, monkeypatch):
     """A path that cannot be written or read ends the command at once with one line

@@ -96,3 +96,35 @@ def test_lab_export_with_own_header_names(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(RecordError, match="no such record"):
         jaxdea.read_record(tmp_path / "nope.csv")
+
+
+def test_excel_encodings(tmp_path):
+    """Excel's "CSV UTF-8" starts with a byte-order mark: read as if it had none. Its plain
+    "CSV" on Windows is cp1252: refused at the first foreign byte with the line and the
+    encoding to give, then read with it."""
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + GOOD.encode())
+    rec = jaxdea.read_record(bom)
+    assert rec.metadata["campaign"] == "theta2-step"
+    np.testing.assert_array_equal(rec.voltage, [0.0, 250.0, 500.0])
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes(GOOD.replace("# sample_rate_hz: 1000", "# operator: J. M\u00fcller").encode("cp1252"))
+    with pytest.raises(RecordError, match=r"latin.csv: line 3: byte b'\\xfc' is not UTF-8.*encoding='cp1252'"):
+        jaxdea.read_record(latin)
+    assert jaxdea.read_record(latin, encoding="cp1252").metadata["operator"] == "J. M\u00fcller"
+    with pytest.raises(RecordError, match="is a folder"):
+        jaxdea.read_record(tmp_path)
+
+
+def test_magnitude_checks_yield_to_given_units_and_never_discard_a_written_run(tmp_path):
+    """A genuine 15 V record reads once its units are named; writing it only warns."""
+    low = GOOD.replace("250.0", "7.5").replace("500.0", "15.0")
+    p = write(tmp_path, low, "low.csv")
+    with pytest.raises(RecordError, match="looks like kV"):
+        jaxdea.read_record(p)
+    rec = jaxdea.read_record(p, units={"voltage_V": "V"})
+    np.testing.assert_array_equal(rec.voltage, [0.0, 7.5, 15.0])
+    with pytest.warns(RuntimeWarning, match="looks like kV"):
+        jaxdea.write_record(tmp_path / "out.csv", rec)
+    np.testing.assert_array_equal(jaxdea.read_record(tmp_path / "out.csv", units={"voltage_V": "V"}).voltage,
+                                  rec.voltage)
