@@ -945,6 +945,20 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     enable_compilation_cache()
+    default_hook = sys.unraisablehook
+
+    def redeliver_interrupt(unraisable):
+        # a Ctrl-C that arrives while a library callback runs (JAX's garbage-collection
+        # hook) is swallowed there and printed; deliver it again to the command instead
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            import _thread
+            import threading
+
+            threading.Timer(0.01, _thread.interrupt_main).start()  # once this hook has returned
+            return
+        default_hook(unraisable)
+
+    sys.unraisablehook = redeliver_interrupt
     try:
         return args.func(args)
     except (JaxdeaError, ValueError) as e:
@@ -956,7 +970,15 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"jaxdea {args.command}: interrupted (no file was left half-written)", file=sys.stderr)
+        if argv is None:
+            # the program itself: leave at once, without waiting for (or tearing down under)
+            # the compilations that the interrupt left running in XLA's threads
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
+    finally:
+        sys.unraisablehook = default_hook
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -221,7 +221,10 @@ def test_an_unfinished_reproduce_folder_is_replaced_without_force(tmp_path):
     check_outputs(str(tmp_path), False)
 
 
-def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path):
+@pytest.mark.parametrize("delay", [0.2, 1.0, 3.0])
+def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path, delay):
+    """Ctrl-C at several points of a run (compiling, running): one line, exit 130, no
+    partial file, and the rerun is not refused."""
     import signal
     import time
 
@@ -231,7 +234,7 @@ def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path):
     deadline = time.time() + 60
     while time.time() < deadline and "rig campaigns" not in (line := proc.stderr.readline()):
         assert line, "the command ended before it started its work"
-    time.sleep(1.0)
+    time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
