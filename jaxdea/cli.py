@@ -313,6 +313,10 @@ def _orders(text):
     return orders
 
 
+# an rms residual (in units of the sensors' noise) above this is far from the noise floor
+FAR_FROM_NOISE = 3.0
+
+
 def cmd_identify(args) -> int:
     from ._identify import identify, information_criteria, plot_fit, validation_rmse
     from ._misc import write_text
@@ -368,6 +372,11 @@ def cmd_identify(args) -> int:
         s = f.summary()
         lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
                      f"{', '.join(f.unidentifiable) or '-'} |")
+    far = [f"{f.stage} ({f.summary()['rms_weighted_residual']:.3g} σ)" for f in fits
+           if f.summary()["rms_weighted_residual"] > FAR_FROM_NOISE]
+    if far:
+        lines += ["", f"**Far from the noise floor:** {', '.join(far)}. The model, the sensors' noise levels or "
+                  "the other stages' parameters are wrong there, and those standard errors are not to be trusted."]
     lines += ["", "Relative standard errors (last stage, Gauss–Newton at the sensors' noise):", ""]
     lines += [f"- {k}: {v:.3g}" for k, v in last.summary()["relative_std_error"].items()]
     if rows:
@@ -382,8 +391,13 @@ def cmd_identify(args) -> int:
     lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
     write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
     for f in fits:
-        print(f"{f.stage}: loss {f.loss:.6g}, {f.iterations} iterations, {f.seconds:.1f} s"
+        rms = f.summary()["rms_weighted_residual"]
+        print(f"{f.stage}: loss {f.loss:.6g}, rms residual {rms:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
               + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else ""))
+        if rms > FAR_FROM_NOISE:
+            print(f"warning: {f.stage} ends {rms:.3g} σ from the noise floor (rms residual in units of the "
+                  "sensors' noise): the model, the sensors' noise levels or the other stages' parameters are "
+                  "wrong, and its standard errors are not to be trusted", file=sys.stderr)
     for row in rows:
         print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
     print(f"wrote {args.out}, {report} and {len(figs)} figures")

@@ -331,7 +331,7 @@ def test_standard_errors_leave_the_prior_out():
     assert data_only[0] > 30 * with_prior[0]  # the trade with b, which the data cannot resolve
 
 
-def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_path):
+def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_path, capsys):
     path = tmp_path / "theta2-5kV.csv"
     jaxdea.write_record(path, records["theta2"])
     start = tmp_path / "start.json"
@@ -346,6 +346,13 @@ def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_
     before = out.read_text()
     assert main(args) == 2 and out.read_text() == before  # refuses to overwrite without --force
     assert main(args[:-2] + ["--orders", "1,x", "--out", str(tmp_path / "other.json")]) == 2
+    assert "warning" not in capsys.readouterr().err  # the fit reached the noise floor
+    # a permittivity 10 % off, which the rho stage does not fit: far from the noise floor, said so
+    jaxdea.save_params(start, with_params(rho_s=1.2, eps_r=1.1).params, overwrite=True)
+    wrong = tmp_path / "wrong.json"
+    assert main(args[:-1] + [str(wrong)]) == 0
+    assert "warning: rho ends" in capsys.readouterr().err
+    assert "Far from the noise floor" in (tmp_path / "wrong-report.md").read_text()
 
 
 def test_static_start_solves_the_force_balance_for_the_yeoh_constants():
