@@ -87,8 +87,8 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise RecordError(f"{where}: line {first_data_line + i}: time_s = {t[i]!r} does not increase "
-                          f"(previous {t[i - 1]!r}); time must be strictly increasing")
+        raise RecordError(f"{where}: line {first_data_line + i}: time_s = {float(t[i])!r} does not increase "
+                          f"(previous {float(t[i - 1])!r}); time must be strictly increasing")
     for problem in _magnitude_problems(columns, where, first_data_line):
         name, message = problem
         if name in trusted:
@@ -105,21 +105,21 @@ def _magnitude_problems(columns, where, first_data_line):
     i = int(np.argmax(np.abs(R - 0.0145)))
     if not (1e-3 < R[i] < 0.1):
         hint = " (a radius of 1.85 means someone wrote cm)" if 0.1 <= abs(R[i]) < 100 else ""
-        yield "radius_m", (f"{where}: line {first_data_line + i}: radius_m = {R[i]!r} is not a plausible "
+        yield "radius_m", (f"{where}: line {first_data_line + i}: radius_m = {float(R[i])!r} is not a plausible "
                            f"radius in metres (expected 0.001–0.1 m){hint}; convert, or read with "
                            "units={'radius_m': 'cm'}")
     u = columns["voltage_V"]
     vmax = float(np.max(np.abs(u)))
     if 0 < vmax <= 20:
         i = int(np.argmax(np.abs(u)))
-        yield "voltage_V", (f"{where}: line {first_data_line + i}: voltage_V peaks at {u[i]!r} V, which looks "
+        yield "voltage_V", (f"{where}: line {first_data_line + i}: voltage_V peaks at {float(u[i])!r} V, which looks "
                             "like kV (a DEA runs at kilovolts); read with units={'voltage_V': 'kV'}, or "
                             "units={'voltage_V': 'V'} if it is volts")
     P = columns["pressure_Pa"]
     pmax = float(np.max(np.abs(P)))
     if 0 < pmax <= 500:
         i = int(np.argmax(np.abs(P)))
-        yield "pressure_Pa", (f"{where}: line {first_data_line + i}: pressure_Pa peaks at {P[i]!r} Pa, which "
+        yield "pressure_Pa", (f"{where}: line {first_data_line + i}: pressure_Pa peaks at {float(P[i])!r} Pa, which "
                               "looks like mmHg or kPa; read with units={'pressure_Pa': 'mmHg'}, or "
                               "units={'pressure_Pa': 'Pa'} if it is pascals")
 

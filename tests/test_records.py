@@ -64,7 +64,7 @@ def test_malformed_records_name_file_line_problem(tmp_path, text, match):
     p = write(tmp_path, text, "bad.csv")
     with pytest.raises(RecordError, match=match) as e:
         jaxdea.read_record(p)
-    assert str(p) in str(e.value)
+    assert str(p) in str(e.value) and "np.float64" not in str(e.value) and "\n" not in str(e.value)
 
 
 def test_lab_export_variants(tmp_path):
