@@ -761,7 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("campaign", choices=["theta1", "theta2", "validation", "all"])
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the records (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (and of --spread)")
-    p.add_argument("--tube", metavar="FILE", help="true parameters (JSON, SPEC §7); default Table 1")
+    p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
+                   help="the true tube's parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--spread", type=_percent, default=0.0,
                    help="draw every true parameter within ± this fraction from --seed (e.g. 10%%)")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors")
@@ -858,7 +859,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fall", type=_nonnegative("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
     p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
     p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
-    p.add_argument("--tube", metavar="FILE", help="the tube's parameters (JSON); default Table 1")
+    p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
+                   help="the tube's parameter file (JSON); default Table 1")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--force", action="store_true", help="overwrite earlier heartbeat outputs in DIR")
     p.set_defaults(func=cmd_heartbeat)
@@ -882,8 +884,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="PARAMS.json")
     p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all")
     p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")
-    p.add_argument("--start", metavar="FILE", help="starting parameters (default: Table 1 scaled by 1.2/0.8)")
-    p.add_argument("--max-steps", type=_number(minimum=1, integer=True), default=60)
+    p.add_argument("--params", "--start", dest="start", metavar="FILE",
+                   help="the starting parameter file (default: Table 1 scaled by 1.2/0.8)")
+    p.add_argument("--max-steps", "--steps", dest="max_steps", type=_number(minimum=1, integer=True), default=60,
+                   help="the most optimiser iterations per stage (default 60)")
     p.add_argument("--fix", action="append", default=[], metavar="NAME",
                    help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
                    "paper's experiments)")
@@ -927,7 +931,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs",
                    help="gradient method: L-BFGS with a line search (default) or optax Adam")
-    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=60, help="iterations (Nelder-Mead: at most 4x as many evaluations)")
+    p.add_argument("--steps", "--max-steps", dest="steps", type=_number(minimum=1, integer=True), default=60,
+                   help="iterations (Nelder-Mead: at most 4x as many evaluations)")
     p.add_argument("--out", required=True, metavar="TUNED.json")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_tune)
