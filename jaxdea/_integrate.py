@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from ._linalg import growth, linear_solver, lu_factor
+from ._linalg import growth, linear_solver, lu_factor, select_factors, with_no_swaps
 
 
 class Tableau(NamedTuple):
@@ -98,7 +98,7 @@ def _lapack_solver(A):
     return lambda b: jsl.lu_solve(lu, b), jnp.asarray(True)
 
 
-def _unrolled_solver(A):
+def _pivoted_solver(A):
     return linear_solver(A), jnp.asarray(True)
 
 
@@ -114,7 +114,19 @@ def _unpivoted_solver(A):
     return linear_solver(A, lu=lu), jnp.isfinite(rho) & (rho <= MAX_GROWTH)
 
 
-LINALG = {"unrolled": _unrolled_solver, "lapack": _lapack_solver, "unpivoted": _unpivoted_solver}
+def _checked_solver(A):
+    """Unpivoted, and pivoted instead where the growth check fails (a `lax.cond`: the
+    pivoted factorisation runs only then; under `vmap` with a batched matrix both run)."""
+    A0 = jax.lax.stop_gradient(A)
+    lu = lu_factor(A0, pivot=False)
+    rho = growth(lu, A0)
+    sound = jnp.isfinite(rho) & (rho <= MAX_GROWTH)
+    lu = select_factors(sound, with_no_swaps(lu), lambda: lu_factor(A0, pivot=True))
+    return linear_solver(A, lu=lu), jnp.asarray(True)
+
+
+LINALG = {"unrolled": _checked_solver, "pivoted": _pivoted_solver, "unpivoted": _unpivoted_solver,
+          "lapack": _lapack_solver}
 
 
 def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian: bool = False,
@@ -123,13 +135,15 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
     stage increments $K_i$ (for an embedded error estimate or dense output), and
     whether the step's linear algebra was sound.
 
-    `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU with partial
-    pivoting, no LAPACK call, so that a loop of steps compiles to one XLA:CPU kernel —
-    the fast choice for runs. Forward derivatives (`jvp`, `jacfwd`: the identification's
-    Jacobians) go through it too. `"unpivoted"`: the same without row exchanges, whose
-    selects are a quarter of a step's work; the step reports itself unsound when the
-    elimination's growth (`jaxdea._linalg.growth`) exceeds `MAX_GROWTH`, for an adaptive
-    solver to reject it (a shorter step makes $1/(h\\gamma) - J$ diagonally dominant).
+    `linalg="unrolled"` (default): `jaxdea._linalg`'s written-out LU, no LAPACK call, so
+    that a loop of steps compiles to one XLA:CPU kernel — the fast choice for runs. It
+    factorises without row exchanges, whose selects would be a quarter of a step's work,
+    and falls back to partial pivoting where the elimination's growth
+    (`jaxdea._linalg.growth`) exceeds `MAX_GROWTH`. Forward derivatives (`jvp`,
+    `jacfwd`: the identification's Jacobians) go through it too. `"pivoted"`: partial
+    pivoting always. `"unpivoted"`: no row exchanges and no fallback; the step reports
+    itself unsound instead, for an adaptive solver to reject it (a shorter step makes
+    $1/(h\\gamma) - J$ diagonally dominant).
     `"lapack"`: `jax.scipy.linalg`'s LU, whose *reverse-mode* derivatives compile
     several times faster in long loops (a heartbeat differentiated by `grad`), where
     compilation rather than the run dominates.

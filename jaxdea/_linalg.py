@@ -62,6 +62,27 @@ def lu_factor(A, pivot: bool = True) -> LU:
     return LU(a, inv_diag, swaps)
 
 
+def with_no_swaps(lu: LU) -> LU:
+    """An unpivoted factorisation in the layout of a pivoted one (every swap not taken),
+    so that the two can be the branches of one `lax.cond`."""
+    n = len(lu.inv_diag)
+    no = jnp.zeros((), bool)
+    return LU(lu.a, lu.inv_diag, [(k, i, no) for k in range(n) for i in range(k + 1, n)])
+
+
+def select_factors(use_first, first: LU, second) -> LU:
+    """`first` where `use_first`, else the factors `second()` computes: a `lax.cond`, so
+    that `second` runs only when needed. Both have the layout of a pivoted factorisation
+    (the same swaps, taken or not)."""
+    swaps = [(k, i) for k, i, _ in first.swaps]
+
+    def leaves(lu):
+        return lu.a, lu.inv_diag, [take for _, _, take in lu.swaps]
+
+    a, inv_diag, takes = jax.lax.cond(use_first, lambda: leaves(first), lambda: leaves(second()))
+    return LU(a, inv_diag, [(k, i, take) for (k, i), take in zip(swaps, takes)])
+
+
 def lu_solve(lu: LU, b):
     """Solve $A x = b$ for a vector `b` of shape `(n,)` with the factors of `lu_factor`."""
     n = len(lu.inv_diag)

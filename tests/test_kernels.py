@@ -39,6 +39,16 @@ def test_lu_solves_like_lapack(A):
     np.testing.assert_allclose(xt, np.linalg.solve(A.T, b), rtol=1e-9, atol=0)
 
 
+@pytest.mark.parametrize("A", list(_matrices()))
+def test_default_solver_falls_back_to_pivoting_where_needed(A):
+    """`"unrolled"` (the fixed steps' default) factorises without row exchanges and
+    pivots where that would be unsound (a zero or tiny leading pivot): LAPACK's answer
+    either way, inside a jitted function (the fallback is a `lax.cond`)."""
+    b = np.arange(1.0, A.shape[0] + 1)
+    x = jax.jit(lambda A, b: LINALG["unrolled"](A)[0](b))(jnp.asarray(A), jnp.asarray(b))
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9, atol=0)
+
+
 def test_unpivoted_factorisation_reports_its_growth():
     """Without row exchanges a Rosenbrock matrix $1/(h\\gamma) - J$ with a large step can
     need an elimination that amplifies rounding errors; the unpivoted solver says so
