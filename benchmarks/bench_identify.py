@@ -143,7 +143,7 @@ def main():
         t_sp_reach = next((tt for tt, l in hist if l <= target), t_sp)
         print(f"{jac} Jacobian: {t_:.1f} s{'' if 'warm' in jac else ' incl. compilation'}, loss {f_.loss:.3e}, eps_r {e_[-1]:+.2e}; "
               f"time to reach loss {target:.3e}: jaxdea {t_:.1f} s (whole fit), scipy {t_sp_reach:.1f} s -> "
-              f"RATIO {t_sp_reach / t_:.2f}x (target >= 20x)")
+              f"RATIO {t_sp_reach / t_:.2f}x (target >= 50x)")
 
 
 if __name__ == "__main__":
