@@ -229,8 +229,11 @@ def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path, delay):
     import time
 
     out = tmp_path / "rig"
+    # a test worker may ignore SIGINT, and a child inherits that (Python then leaves
+    # Ctrl-C ignored): restore the default, as in a terminal
     proc = subprocess.Popen([sys.executable, "-m", "jaxdea", "rig", "theta1", "--quick", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and "rig campaigns" not in (line := proc.stderr.readline()):
         assert line, "the command ended before it started its work"
