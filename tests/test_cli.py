@@ -230,10 +230,11 @@ def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path, delay):
 
     out = tmp_path / "rig"
     # a test worker may ignore SIGINT, and a child inherits that (Python then leaves
-    # Ctrl-C ignored): restore the default, as in a terminal
-    proc = subprocess.Popen([sys.executable, "-m", "jaxdea", "rig", "theta1", "--quick", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Ctrl-C ignored): the child restores Python's own handler first, as in a terminal
+    launch = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+              "sys.argv = ['jaxdea'] + sys.argv[1:]; runpy.run_module('jaxdea', run_name='__main__')")
+    proc = subprocess.Popen([sys.executable, "-c", launch, "rig", "theta1", "--quick", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and "rig campaigns" not in (line := proc.stderr.readline()):
         assert line, "the command ended before it started its work"
