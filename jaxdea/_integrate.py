@@ -107,20 +107,23 @@ def _pivoted_solver(A):
 MAX_GROWTH = 1e6
 
 
-def _unpivoted_solver(A):
-    A0 = jax.lax.stop_gradient(A)
+def _unpivoted_factors(A0):
+    """The factors of `A0` without row exchanges, and whether their growth is sound."""
     lu = lu_factor(A0, pivot=False)
     rho = growth(lu, A0)
-    return linear_solver(A, lu=lu), jnp.isfinite(rho) & (rho <= MAX_GROWTH)
+    return lu, jnp.isfinite(rho) & (rho <= MAX_GROWTH)
+
+
+def _unpivoted_solver(A):
+    lu, sound = _unpivoted_factors(jax.lax.stop_gradient(A))
+    return linear_solver(A, lu=lu), sound
 
 
 def _checked_solver(A):
     """Unpivoted, and pivoted instead where the growth check fails (a `lax.cond`: the
     pivoted factorisation runs only then; under `vmap` with a batched matrix both run)."""
     A0 = jax.lax.stop_gradient(A)
-    lu = lu_factor(A0, pivot=False)
-    rho = growth(lu, A0)
-    sound = jnp.isfinite(rho) & (rho <= MAX_GROWTH)
+    lu, sound = _unpivoted_factors(A0)
     lu = select_factors(sound, with_no_swaps(lu), lambda: lu_factor(A0, pivot=True))
     return linear_solver(A, lu=lu), jnp.asarray(True)
 

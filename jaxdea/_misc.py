@@ -82,9 +82,7 @@ def check_output_folder(out_dir: str) -> None:
     parent = os.path.dirname(os.path.abspath(out_dir))
     if not os.path.isdir(out_dir) and not os.path.isdir(parent):
         raise OutputError(f"--out {out_dir}: folder {parent} does not exist")
-    folder = out_dir if os.path.isdir(out_dir) else parent
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputError(f"--out {out_dir}: folder {folder} is not writable")
+    _check_writable(out_dir if os.path.isdir(out_dir) else parent, f"--out {out_dir}")
 
 
 def check_outputs(paths, *, overwrite: bool = False) -> None:
@@ -103,6 +101,10 @@ def check_outputs(paths, *, overwrite: bool = False) -> None:
         folder = os.path.dirname(os.path.abspath(p))
         if not os.path.isdir(folder):
             raise OutputError(f"{p}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise OutputError(f"{p}: folder {folder} is not writable")
+        _check_writable(folder, p)
         check_overwrite(p, overwrite)
+
+
+def _check_writable(folder: str, what: str) -> None:
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{what}: folder {folder} is not writable")

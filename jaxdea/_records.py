@@ -89,8 +89,7 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
         i = int(bad[0]) + 1
         raise RecordError(f"{where}: line {first_data_line + i}: time_s = {float(t[i])!r} does not increase "
                           f"(previous {float(t[i - 1])!r}); time must be strictly increasing")
-    for problem in _magnitude_problems(columns, where, first_data_line):
-        name, message = problem
+    for name, message in _magnitude_problems(columns, where, first_data_line):
         if name in trusted:
             continue
         if warn:

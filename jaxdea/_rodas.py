@@ -126,7 +126,7 @@ def rodas_solve(
     span = t1 - t0
     fixed = dt is not None
     # adaptive steps factorise without row exchanges and reject a step whose elimination
-    # grew too much; fixed steps cannot be rejected, so they pivot
+    # grew too much; fixed steps cannot be rejected, so they fall back to pivoting
     linalg = "unrolled" if fixed else "unpivoted"
     if fixed:
         h_start = jnp.asarray(dt, dtype)

@@ -374,5 +374,3 @@ def _failure_message(options, code=None) -> str:
 
 
 _FAILURES = {**_RODAS_MESSAGES, 3: "the diffrax solver reported a failure"}
-
-

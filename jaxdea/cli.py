@@ -372,8 +372,8 @@ def cmd_identify(args) -> int:
         s = f.summary()
         lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
                      f"{', '.join(f.unidentifiable) or '-'} |")
-    far = [f"{f.stage} ({f.summary()['rms_weighted_residual']:.3g} σ)" for f in fits
-           if f.summary()["rms_weighted_residual"] > FAR_FROM_NOISE]
+    rms = [f.summary()["rms_weighted_residual"] for f in fits]
+    far = [f"{f.stage} ({r:.3g} σ)" for f, r in zip(fits, rms) if r > FAR_FROM_NOISE]
     if far:
         lines += ["", f"**Far from the noise floor:** {', '.join(far)}. The model, the sensors' noise levels or "
                   "the other stages' parameters are wrong there, and those standard errors are not to be trusted."]
@@ -390,12 +390,11 @@ def cmd_identify(args) -> int:
         figs.append(png)
     lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
     write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
-    for f in fits:
-        rms = f.summary()["rms_weighted_residual"]
-        print(f"{f.stage}: loss {f.loss:.6g}, rms residual {rms:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
+    for f, r in zip(fits, rms):
+        print(f"{f.stage}: loss {f.loss:.6g}, rms residual {r:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
               + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else ""))
-        if rms > FAR_FROM_NOISE:
-            print(f"warning: {f.stage} ends {rms:.3g} σ from the noise floor (rms residual in units of the "
+        if r > FAR_FROM_NOISE:
+            print(f"warning: {f.stage} ends {r:.3g} σ from the noise floor (rms residual in units of the "
                   "sensors' noise): the model, the sensors' noise levels or the other stages' parameters are "
                   "wrong, and its standard errors are not to be trusted", file=sys.stderr)
     for row in rows:
@@ -484,8 +483,9 @@ def cmd_sweep(args) -> int:
     paths = [os.path.join(args.out, n) for n in ("sweep.json", "fig14.png", "monte_carlo.png")]
     if lead:
         check_output_folder(args.out)
+        if os.path.isdir(args.out):
+            check_outputs(paths, overwrite=args.force)
         os.makedirs(args.out, exist_ok=True)
-        check_outputs(paths, overwrite=args.force)
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
     _progress(f"Fig. 14 sweep: 7 parameters at ±{args.spread * 100:g} % on {len(jax.devices())} device(s)")
