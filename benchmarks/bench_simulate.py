@@ -31,7 +31,7 @@ import diffrax  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from numpy_model import elements  # noqa: E402
+from numpy_model import elements, vector_field  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import jaxdea  # noqa: E402
@@ -45,24 +45,12 @@ TS = np.linspace(0.0, 10.0, 10001)
 def numpy_rhs(params, geometry):
     """The same vector field in plain NumPy, closed forms (5), (17), (19): scipy's best case.
     `f(t, x)` applies STEP; `f(t, x, u)` a held voltage `u` instead."""
-    el = elements(params, geometry)
-    k, eta = np.asarray(params.k, float), np.asarray(params.eta, float)
-    eta0, m = float(params.eta0), float(geometry.m)
-    n = k.size
+    field = vector_field(params, geometry)
 
     def f(t, x, u=None):
-        r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
-        dHmr, C, dC, Rs, Re, S = el(r)
-        v = Q / C
         if u is None:
             u = min(max(t / 0.02, 0.0), 1.0) * 5e3  # STEP, in plain Python
-        vel = mom / m
-        out = np.empty_like(x)
-        out[0] = vel
-        out[1] = -(dHmr - 0.5 * v * v * dC) - eta0 * vel - np.sum(k * d) + S * P
-        out[2:2 + n] = vel - k / eta * d
-        out[-1] = -v / Re + u / Rs
-        return out
+        return field(x, P, u)
 
     return f
 

@@ -22,8 +22,16 @@ from scipy.integrate import solve_ivp
 
 import jaxdea
 from jaxdea._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
-from jaxdea._tuning import (SWEEP_PARAMS, SWEEP_RTOL, Scenario, _scale_params, _scaled_member, _sharded_vmap,
-                            batch_mode, monte_carlo)
+from jaxdea._tuning import (
+    SWEEP_PARAMS,
+    SWEEP_RTOL,
+    Scenario,
+    _scale_params,
+    _scaled_member,
+    _sharded_vmap,
+    batch_mode,
+    monte_carlo,
+)
 
 
 def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):
