@@ -35,6 +35,7 @@ from ._model import Tube
 from ._params import TubeParams, abc_to_yeoh, yeoh_to_abc
 from ._records import Record
 from ._statics import equilibrium
+from .units import MMHG
 
 STAGES = ("theta1", "theta2", "rho", "joint")
 STAGE_PARAMS = {
@@ -75,6 +76,9 @@ class Experiment(eqx.Module):
     # `pressure_info @ δ` of a fitted correction δ [Pa] to the coefficients)
     pressure_basis: jax.Array | None = None
     pressure_info: jax.Array | None = None
+    # a decimated record: how many of the record's samples each row averages; its residuals
+    # are weighted by √samples (the mean's noise is σ/√samples)
+    samples: jax.Array | None = None
 
 
 P_ATM = 101_325.0  # [Pa], as the rig's default
@@ -166,10 +170,37 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
     return scipy.signal.savgol_filter(P, n, 2, mode="interp"), None, None
 
 
+def noisy_signal(x) -> bool:
+    """Whether samples carry white noise above their printed precision: the noise's σ
+    from second differences against 1e-9 of the signal's size."""
+    x = np.asarray(x, float)
+    if x.size < 8:
+        return False
+    white = float(np.std(np.diff(x, 2))) / np.sqrt(6.0)
+    return white > 1e-9 * float(np.max(np.abs(x)))
+
+
+RAMP_FIT_RATE = 100.0  # [Hz]: a Θ1 ramp sampled faster is fitted as block means at this rate
+
+
+def block_means(record: Record, m: int) -> Record:
+    """`record` with every column averaged over consecutive blocks of `m` samples (a
+    last, shorter block is dropped), with `averaged_samples: m` in its metadata."""
+    n = (len(record.time) // m) * m
+    cols = {k: np.asarray(v, float)[:n].reshape(-1, m).mean(axis=1) for k, v in record.columns.items()}
+    return dataclasses.replace(record, columns=cols, metadata={**record.metadata, "averaged_samples": str(m)})
+
+
 def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure: str = "auto",
-                           geometry=None) -> Experiment:
+                           geometry=None, ramp_rate: float | None = RAMP_FIT_RATE) -> Experiment:
     """Turn a record into an `Experiment`. The current (when present) is used over
     `rho_window` seconds from the first sample where the voltage is on.
+
+    A Θ1 ramp (`campaign: theta1...`, u = 0 throughout) sampled faster than `ramp_rate`
+    is fitted as `block_means` at about that rate: on a quasi-static ramp the radius is
+    smooth over a block (its curvature changes a block's mean by ~R'' h²/24), so the
+    means carry the samples' information at a tenth of the replay's steps. Each mean's
+    residual is weighted by √m (None: every sample).
 
     `pressure`: `"measured"` drives the replay with the pressure sensor's samples;
     `"syringe"` with `syringe_pressure` (the gas law of the blocked syringe fitted to
@@ -178,7 +209,9 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     rig, so no sensor noise enters the model as an input; `"smoothed"` with
     `smoothed_pressure` (slow prescribed ramps); `"auto"` (default) chooses `"gas-law"`
     for records whose metadata say `syringe: blocked`, `"smoothed"` for Θ1 ramps
-    (`campaign: theta1...`) and `"measured"` otherwise.
+    (`campaign: theta1...`) and for other prescribed pressures whose samples are noisy
+    (`noisy_signal`: a sensor's noise as the replay's input would drive the simulated
+    radius), and `"measured"` otherwise.
 
     Why `"gas-law"`: `"syringe"` evaluates the law at the measured radius, so the laser's
     noise comes back as a pressure input (~1 Pa/µm) that the simulated radius follows:
@@ -186,10 +219,16 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     branches to follow that structure."""
     if pressure not in ("auto", "measured", "syringe", "gas-law", "smoothed"):
         raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe', 'gas-law' or 'smoothed'")
+    campaign = str(record.metadata.get("campaign", ""))
+    m = 1
+    if ramp_rate and campaign.startswith("theta1") and not np.any(np.asarray(record.voltage)):
+        m = int(np.floor(1.0 / (ramp_rate * float(np.median(np.diff(np.asarray(record.time, float))))) + 1e-9))
+        if m >= 2:
+            record = block_means(record, m)
     if pressure == "auto":
         if record.metadata.get("syringe") == "blocked":
             pressure = "gas-law"
-        elif str(record.metadata.get("campaign", "")).startswith("theta1"):
+        elif campaign.startswith("theta1") or noisy_signal(record.pressure):
             pressure = "smoothed"
         else:
             pressure = "measured"
@@ -215,11 +254,16 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
         P, basis, info = _smoothed_pressure(record)
     else:
         P = np.asarray(record.pressure, float)
+    # the first mean of a decimated ramp spans its start, where the radius bends most sharply
+    # (the tube's inertia and fastest branch): it is not fitted
+    radius_mask = np.ones(t.shape, bool)
+    radius_mask[0] = m < 2
     return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
-                      jnp.asarray(record.radius, float), jnp.asarray(i), jnp.ones(t.shape, bool),
+                      jnp.asarray(record.radius, float), jnp.asarray(i), jnp.asarray(radius_mask),
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh",
                       gas, gas is not None, level_std, slope_std,
-                      None if basis is None else jnp.asarray(basis), None if info is None else jnp.asarray(info))
+                      None if basis is None else jnp.asarray(basis), None if info is None else jnp.asarray(info),
+                      None if m < 2 else jnp.full(t.shape, float(m)))
 
 
 def replay_substeps(ts, max_step: float = 1e-3) -> int:
@@ -235,8 +279,9 @@ def _truncate(e: Experiment, n: int) -> Experiment:
     n = min(n, e.ts.shape[0])
     cut = {f: getattr(e, f)[:n] for f in ("ts", "pressure", "voltage", "radius", "current", "radius_mask",
                                           "current_mask")}
-    if e.pressure_basis is not None:
-        cut["pressure_basis"] = e.pressure_basis[:n]
+    for f in ("pressure_basis", "samples"):
+        if getattr(e, f) is not None:
+            cut[f] = getattr(e, f)[:n]
     return dataclasses.replace(e, **cut)
 
 
@@ -504,10 +549,11 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
             j0 += m * k
             g = dataclasses.replace(g, pressure=g.pressure + jnp.einsum("rnk,rk->rn", g.pressure_basis, dc))
         R, i = jax.vmap(lambda e, d, s: replay(tube, e, sub, "rodas4", freeze_jacobian, d, s))(g, dP, ds)
+        w = 1.0 if g.samples is None else jnp.sqrt(g.samples)
         if "radius" in signals:
-            out.append(jnp.where(g.radius_mask, (R - g.radius) / sigma_radius, 0.0).ravel())
+            out.append(jnp.where(g.radius_mask, w * (R - g.radius) / sigma_radius, 0.0).ravel())
         if "current" in signals:
-            out.append(jnp.where(g.current_mask, (i - g.current) / sigma_current, 0.0).ravel())
+            out.append(jnp.where(g.current_mask, w * (i - g.current) / sigma_current, 0.0).ravel())
         if g.closed_syringe and offsets is not None:  # the pressure sensor's information on the law
             out.append(dP / g.level_std)
             if slopes is not None:
@@ -616,6 +662,7 @@ class FitResult:
     # with the prior's rows): ≪ 1 at an optimum, where a parameter's error is its noise; ~1 or
     # more means the fit stopped a standard error or more short of it (the step budget ran out)
     decrement: float = float("nan")
+    stop_reason: str = ""  # why the optimiser stopped, in words
 
     @property
     def relative_std(self) -> np.ndarray:
@@ -636,6 +683,7 @@ class FitResult:
             "correlation": [[float(c) for c in row] for row in self.correlation],
             "unidentifiable": self.unidentifiable,
             "gauss_newton_decrement": self.decrement,
+            "stop_reason": self.stop_reason,
             **({"pressure_offsets": self.pressure_offsets} if self.pressure_offsets else {}),
             **({"bootstrap": self.bootstrap} if self.bootstrap else {}),
         }
@@ -694,10 +742,82 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     return std, corr, sv, bad, s2
 
 
+# a fit has converged when one more Gauss–Newton step would lower the loss (the sum of the
+# squared residuals in units of the sensors' noise) by less than this: the estimates are then
+# within a tenth of a standard error of the optimum, however many residuals the records hold
+STOP_DECREMENT = 1e-2
+# a stage whose result only starts the next one (`fit_stage(tolerance="staged")`) stops when the
+# step would remove less than this fraction of the noise's loss (the number of data residuals)
+STAGED_FRACTION = 1e-3
+
+SENSOR_NOISE = {"radius_noise_m": 1e-6, "current_noise_A": 2e-6}  # the virtual rig's laser and amplifier
+# a declared noise of 0 (noise-free records) is fitted with this fraction of the default as its
+# weight: the fit then goes to the nanometre, far below any sensor, and the report estimates the
+# records' noise from the residual
+NOISE_FREE = 1e-3
+
+
+def sensor_noise(records: Sequence[Record], radius: float | None = None,
+                 current: float | None = None) -> tuple[float, float]:
+    """The weights' σ of the radius and the current [m, A]: the values given, else the
+    records' `radius_noise_m` / `current_noise_A` metadata (the largest where they differ),
+    else `SENSOR_NOISE`. A noise of 0 becomes `NOISE_FREE` times the default."""
+    out = []
+    for key, given in (("radius_noise_m", radius), ("current_noise_A", current)):
+        if given is None:
+            declared = []
+            for r in records:
+                if key in r.metadata:
+                    try:
+                        declared.append(float(r.metadata[key]))
+                    except ValueError:
+                        raise RecordError(f"{r.path or 'record'}: metadata {key}: {r.metadata[key]!r} is not a "
+                                          "number (give the noise's standard deviation in SI units)") from None
+            given = max(declared) if declared else SENSOR_NOISE[key]
+        if not (np.isfinite(given) and given >= 0):
+            raise JaxdeaError(f"{key} = {given}: a noise level must be finite and ≥ 0")
+        out.append(given if given > 0 else NOISE_FREE * SENSOR_NOISE[key])
+    return out[0], out[1]
+
+
+def guess_campaign(record: Record) -> str:
+    """The campaign of a record without `campaign` metadata, read from its signals:
+    `"theta1-ramp"` for a pressure that rises over the record at u = 0, `"theta2-step"`
+    for a voltage that switches on, `""` when neither (nothing of the staged fit)."""
+    u, P = np.abs(np.asarray(record.voltage, float)), np.asarray(record.pressure, float)
+    if u.max() > VOLTAGE_ON:
+        return "theta2-step" if u[0] <= VOLTAGE_ON else ""
+    span = P.max() - P.min()
+    rising = span > RAMP_SPAN and P[-len(P) // 10:].mean() - P[:len(P) // 10].mean() > span / 2
+    return "theta1-ramp" if rising else ""
+
+
+VOLTAGE_ON = 1.0  # [V]: above this the amplifier is on
+RAMP_SPAN = 5.0 * MMHG  # [Pa]: a Θ1 ramp sweeps at least this much pressure
+
+
+def with_campaigns(records: Sequence[Record], progress: Callable[[str], None] | None = None) -> list[Record]:
+    """`records` with each missing `campaign` filled in by `guess_campaign` (the records
+    themselves are not changed); says what it guessed through `progress`."""
+    out = []
+    for r in records:
+        if r.metadata.get("campaign"):
+            out.append(r)
+            continue
+        guess = guess_campaign(r)
+        if progress:
+            what = {"theta1-ramp": "a Θ1 pressure ramp at u = 0", "theta2-step": "a Θ2 voltage step",
+                    "": "neither a pressure ramp at u = 0 nor a voltage step: not fitted"}[guess]
+            progress(f"{r.path or 'a record'}: no campaign metadata; read as {what}")
+        out.append(dataclasses.replace(r, metadata={**r.metadata, "campaign": guess}) if guess else r)
+    return out
+
+
 # --- the fits ---------------------------------------------------------------------------
 
 
 def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
+    records = with_campaigns(records)
     campaigns = [r.metadata.get("campaign", "") for r in records]
     if stage == "theta1":
         chosen = [r for r, c in zip(records, campaigns) if c.startswith("theta1")]
@@ -743,39 +863,82 @@ def _static_basis(start: Tube, r):
     return basis, stiffness
 
 
-def static_start(exps: Sequence[Experiment], start: Tube, *, sigma_radius: float = 1e-6) -> TubeParams | None:
-    """The Yeoh constants from the static force balance of slow ramps at u = 0.
+def creep_lag_force(radius, ts, params: TubeParams) -> np.ndarray:
+    """The force the dashpots carry when the tube follows `radius` [m] at `ts`: η0 ṙ plus
+    each branch's k_j d_j, with ḋ_j = ṙ − (k_j/η_j) d_j from rest, integrated exactly for
+    ṙ held over each sample interval. ṙ comes from the radius smoothed over about 50 ms
+    (Savitzky–Golay), so a sensor's noise does not enter as a force."""
+    import scipy.signal
+
+    t, R = np.asarray(ts, float), np.asarray(radius, float)
+    dt = np.diff(t)
+    n = int(round(0.05 / float(np.median(dt)))) | 1
+    if 5 <= n < R.size:
+        R = scipy.signal.savgol_filter(R, n, 2, mode="interp")
+    rdot = np.gradient(R, t)
+    force = float(params.eta0) * rdot
+    for k, eta in zip(np.asarray(params.k, float), np.asarray(params.eta, float)):
+        tau = eta / k
+        a = np.exp(-dt / tau)
+        gain = tau * (1 - a) * rdot[:-1]
+        d = np.zeros_like(R)
+        for j in range(dt.size):  # d_{j+1} = a_j d_j + τ(1 − a_j) ṙ_j
+            d[j + 1] = a[j] * d[j] + gain[j]
+        force += k * d
+    return force
+
+
+def static_start(exps: Sequence[Experiment], start: Tube, *, sigma_radius: float = 1e-6,
+                 creep_lag: bool = True) -> TubeParams | None:
+    """The Yeoh constants from the force balance of slow ramps at u = 0.
 
     At rest the pressure that holds radius R is $P = \\partial_r H_{mr}(r) / S(r)$
     (`prestretch_pressure`), and $H_{mr} = K_1 l^2 + V_{ol}(C_1 I + C_2 I^2 + C_3 I^3)$ is
-    linear in $(K_1, C_1, C_2, C_3)$: so is $P$. One weighted linear least-squares
-    solve over the records' samples — each pressure residual divided by the local
-    stiffness $\\partial P/\\partial R$ of `start` and by `sigma_radius`, so that it
-    reads as a radius error in sensor units — gives $C_1, C_2, C_3$, with no
-    simulation and no iteration. $K_1$ is held at `start`'s value: its spring carries
-    a small part of the load, and the linear fit would spend it on the ramp's creep lag,
-    which the static balance leaves out. So this is a start for the dynamic fit, not
-    its result. The basis is the derivative of `Tube.elastic_energy` in the constants.
+    linear in $(K_1, C_1, C_2, C_3)$: so is $P$. On a ramp the dashpots carry a force too,
+    which lags behind the static balance (`creep_lag_force` of `start`'s creep). With
+    `creep_lag`, that force enters with one unknown scale $s$: its shape is set by
+    `start`'s time constants, its size is fitted. One weighted linear least-squares solve
+    over the records' samples — each pressure residual divided by the local stiffness
+    $\\partial P/\\partial R$ of `start` and by `sigma_radius`, so that it reads as a radius
+    error in sensor units — gives $C_1, C_2, C_3$ (and $s$), with no simulation and no
+    iteration. $K_1$ is held at `start`'s value: its spring carries a small part of the
+    load, which the Yeoh constants take up. This is a start for the dynamic fit, not its
+    result. The basis is the derivative of `Tube.elastic_energy` in the constants.
 
-    Returns None when the solution leaves the cone where W > 0 (then the dynamic fit
-    starts from `start`)."""
+    Returns the parameters with the fitted Yeoh constants and, with `creep_lag`, every
+    stiffness and viscosity of the creep scaled by $s$ (its time constants kept; a fitted
+    $s \\le 0$, records at rest, is dropped and the balance solved alone); None when the
+    solution leaves the cone where W > 0 (then the dynamic fit starts from `start`)."""
     K1 = float(start.params.K1)
     rows, rhs = [], []
     for e in exps:
-        basis, stiffness = _static_basis(start, jnp.asarray(e.radius) - start.geometry.r0)
+        r = jnp.asarray(e.radius) - start.geometry.r0
+        basis, stiffness = _static_basis(start, r)
         w = np.where(np.asarray(e.radius_mask), 1.0, 0.0) / (sigma_radius * np.abs(np.asarray(stiffness)))
-        rows.append(np.asarray(basis)[:, 1:] * w[:, None])
+        if e.samples is not None:
+            w = w * np.sqrt(np.asarray(e.samples))
+        cols = [np.asarray(basis)[:, 1:]]
+        if creep_lag:
+            area = np.asarray(jax.vmap(start.surface)(r))
+            cols.append((creep_lag_force(e.radius, e.ts, start.params) / area)[:, None])
+        rows.append(np.concatenate(cols, axis=1) * w[:, None])
         rhs.append((np.asarray(e.pressure) - np.asarray(basis)[:, 0] * K1) * w)
     A, b = np.concatenate(rows), np.concatenate(rhs)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
         return None
     col = np.linalg.norm(A, axis=0)
     col = np.where(col > 0, col, 1.0)
-    C1, C2, C3 = (float(v) for v in np.linalg.lstsq(A / col, b, rcond=None)[0] / col)
+    sol = np.linalg.lstsq(A / col, b, rcond=None)[0] / col
+    scale = float(sol[3]) if creep_lag else 1.0
+    if not scale > 0:  # no lag in these records (points at rest): the balance alone
+        sol, scale = np.linalg.lstsq(A[:, :3] / col[:3], b, rcond=None)[0] / col[:3], 1.0
+    C1, C2, C3 = (float(v) for v in sol[:3])
     if not (C3 > 0 and C2 < 0 and C1 > C2 * C2 / (4 * C3)):
         return None
-    return eqx.tree_at(lambda p: [p.C1, p.C2, p.C3], start.params,
-                       [jnp.asarray(v, jnp.float64) for v in (C1, C2, C3)])
+    p = start.params
+    return eqx.tree_at(lambda p: [p.C1, p.C2, p.C3, p.eta0, p.k, p.eta], p,
+                       [jnp.asarray(v, jnp.float64) for v in (C1, C2, C3)]
+                       + [scale * jnp.asarray(p.eta0), scale * jnp.asarray(p.k), scale * jnp.asarray(p.eta)])
 
 
 def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
@@ -784,7 +947,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
               bootstrap: int = 0, seed: int = 0, jacobian: str = "exact",
               coordinates: str = "log", pressure_offsets: bool = True, pressure_slopes: bool = True,
-              ramp_pressure: bool = True, syringe: str = "auto", static: bool = False) -> FitResult:
+              ramp_pressure: bool = True, syringe: str = "auto", static: bool = False,
+              elastic: str = "auto", tolerance: float | str = STOP_DECREMENT) -> FitResult:
     """Fit one stage of the tube's parameters to records, through their replay.
 
     **Arguments:**
@@ -842,6 +1006,16 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
       that lowers the loss; under `coordinates="auto"` the fit then runs in linear
       coordinates, with `optimizer="lm"` served by `"lm-jax"`.
 
+    - `tolerance`: stop when one more Gauss–Newton step would lower the loss by less than
+      this (`STOP_DECREMENT`: the estimates within a tenth of a standard error of the
+      optimum); `"staged"`: by less than `STAGED_FRACTION` of the noise's loss (the number
+      of data residuals), for a stage that only starts the next.
+    - `elastic`: `"auto"`: stage Θ2 on records at a prescribed pressure (no blocked
+      syringe) fits the Yeoh constants Cα, Cβ, Cγ beside its own parameters: the steps'
+      radius at rest pins the static curve there, and Θ1's constants from a ramp, with its
+      creep lag modelled by the start's creep, are off by more than the noise. `"held"`:
+      Θ2 holds them.
+
     **Returns:** a `FitResult`: the fitted tube, the loss and its history, the standard
     errors, correlations and singular values, and the parameters not determined.
     """
@@ -858,6 +1032,12 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if not names:
         raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
     chosen = _records_for_stage(stage, records)
+    if elastic not in ("auto", "held"):
+        raise JaxdeaError(f"elastic={elastic!r}: choose 'auto' or 'held'")
+    if stage == "theta2" and elastic == "auto" and not any(r.metadata.get("syringe") == "blocked" for r in chosen):
+        # at a prescribed pressure the steps' radius at rest is a point of the static curve,
+        # which no pressure level of the fit can take up: the Yeoh constants are fitted too
+        names = tuple(nm for nm in ("Ca", "Cb", "Cg") if nm not in fixed) + names
     signals = STAGE_SIGNALS[stage]
     if stage == "joint":
         signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
@@ -878,6 +1058,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(names) \
             and all(not np.any(np.asarray(e.voltage)) for e in exps):
         guess = static_start(exps, start, sigma_radius=sigma_radius)
+        if guess is not None:  # the dynamic fit holds the creep at the ramp's lag
+            creep_scale = float(guess.eta0) / float(start.params.eta0)
+            start = Tube(eqx.tree_at(lambda p: [p.eta0, p.k, p.eta], start.params,
+                                     [guess.eta0, guess.k, guess.eta]), start.geometry)
     if coordinates == "auto" and optimizer != "optax" and guess is not None:
         # the static balance brings the start close: linear steps from there. The stage's
         # optimum often lies on the cone's boundary (Cγ → 0: the Yeoh constants take up
@@ -894,7 +1078,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
             common = dict(optimizer=optimizer, sigma_radius=sigma_radius, sigma_current=sigma_current,
                           max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
                           prior=prior or start, fixed=fixed, jacobian=jacobian, pressure_offsets=pressure_offsets,
-                          pressure_slopes=pressure_slopes, ramp_pressure=ramp_pressure, syringe=syringe)
+                          pressure_slopes=pressure_slopes, ramp_pressure=ramp_pressure, syringe=syringe,
+                          tolerance=tolerance)
             short = max(3, max_steps // 3)
             log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
             first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
@@ -954,8 +1139,9 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
         loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
         if progress:
-            progress(f"{stage}: the static force balance gives C1 {float(guess.C1):.4g}, "
-                     f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g}: loss {loss_s:.4g}"
+            progress(f"{stage}: the force balance with the creep's lag gives C1 {float(guess.C1):.4g}, "
+                     f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g} and the creep scaled by "
+                     f"{creep_scale:.3g}: loss {loss_s:.4g}"
                      + ("" if loss_s < history[0] else " (no better than the start: not used)"))
         if loss_s < history[0]:
             theta0, history = theta_s, [loss_s]
@@ -963,12 +1149,20 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
                  + (" and slope(s)" if n_sl else "") + (f", {n_rp} ramp pressure coefficient(s)" if n_rp else "")
                  + f", {len(exps)} record(s), start loss {history[0]:.4g}")
+    if tolerance == "staged":
+        tol = STAGED_FRACTION * float(np.sum(data_mask))
+    elif isinstance(tolerance, str) or not tolerance > 0:
+        raise JaxdeaError(f"tolerance={tolerance!r}: give a positive decrement, or 'staged'")
+    else:
+        tol = float(tolerance)
     if optimizer in ("lm", "trf"):
-        theta, iters = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage)
+        theta, iters, reason = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage,
+                                          tol)
     elif optimizer == "lm-jax":
-        theta, iters = _lm(res_jit, jac_jit, theta0, max_steps, rtol, history, progress, stage)
+        theta, iters, reason = _lm(res_jit, jac_jit, theta0, max_steps, rtol, history, progress, stage, tol)
     elif optimizer == "optax":
         theta, iters = _optax(res_jit, theta0, max_steps, learning_rate, history, progress, stage)
+        reason = f"ran its {max_steps} steps"
     else:
         raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
     r_opt, J_opt = np.asarray(res_jit(theta)), np.asarray(jac_jit(theta))
@@ -978,7 +1172,11 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     # on the W > 0 cone's face Cγ = 0, where the stage's optimum may lie
     at_boundary = "Cg" in layout.names and \
         float(yeoh_to_abc(params.C1, params.C2, params.C3)[2]) < 1e-4 * float(params.C1)
-    if progress and decrement > 1.0:
+    if tolerance == "staged":  # its budget is a third of the last stage's, on purpose
+        reason = reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
+    if progress:
+        progress(f"{stage}: stopped: {reason}")
+    if progress and decrement > max(1.0, tol) and tolerance != "staged":
         if at_boundary:
             progress(f"{stage}: stopped on the boundary of W > 0 (Cγ = C1 - C2²/(4 C3) ≈ 0), where the unconstrained "
                      f"Gauss–Newton step ({decrement:.3g} in loss) leaves the cone: the records ask for a softer "
@@ -1008,7 +1206,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         j0 += m
     return FitResult(stage, params, layout.labels, th[:n_p], loss, int(r_opt.size), iters,
                      time.perf_counter() - t0, std[:n_p], corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(),
-                     offsets or None, decrement)
+                     offsets or None, decrement, reason)
 
 
 def _via_log_coordinates(layout: Layout, res: Callable, jac: Callable, centre, prior_sigma, n_data: int):
@@ -1072,17 +1270,20 @@ def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_
             "theta": thetas.tolist()}
 
 
-def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
+def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, tol=None):
     """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
     (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
     scaled by the Jacobian's columns (optimistix's LM is not used: see `_lm`)."""
     import scipy.optimize
 
-    count = [0]
+    tol = STOP_DECREMENT if tol is None else tol
+    count, last, njev = [0], {}, [0]
 
     def fun(th):
         r = np.asarray(res(jnp.asarray(th)))
         count[0] += 1
+        last.clear()
+        last[th.tobytes()] = r
         loss = float(r @ r)
         if np.isfinite(loss) and loss < history[-1]:
             history.append(loss)
@@ -1090,13 +1291,43 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage):
                 progress(f"{stage}: evaluation {count[0]}: loss {loss:.6g}")
         return r
 
-    out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=lambda th: np.asarray(jac(jnp.asarray(th))),
-                                       method=method, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,
-                                       max_nfev=4 * max_steps)
-    return jnp.asarray(out.x), int(out.njev or 0)
+    def jacobian(th):
+        J = np.asarray(jac(jnp.asarray(th)))
+        njev[0] += 1
+        r = last.get(th.tobytes())
+        if r is None:
+            r = np.asarray(res(jnp.asarray(th)))
+        dec = gauss_newton_decrement(J, r)
+        if dec < tol:
+            raise _Converged(th.copy(), dec)
+        return J
+
+    try:
+        out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=jacobian, method=method, x_scale="jac",
+                                           xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=4 * max_steps)
+    except _Converged as done:
+        return jnp.asarray(done.theta), njev[0], _converged_reason(done.decrement, tol)
+    reason = {0: f"ran out of its {4 * max_steps} evaluations (raise max_steps)", 1: "the gradient vanished",
+              2: "the loss stopped falling (relative change below 1e-10)", 3: "the steps shrank below 1e-10",
+              4: "the loss and the steps stopped changing"}.get(out.status, out.message)
+    return jnp.asarray(out.x), int(out.njev or 0), reason
 
 
-def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
+
+
+class _Converged(Exception):
+    def __init__(self, theta, decrement):
+        super().__init__()
+        self.theta, self.decrement = theta, decrement
+
+
+def _converged_reason(decrement: float, tol: float) -> str:
+    return (f"converged: one more Gauss–Newton step would lower the loss by {decrement:.2g} (below {tol:.3g}"
+            + (": within a tenth of a standard error)" if tol <= STOP_DECREMENT else
+               ", a thousandth of the noise's loss: close enough for the next stage)"))
+
+
+def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
     """Levenberg–Marquardt with Marquardt's scaling, the exact Jacobian by forward mode
     (`jax.jacfwd` through the replay); the damping also keeps every step within 5 e-folds
     in log space (a trust region).
@@ -1111,9 +1342,16 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
     loss = float(r @ r)
     lam = 1e-3
     iters = 0
+    tol = STOP_DECREMENT if tol is None else tol
+    reason = f"ran its {max_steps} iterations (raise max_steps)"
     for iters in range(1, max_steps + 1):
         J = np.asarray(jac(theta))
         rn = np.asarray(r)
+        dec = gauss_newton_decrement(J, rn)
+        if dec < tol:
+            reason = _converged_reason(dec, tol)
+            iters -= 1
+            break
         A = J.T @ J
         g = J.T @ rn
         D = np.diag(np.maximum(np.diag(A), 1e-30 * max(np.max(np.diag(A)), 1e-300)))
@@ -1131,6 +1369,7 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
                 break
             lam *= 10.0
         if not accepted:
+            reason = "no step within the damping's range lowered the loss"
             break
         rel = (loss - loss_c) / max(loss, 1e-300)
         theta, r, loss = cand, r_c, loss_c
@@ -1141,8 +1380,9 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage):
         # stalled: a relative decrease below 1e-6 (on a boundary of the cone the damping
         # grows without end while the loss moves in its last digits)
         if rel < max(rtol, 1e-6) or np.max(np.abs(step)) < 1e-10:
+            reason = f"the loss stalled (relative decrease {rel:.1g})"
             break
-    return theta, iters
+    return theta, iters, reason
 
 
 def _optax(res, theta0, max_steps, lr, history, progress, stage):
@@ -1252,7 +1492,7 @@ class OrderResult:
 
 def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[int] = (1, 2, 3, 4),
                     criterion: str = "bic", progress: Callable[[str], None] | None = None, stage: str = "theta2",
-                    starts: dict | None = None, **kw) -> OrderResult:
+                    starts: dict | None = None, greedy: bool = False, **kw) -> OrderResult:
     """Stage Θ2 for n = 1, 2, ... creep branches (the paper tests up to n = 4), each fit
     warm-started from the previous one plus one new branch (`_grow`: Table 1's next
     time scale, scaled ×1.2 in k and ×0.8 in η like `default_start`, or a fitted branch
@@ -1265,7 +1505,9 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     `stage="joint"`: the same loop on the joint refinement (every parameter, all
     records), where the order is chosen with the elastic constants free too; `starts`
     ({n: Tube}) gives a fit's own start for an order (e.g. the staged fit of that order),
-    else it grows from the previous order's fit."""
+    else it grows from the previous order's fit. `greedy`: stop at the first order whose
+    criterion is no lower than the previous fitted order's (the records do not support
+    another branch), instead of fitting every order."""
     if stage not in ("theta2", "joint"):
         raise JaxdeaError(f"fit_creep_order: stage {stage!r}; choose 'theta2' or 'joint'")
     if criterion not in ("aic", "bic"):
@@ -1290,6 +1532,11 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
         if progress:
             progress(f"{stage} with {n} branch(es): loss {fit.loss:.6g}, AIC {crit[n]['aic']:.1f}, "
                      f"BIC {crit[n]['bic']:.1f}")
+        previous = [m for m in fits if m < n]
+        if greedy and previous and crit[n][criterion] >= crit[max(previous)][criterion]:
+            if progress:
+                progress(f"{stage}: {n} branches do not lower the {criterion.upper()}: no more branches fitted")
+            break
     chosen = min(fits, key=lambda n: crit[n][criterion])
     return OrderResult(fits, crit, chosen, criterion)
 
@@ -1342,7 +1589,7 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
     """RMSE of radius and current per record (the paper's Table 2)."""
     out = []
     for rec in records:
-        e = experiment_from_record(rec)
+        e = experiment_from_record(rec, ramp_rate=None)
         R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts, max_step))
         row = {"record": rec.metadata.get("condition") or rec.path or "record", "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
         if rec.has("current_A"):
@@ -1354,9 +1601,12 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
 # --- the staged workflow and its report ---------------------------------------------------
 
 
+AUTO_ORDERS = (2, 3, 4)  # `identify(orders="auto")`: from Table 1's two time scales up
+
+
 def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "theta2", "rho", "joint"),
              start: Tube | None = None, optimizer: str = "lm", max_steps: int = 60,
-             progress: Callable[[str], None] | None = None, orders: Sequence[int] | None = None,
+             progress: Callable[[str], None] | None = None, orders: Sequence[int] | str | None = None,
              **kw) -> tuple[Tube, list[FitResult]]:
     """The paper's staged identification from `start` (default `default_start()`):
     each stage starts from the previous one's result. Returns the tube and the fits.
@@ -1364,19 +1614,33 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     `orders` (e.g. `(1, 2)`): stage Θ2 and the joint refinement fit each number of creep
     branches (`fit_creep_order`) and keep the one BIC chooses; the joint loop starts its
     smallest order from Θ2's fit of that order (with the ρ stage's resistivities), so the
-    order is chosen again where every parameter moves. Without it, the start's branches.
+    order is chosen again where every parameter moves. `"auto"`: stage Θ2 fits 2, 3, 4
+    branches, each grown from the last, and stops at the first that does not lower the
+    BIC (`AUTO_ORDERS`); the joint refinement keeps Θ2's choice. None: the start's
+    branches.
 
-    Every stage's prior (`fit_stage(prior=)`) is `start` unless `prior` is given."""
+    Every stage's prior (`fit_stage(prior=)`) is `start` unless `prior` is given. Each
+    stage but the last stops as soon as it is close enough to start the next
+    (`fit_stage(tolerance="staged")`), within a third of `max_steps`."""
     tube = default_start() if start is None else start
+    records = with_campaigns(records, progress)
     # every stage's prior is centred on this start, not on the previous stage's result: a
     # parameter the records cannot determine (K1) stays near it instead of following the chain
     kw.setdefault("prior", tube)
     fits = []
     max_step = kw.pop("max_step", None)
     theta2_orders = None
-    for stage in stages:
+    for n_stage, stage in enumerate(stages):
         common = dict(optimizer=optimizer, max_steps=max_steps, progress=progress, max_step=max_step or 1e-3, **kw)
-        if orders and stage in ("theta2", "joint"):
+        if n_stage < len(stages) - 1:  # only a start for the next stage: a looser stop, a third of the budget
+            common.setdefault("tolerance", "staged")
+            common["max_steps"] = max(5, max_steps // 3)
+        if orders == "auto" and stage == "theta2":
+            loop = fit_creep_order(records, tube, orders=AUTO_ORDERS, greedy=True, **common)
+            fit = loop.best
+            if progress:
+                progress(f"{stage}: {loop.chosen} creep branch(es) chosen by BIC")
+        elif orders and orders != "auto" and stage in ("theta2", "joint"):
             starts = joint_starts(theta2_orders, tube) if stage == "joint" and theta2_orders is not None else None
             loop = fit_creep_order(records, tube, orders=orders, stage=stage, starts=starts, **common)
             if stage == "theta2":
@@ -1401,7 +1665,7 @@ def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) 
     from ._plot import _plt
 
     check_overwrite(path, overwrite)
-    e = experiment_from_record(record)
+    e = experiment_from_record(record, ramp_rate=None)
     R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
     plt = _plt()
     rows = 2 if record.has("current_A") else 1

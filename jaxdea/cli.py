@@ -53,6 +53,23 @@ def _nonnegative(dimension):
     return _quantity(dimension, minimum=0.0)
 
 
+def _noise(dimension):
+    """A sensor's noise: a value with a unit of `dimension` ≥ 0, or a bare 0 (noise-free,
+    in any unit)."""
+    nonnegative = _nonnegative(dimension)
+
+    def parse(text):
+        try:
+            if float(text) == 0.0:
+                return 0.0
+        except ValueError:
+            pass
+        return nonnegative(text)
+
+    parse.__name__ = dimension
+    return parse
+
+
 def _check_range(text, value, minimum, strict):
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite value")
@@ -301,9 +318,11 @@ def cmd_control(args) -> int:
     return 0
 
 
-def _orders(text):
+def _orders(text, start=None):
     if text is None:
-        return None
+        return None if start else "auto"
+    if text == "auto":
+        return "auto"
     try:
         orders = tuple(int(n) for n in text.split(","))
     except ValueError:
@@ -318,7 +337,7 @@ FAR_FROM_NOISE = 3.0
 
 
 def cmd_identify(args) -> int:
-    from ._identify import identify, information_criteria, plot_fit, validation_rmse
+    from ._identify import identify, information_criteria, plot_fit, sensor_noise, validation_rmse
     from ._misc import write_text
     from ._model import Tube
     from ._params import load_params, params_to_dict, save_params
@@ -342,11 +361,14 @@ def cmd_identify(args) -> int:
     start = Tube(load_params(args.start)) if args.start else None
     fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
     val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
+    sigma_radius, sigma_current = sensor_noise(fit_recs, args.radius_noise, args.current_noise)
+    noise_free = args.radius_noise == 0
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
+                          sigma_radius=sigma_radius, sigma_current=sigma_current,
                           max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
                           jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
-                          coordinates=args.coordinates, orders=_orders(args.orders), static=not args.no_static_start)
+                          coordinates=args.coordinates, orders=_orders(args.orders, args.start), static=not args.no_static_start)
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -367,11 +389,14 @@ def cmd_identify(args) -> int:
     pd = params_to_dict(tube.params)
     for k, v in pd.items():
         lines.append(f"| {k} | {v} |")
-    lines += ["", "| stage | loss | rms weighted residual | iterations | not determined |", "|---|---|---|---|---|"]
+    lines += ["", f"Weights: radius σ = {sigma_radius * 1e6:.4g} µm, current σ = {sigma_current * 1e6:.4g} µA"
+              + (" (the records declared noise-free)" if noise_free else "") + ".", "",
+              "| stage | loss | rms weighted residual | iterations | seconds | stopped | not determined |",
+              "|---|---|---|---|---|---|---|"]
     for f in fits:
         s = f.summary()
         lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
-                     f"{', '.join(f.unidentifiable) or '-'} |")
+                     f"{f.seconds:.1f} | {f.stop_reason} | {', '.join(f.unidentifiable) or '-'} |")
     rms = [f.summary()["rms_weighted_residual"] for f in fits]
     far = [f"{f.stage} ({r:.3g} σ)" for f, r in zip(fits, rms) if r > FAR_FROM_NOISE]
     if far:
@@ -392,11 +417,15 @@ def cmd_identify(args) -> int:
     write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
     for f, r in zip(fits, rms):
         print(f"{f.stage}: loss {f.loss:.6g}, rms residual {r:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
-              + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else ""))
+              + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else "")
+              + (f"; {f.stop_reason}" if f.stop_reason else ""))
         if r > FAR_FROM_NOISE:
             print(f"warning: {f.stage} ends {r:.3g} σ from the noise floor (rms residual in units of the "
                   "sensors' noise): the model, the sensors' noise levels or the other stages' parameters are "
                   "wrong, and its standard errors are not to be trusted", file=sys.stderr)
+    if noise_free:
+        print(f"noise-free records: the {fits[-1].stage} stage's rms residual is {rms[-1]:.3g} × the weights' σ "
+              f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit estimates it")
     for row in rows:
         print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
     print(f"wrote {args.out}, {report} and {len(figs)} figures")
@@ -891,12 +920,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fix", action="append", default=[], metavar="NAME",
                    help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
                    "paper's experiments)")
+    p.add_argument("--radius-noise", type=_noise("length"), default=None, metavar="SIGMA",
+                   help="the radius sensor's noise, e.g. 1um (default: the records' radius_noise_m, else 1um); "
+                   "0: noise-free records, fitted to the nanometre and the noise estimated from the residual")
+    p.add_argument("--current-noise", type=_noise("current"), default=None, metavar="SIGMA",
+                   help="the current sensor's noise, e.g. 2uA (default: the records' current_noise_A, else 2uA); "
+                   "0: noise-free")
     p.add_argument("--jacobian", choices=["exact", "frozen"], default="exact",
                    help="forward-mode Jacobian through the replay: exact, or through the integrator's frozen "
                    "Jacobian (same residuals, cheaper)")
-    p.add_argument("--orders", default=None, metavar="N,N",
+    p.add_argument("--orders", default=None, metavar="N,N|auto",
                    help="numbers of creep branches to fit in theta2 and the joint refinement, BIC chooses "
-                   "(e.g. 1,2; default: the start's branches)")
+                   "(e.g. 1,2); auto: theta2 grows from 2 branches while the BIC falls, and the joint keeps "
+                   "that choice (default without --params; with --params: the start's branches)")
     p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="auto",
                    help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
                    "(steps out of W > 0 refused); auto (default; theta1: linear from the ramp's static force "

@@ -134,6 +134,8 @@ def test_control_writes_record_with_reference_and_metrics(tmp_path, capsys):
     (["control", "--cq=-1nF", "--out", "x.csv"], "must be > 0"),
     (["heartbeat", "--beats", "0", "--out", "x"], "must be >= 1"),
     (["tune", "--steps", "2.5", "--out", "x.json"], "not an integer"),
+    (["identify", "r.csv", "--radius-noise=-1um", "--out", "p.json"], "must be >= 0"),
+    (["identify", "r.csv", "--current-noise", "2", "--out", "p.json"], "has no unit"),
 ])
 def test_bad_values_are_refused_when_parsed_naming_the_value_and_the_range(args, message, capsys, tmp_path,
                                                                              monkeypatch):

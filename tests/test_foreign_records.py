@@ -1,0 +1,166 @@
+"""Records jaxdea did not write: an independent simulator's (scipy's Radau on SPEC's model in
+plain NumPy, `benchmarks/numpy_model.py`), read as a user's lab export would be — no
+campaign metadata, any sample rate, a prescribed pressure, noise declared or not."""
+
+import dataclasses
+import pathlib
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdea
+from jaxdea._identify import (
+    STOP_DECREMENT,
+    _lm,
+    _scipy_lsq,
+    block_means,
+    creep_lag_force,
+    default_start,
+    experiment_from_record,
+    guess_campaign,
+    sensor_noise,
+    static_start,
+    validation_rmse,
+    with_campaigns,
+)
+from jaxdea._records import Record
+from jaxdea.units import MMHG
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+from numpy_model import radau_run  # noqa: E402
+
+FIELDS = ("K1", "C1", "C2", "C3", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p")
+rng = np.random.default_rng(2)
+# a tube within ±10 % of Table 1, drawn with NumPy (not jaxdea's `perturbed_tube`)
+TRUTH = jaxdea.TubeParams(*(np.asarray(getattr(jaxdea.DEFAULT_PARAMS, n)) * rng.uniform(0.9, 1.1, np.shape(
+    getattr(jaxdea.DEFAULT_PARAMS, n))) for n in FIELDS))
+GEOMETRY = jaxdea.Tube().geometry
+
+
+def step_record(volts, pressure_mmhg, duration, rate=1000.0, t_on=0.5, rise=0.02):
+    ts = np.linspace(0.0, duration, int(round(duration * rate)) + 1)
+    volt = lambda t: volts * min(max((t - t_on) / rise, 0.0), 1.0)
+    R, i, _ = radau_run(TRUTH, GEOMETRY, lambda t: pressure_mmhg * MMHG, volt, ts, kinks=(t_on, t_on + rise))
+    return Record({"time_s": ts, "pressure_Pa": np.full(ts.shape, pressure_mmhg * MMHG),
+                   "voltage_V": np.array([volt(t) for t in ts]), "radius_m": R, "current_A": i})
+
+
+def ramp_record(duration=30.0, rate=1000.0, top_mmhg=120.0):
+    ts = np.linspace(0.0, duration, int(round(duration * rate)) + 1)
+    R, _, _ = radau_run(TRUTH, GEOMETRY, lambda t: top_mmhg * MMHG * t / duration, lambda t: 0.0, ts)
+    return Record({"time_s": ts, "pressure_Pa": top_mmhg * MMHG * ts / duration, "voltage_V": np.zeros(ts.shape),
+                   "radius_m": R})
+
+
+@pytest.fixture(scope="module")
+def ramp():
+    return ramp_record()
+
+
+def test_the_independent_simulator_and_the_replay_agree():
+    """The same tube, two codes: scipy's Radau on closed forms, jaxdea's RODAS4 replay
+    through autodiff of H. A prescribed pressure, a 5 kV step with its 20 ms rise."""
+    rec = step_record(5e3, 107.4, 2.0)
+    (row,) = validation_rmse(jaxdea.Tube(TRUTH), [rec])
+    assert row["rmse_radius_m"] < 1e-10 and row["rmse_current_A"] < 1e-10, row
+
+
+def test_the_campaign_is_read_from_the_signals_when_the_metadata_are_silent(ramp):
+    step = step_record(4e3, 107.4, 0.6)
+    still = Record({**step.columns, "voltage_V": np.zeros(step.time.shape)})
+    assert [guess_campaign(r) for r in (ramp, step, still)] == ["theta1-ramp", "theta2-step", ""]
+    said = []
+    labelled = dataclasses.replace(step, metadata={"campaign": "validation"})
+    out = with_campaigns([ramp, step, labelled], said.append)
+    assert [r.metadata.get("campaign") for r in out] == ["theta1-ramp", "theta2-step", "validation"]
+    assert len(said) == 2 and "Θ1 pressure ramp" in said[0] and "Θ2 voltage step" in said[1]
+    assert "campaign" not in ramp.metadata  # the caller's records are not changed
+
+
+def test_a_fast_ramp_is_fitted_as_block_means_weighted_by_their_count(ramp):
+    noisy = dataclasses.replace(ramp, columns={**ramp.columns, "radius_m": ramp.radius + 1e-6 * np.random.default_rng(
+        0).standard_normal(ramp.radius.shape)}, metadata={"campaign": "theta1-ramp"})
+    e = experiment_from_record(noisy)
+    m = 10  # 1 kHz to 100 Hz
+    assert e.ts.shape[0] == ramp.time.size // m and np.all(np.asarray(e.samples) == m)
+    # each mean's weighted residual has the unit scatter of one sample's
+    clean = block_means(ramp, m)
+    z = np.sqrt(m) * (np.asarray(e.radius) - clean.radius) / 1e-6
+    assert z.std() == pytest.approx(1.0, abs=0.05)
+    # on a quasi-static ramp a block's mean is its centre's value to far below the noise,
+    # except at the ramp's start, which is not fitted
+    centre = np.interp(clean.time, ramp.time, ramp.radius)
+    assert np.max(np.abs(clean.radius - centre)[1:]) < 1e-9
+    assert not bool(e.radius_mask[0]) and bool(np.all(e.radius_mask[1:]))
+    # the whole-rate view (figures, validation) keeps every sample
+    assert experiment_from_record(noisy, ramp_rate=None).ts.shape[0] == ramp.time.size
+
+
+def test_the_ramps_creep_lag_is_fitted_in_the_static_start(ramp):
+    """On a 30 s ramp the dashpots hold the radius ~0.1 mm behind the static curve. With
+    the lag's shape from the true creep, the linear solve recovers the Yeoh constants'
+    C1 and C2 and the lag's scale 1; with the start's creep it is still far closer than
+    the balance without the lag."""
+    e = experiment_from_record(dataclasses.replace(ramp, metadata={"campaign": "theta1-ramp"}))
+    true_shape = jaxdea.Tube(dataclasses.replace(TRUTH, C1=TRUTH.C1 * 1.2, C2=TRUTH.C2 * 0.8), GEOMETRY)
+    got = static_start([e], true_shape)
+    assert float(got.eta0) / float(TRUTH.eta0) == pytest.approx(1.0, abs=2e-3)
+    assert float(got.C1) / float(TRUTH.C1) == pytest.approx(1.0, abs=1e-4)
+    assert float(got.C2) / float(TRUTH.C2) == pytest.approx(1.0, abs=1e-2)
+    start = default_start()
+    with_lag, without = static_start([e], start), static_start([e], start, creep_lag=False)
+    err = lambda p: abs(float(p.C1) / float(TRUTH.C1) - 1)
+    assert err(with_lag) < 0.4 * err(without), (err(with_lag), err(without))
+    # the lag force itself: the dashpots' steady force η v on a constant-velocity ramp
+    t = np.linspace(0.0, 60.0, 6001)
+    force = creep_lag_force(1e-4 * t, t, TRUTH)
+    assert force[-1] == pytest.approx(1e-4 * (float(TRUTH.eta0) + float(np.sum(TRUTH.eta))), rel=2e-3)
+
+
+def test_the_sensor_noise_comes_from_the_flags_the_metadata_or_the_rig():
+    a = Record({"time_s": np.arange(3.0), "pressure_Pa": np.zeros(3), "voltage_V": np.zeros(3),
+                "radius_m": np.full(3, 0.0185)}, {"radius_noise_m": "5e-7"})
+    b = dataclasses.replace(a, metadata={"radius_noise_m": "2e-6", "current_noise_A": "1e-6"})
+    assert sensor_noise([a]) == (5e-7, 2e-6)
+    assert sensor_noise([a, b]) == (2e-6, 1e-6)
+    assert sensor_noise([a, b], 1e-7, 3e-6) == (1e-7, 3e-6)
+    r0, i0 = sensor_noise([a], 0.0, 0.0)  # noise-free: a thousandth of the rig's sensors
+    assert r0 == pytest.approx(1e-9) and i0 == pytest.approx(2e-9)
+    bad = dataclasses.replace(a, metadata={"radius_noise_m": "1um"}, path="lab.csv")
+    with pytest.raises(jaxdea.RecordError, match="lab.csv.*radius_noise_m"):
+        sensor_noise([bad])
+
+
+@pytest.mark.parametrize("optimizer", ["lm", "lm-jax"])
+def test_the_fit_stops_on_the_noises_scale_and_says_why(optimizer):
+    """A least-squares problem whose optimum is reached in one Gauss–Newton step from a
+    far start: both optimisers stop there on the decrement, with the reason in words."""
+    A = np.random.default_rng(1).standard_normal((200, 3))
+    b = A @ np.array([1.0, -2.0, 0.5]) + np.random.default_rng(2).standard_normal(200)
+    res = lambda th, _=None: jnp.asarray(A) @ th - jnp.asarray(b)
+    jac = lambda th, _=None: jnp.asarray(A)
+    theta0 = jnp.zeros(3)
+    history = [float(jnp.sum(res(theta0) ** 2))]
+    run = ((lambda: _scipy_lsq(res, jac, theta0, "lm", 50, history, None, "s")) if optimizer == "lm"
+           else (lambda: _lm(res, jac, theta0, 50, 1e-10, history, None, "s")))
+    theta, iters, reason = run()
+    assert reason.startswith("converged") and iters <= 3, (reason, iters)
+    exact = np.linalg.lstsq(A, b, rcond=None)[0]
+    r = A @ np.asarray(theta) - b
+    assert float(r @ r) - float((A @ exact - b) @ (A @ exact - b)) < STOP_DECREMENT
+
+
+def test_a_noisy_prescribed_pressure_is_smoothed_and_a_clean_one_used_as_given():
+    n = 2001
+    t = np.linspace(0.0, 2.0, n)
+    clean = Record({"time_s": t, "pressure_Pa": np.full(n, 107.4 * MMHG), "voltage_V": np.where(t > 0.5, 4e3, 0.0),
+                    "radius_m": np.full(n, 0.0188)})
+    noise = 13.3 * np.random.default_rng(3).standard_normal(n)
+    noisy = dataclasses.replace(clean, columns={**clean.columns, "pressure_Pa": clean.pressure + noise})
+    np.testing.assert_array_equal(np.asarray(experiment_from_record(clean).pressure), clean.pressure)
+    e = experiment_from_record(noisy)
+    # the level to the noise's σ/√n, and its coefficients carried as nuisances with that information
+    assert np.max(np.abs(np.asarray(e.pressure) - 107.4 * MMHG)) < 5 * 13.3 / np.sqrt(n) * 3
+    assert e.pressure_basis is not None and e.pressure_info is not None
