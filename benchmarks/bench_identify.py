@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
-from numpy_model import elements
+from numpy_model import vector_field
 from scipy.integrate import solve_ivp
 
 import jaxdea
@@ -37,13 +37,11 @@ from jaxdea._rig import VirtualRig
 
 def scipy_residuals(records, layout, base, sigma=1e-6):
     geo = base.geometry
-    m, r0 = float(geo.m), float(geo.r0)
+    r0 = float(geo.r0)
 
     def res(theta):
         params = layout.from_theta(jnp.asarray(theta), base.params)
-        el = elements(params, geo)
-        k, eta, eta0 = np.asarray(params.k), np.asarray(params.eta), float(params.eta0)
-        n = k.size
+        field = vector_field(params, geo)
         tube = jaxdea.Tube(params, geo)
         sc = np.asarray(tube.state_scale())
         out = []
@@ -51,17 +49,7 @@ def scipy_residuals(records, layout, base, sigma=1e-6):
             t, P, u = rec.time, rec.pressure, rec.voltage
 
             def f(tt, z, uk):
-                x = z * sc
-                r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
-                dHmr, C, dC, Rs, Re, S = el(r)
-                v = Q / C
-                vel = mom / m
-                dx = np.empty_like(x)
-                dx[0] = vel
-                dx[1] = -(dHmr - 0.5 * v * v * dC) - eta0 * vel - np.sum(k * d) + S * np.interp(tt, t, P)
-                dx[2:2 + n] = vel - k / eta * d
-                dx[-1] = -v / Re + uk / Rs
-                return dx / sc
+                return field(z * sc, np.interp(tt, t, P), uk) / sc
 
             x0 = np.asarray(jaxdea.equilibrium(tube, float(P[0]), float(u[0])))
             jumps = np.flatnonzero(np.diff(u) != 0) + 1  # zero-order hold: integrate between jumps

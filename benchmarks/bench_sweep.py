@@ -17,7 +17,7 @@ import time
 
 import jax
 import numpy as np
-from numpy_model import elements
+from numpy_model import elements, vector_field
 from scipy.integrate import solve_ivp
 
 import jaxdea
@@ -36,11 +36,8 @@ from jaxdea._tuning import (
 
 def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):
     """The same loop in NumPy (closed forms), LSODA rtol 1e-9 on scaled states."""
-    pe, me = elements(plant.params, plant.geometry), elements(model.params, model.geometry)
-    pp = plant.params
-    k, eta, eta0, m = np.asarray(pp.k), np.asarray(pp.eta), float(pp.eta0), float(plant.geometry.m)
-    r0 = float(plant.geometry.r0)
-    n = k.size
+    field, me = vector_field(plant.params, plant.geometry), elements(model.params, model.geometry)
+    m, r0 = float(plant.geometry.m), float(plant.geometry.r0)
     sc_ = np.asarray(plant.state_scale())
 
     def ref(t):
@@ -49,22 +46,14 @@ def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):
 
     def f(t, z):
         x = z * sc_
-        r, mom, d, Q = x[0], x[1], x[2:2 + n], x[-1]
-        dHmr, C, dC, Rs, Re, S = pe(r)
-        mdHmr, mC, mdC, mRs, mRe, _ = me(r)
+        r, mom, Q = x[0], x[1], x[-1]
+        _, mC, mdC, mRs, mRe, _ = me(r)
         rs = ref(t) - r0
         sdHmr, sC, sdC, _, _, sS = me(rs)
         Qs = sC * np.sqrt(2 * max(sdHmr - sS * P_ctl, 1e-9) / sdC)
         alpha = mdC / (2 * mC**2) * PAPER_CQ * (Q + Qs)
         u = mRs * (-alpha * mom / m - (Q - Qs) / (PAPER_DELTA * PAPER_CQ) + Q / (mRe * mC))
-        v = Q / C
-        vel = mom / m
-        out = np.empty_like(x)
-        out[0] = vel
-        out[1] = -(dHmr - 0.5 * v * v * dC) - eta0 * vel - np.sum(k * d) + S * P_plant
-        out[2:2 + n] = vel - k / eta * d
-        out[-1] = -v / Re + u / Rs
-        return out / sc_
+        return field(x, P_plant, u) / sc_
 
     sol = solve_ivp(f, (ts[0], ts[-1]), np.asarray(x0) / sc_, method="LSODA", t_eval=ts, rtol=1e-9, atol=1e-9)
     if not sol.success:

@@ -898,7 +898,7 @@ def build_parser() -> argparse.ArgumentParser:
         "identify",
         help="fit the tube's parameters to records through the simulation (staged, with uncertainties)",
         description="Identify Θ1 (slow pressure ramp), Θ2 (voltage steps), ρ (current) and a joint refinement "
-        "through the differentiable replay of the records, with exact Jacobians; writes the SPEC §7 parameter "
+        "through the differentiable replay of the records, with forward-mode Jacobians; writes the SPEC §7 parameter "
         "file with standard errors, a Markdown report and one PNG of measured vs simulated per record. "
         "Records whose campaign is 'validation' are not fitted but scored (Table 2).",
         epilog="examples:\n  jaxdea identify rig-data/theta1-ramp.csv rig-data/theta2-*.csv --out tube.json\n"
@@ -926,9 +926,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--current-noise", type=_noise("current"), default=None, metavar="SIGMA",
                    help="the current sensor's noise, e.g. 2uA (default: the records' current_noise_A, else 2uA); "
                    "0: noise-free")
-    p.add_argument("--jacobian", choices=["exact", "frozen"], default="exact",
-                   help="forward-mode Jacobian through the replay: exact, or through the integrator's frozen "
-                   "Jacobian (same residuals, cheaper)")
+    p.add_argument("--jacobian", choices=["exact", "frozen"], default="frozen",
+                   help="forward-mode Jacobian through the replay: through the integrator's frozen Jacobian "
+                   "(default: the same residuals and optimum, about half the time), or exact (the derivative "
+                   "of the replay as run)")
     p.add_argument("--orders", default=None, metavar="N,N|auto",
                    help="numbers of creep branches to fit in theta2 and the joint refinement, BIC chooses "
                    "(e.g. 1,2); auto: theta2 grows from 2 branches while the BIC falls, and the joint keeps "
