@@ -1291,9 +1291,12 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, to
                 progress(f"{stage}: evaluation {count[0]}: loss {loss:.6g}")
         return r
 
+    clock = _StageClock(progress, stage, 4 * max_steps)
+
     def jacobian(th):
         J = np.asarray(jac(jnp.asarray(th)))
         njev[0] += 1
+        clock.tick()
         r = last.get(th.tobytes())
         if r is None:
             r = np.asarray(res(jnp.asarray(th)))
@@ -1313,6 +1316,22 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, to
     return jnp.asarray(out.x), int(out.njev or 0), reason
 
 
+
+
+class _StageClock:
+    """Says, once the compiled Jacobian has run twice, how long one takes and the most the
+    stage's remaining budget of `budget` Jacobians can take."""
+
+    def __init__(self, progress, stage, budget):
+        self.progress, self.stage, self.budget, self.times = progress, stage, budget, []
+
+    def tick(self):
+        self.times.append(time.perf_counter())
+        if self.progress and len(self.times) == 3:
+            per = (self.times[2] - self.times[1])
+            left = max(self.budget - 3, 0) * per
+            self.progress(f"{self.stage}: {per:.2g} s per Jacobian (with its residuals); the budget's "
+                          f"{self.budget} Jacobians end this stage within about {left:.0f} s more")
 
 
 class _Converged(Exception):
@@ -1344,8 +1363,10 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
     iters = 0
     tol = STOP_DECREMENT if tol is None else tol
     reason = f"ran its {max_steps} iterations (raise max_steps)"
+    clock = _StageClock(progress, stage, max_steps)
     for iters in range(1, max_steps + 1):
         J = np.asarray(jac(theta))
+        clock.tick()
         rn = np.asarray(r)
         dec = gauss_newton_decrement(J, rn)
         if dec < tol:

@@ -164,3 +164,21 @@ def test_a_noisy_prescribed_pressure_is_smoothed_and_a_clean_one_used_as_given()
     # the level to the noise's σ/√n, and its coefficients carried as nuisances with that information
     assert np.max(np.abs(np.asarray(e.pressure) - 107.4 * MMHG)) < 5 * 13.3 / np.sqrt(n) * 3
     assert e.pressure_basis is not None and e.pressure_info is not None
+
+
+@pytest.mark.parametrize("optimizer", ["lm", "lm-jax"])
+def test_a_stage_says_how_long_its_budget_can_take(optimizer):
+    """Rosenbrock's valley, a dozen Jacobians from (-1.2, 1): once the Jacobian has run
+    twice the fit prints its time per Jacobian and the bound of the remaining budget."""
+    res = lambda th, _=None: jnp.stack([10.0 * (th[1] - th[0] ** 2), 1.0 - th[0]])
+    jac = lambda th, _=None: jnp.array([[-20.0 * th[0], 10.0], [-1.0, 0.0]])
+    theta0 = jnp.array([-1.2, 1.0])
+    said = []
+    history = [float(jnp.sum(res(theta0) ** 2))]
+    if optimizer == "lm":
+        _, iters, _ = _scipy_lsq(res, jac, theta0, "lm", 50, history, said.append, "valley")
+    else:
+        _, iters, _ = _lm(res, jac, theta0, 50, 1e-12, history, said.append, "valley")
+    lines = [s for s in said if "per Jacobian" in s]
+    assert iters >= 3 and len(lines) == 1, (iters, said)
+    assert lines[0].startswith("valley: ") and "within about" in lines[0]
