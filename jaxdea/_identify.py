@@ -1172,8 +1172,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     # on the W > 0 cone's face Cγ = 0, where the stage's optimum may lie
     at_boundary = "Cg" in layout.names and \
         float(yeoh_to_abc(params.C1, params.C2, params.C3)[2]) < 1e-4 * float(params.C1)
-    if tolerance == "staged":  # its budget is a third of the last stage's, on purpose
-        reason = reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
+    if tolerance == "staged":  # a looser stop and, through `identify`, a third of the budget, on purpose
+        reason = (reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
+                  .replace(f"(below {tol:.3g})", f"(below {tol:.3g}, a thousandth of the noise's loss: close "
+                           "enough for the next stage)"))
     if progress:
         progress(f"{stage}: stopped: {reason}")
     if progress and decrement > max(1.0, tol) and tolerance != "staged":
@@ -1316,8 +1318,6 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, to
     return jnp.asarray(out.x), int(out.njev or 0), reason
 
 
-
-
 class _StageClock:
     """Says, once the compiled Jacobian has run twice, how long one takes and the most the
     stage's remaining budget of `budget` Jacobians can take."""
@@ -1342,8 +1342,7 @@ class _Converged(Exception):
 
 def _converged_reason(decrement: float, tol: float) -> str:
     return (f"converged: one more Gauss–Newton step would lower the loss by {decrement:.2g} (below {tol:.3g}"
-            + (": within a tenth of a standard error)" if tol <= STOP_DECREMENT else
-               ", a thousandth of the noise's loss: close enough for the next stage)"))
+            + (": within a tenth of a standard error)" if tol <= STOP_DECREMENT else ")"))
 
 
 def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
