@@ -20,6 +20,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ._errors import RecordError
+from ._matfile import read_mat_record, write_mat_record
 from ._misc import write_text
 
 REQUIRED = ("time_s", "pressure_Pa", "voltage_V", "radius_m")
@@ -66,6 +67,12 @@ class Record:
         return name in self.columns
 
 
+def _at(where: str, first_data_line: int | None, i: int) -> str:
+    """Where sample `i` is: its line in a text file (whose first sample is on line
+    `first_data_line`), or its number (`None`: a `.mat` file)."""
+    return f"{where}: sample {i + 1}" if first_data_line is None else f"{where}: line {first_data_line + i}"
+
+
 def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: int = 1, *,
               trusted=(), warn: bool = False) -> None:
     """Check a record's columns. The magnitude checks (a radius in cm, a voltage in kV, a
@@ -73,7 +80,7 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
     `warn` they warn instead of raising."""
     missing = [c for c in REQUIRED if c not in columns]
     if missing:
-        raise RecordError(f"{where}: line {max(first_data_line - 1, 1)}: missing required column(s) "
+        raise RecordError(f"{where}: line {max((first_data_line or 2) - 1, 1)}: missing required column(s) "
                           f"{', '.join(missing)} (required: {', '.join(REQUIRED)})")
     n = len(columns["time_s"])
     if n < 2:
@@ -82,12 +89,12 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             i = int(bad[0])
-            raise RecordError(f"{where}: line {first_data_line + i}: {name} = {values[i]} is not finite")
+            raise RecordError(f"{_at(where, first_data_line, i)}: {name} = {values[i]} is not finite")
     t = columns["time_s"]
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise RecordError(f"{where}: line {first_data_line + i}: time_s = {float(t[i])!r} does not increase "
+        raise RecordError(f"{_at(where, first_data_line, i)}: time_s = {float(t[i])!r} does not increase "
                           f"(previous {float(t[i - 1])!r}); time must be strictly increasing")
     for name, message in _magnitude_problems(columns, where, first_data_line):
         if name in trusted:
@@ -104,21 +111,21 @@ def _magnitude_problems(columns, where, first_data_line):
     i = int(np.argmax(np.abs(R - 0.0145)))
     if not (1e-3 < R[i] < 0.1):
         hint = " (a radius of 1.85 means someone wrote cm)" if 0.1 <= abs(R[i]) < 100 else ""
-        yield "radius_m", (f"{where}: line {first_data_line + i}: radius_m = {float(R[i])!r} is not a plausible "
+        yield "radius_m", (f"{_at(where, first_data_line, i)}: radius_m = {float(R[i])!r} is not a plausible "
                            f"radius in metres (expected 0.001–0.1 m){hint}; convert, or read with "
                            "units={'radius_m': 'cm'}")
     u = columns["voltage_V"]
     vmax = float(np.max(np.abs(u)))
     if 0 < vmax <= 20:
         i = int(np.argmax(np.abs(u)))
-        yield "voltage_V", (f"{where}: line {first_data_line + i}: voltage_V peaks at {float(u[i])!r} V, which looks "
+        yield "voltage_V", (f"{_at(where, first_data_line, i)}: voltage_V peaks at {float(u[i])!r} V, which looks "
                             "like kV (a DEA runs at kilovolts); read with units={'voltage_V': 'kV'}, or "
                             "units={'voltage_V': 'V'} if it is volts")
     P = columns["pressure_Pa"]
     pmax = float(np.max(np.abs(P)))
     if 0 < pmax <= 500:
         i = int(np.argmax(np.abs(P)))
-        yield "pressure_Pa", (f"{where}: line {first_data_line + i}: pressure_Pa peaks at {float(P[i])!r} Pa, which "
+        yield "pressure_Pa", (f"{_at(where, first_data_line, i)}: pressure_Pa peaks at {float(P[i])!r} Pa, which "
                               "looks like mmHg or kPa; read with units={'pressure_Pa': 'mmHg'}, or "
                               "units={'pressure_Pa': 'Pa'} if it is pascals")
 
@@ -149,27 +156,34 @@ def _read_lines(path: str, encoding: str | None) -> list[str]:
 
 def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
                 units: Mapping[str, str] | None = None, rename: Mapping[str, str] | None = None,
-                encoding: str | None = None) -> Record:
-    """Read and validate a record.
+                encoding: str | None = None, metadata: Mapping[str, str] | None = None) -> Record:
+    """Read and validate a record: a CSV file, or a MATLAB `.mat` file.
 
     **Arguments:**
 
-    - `path`: the CSV file.
+    - `path`: the CSV file, or a `.mat` file (MATLAB v4–v7, as `save`, Simulink's
+      "To Workspace" and dSPACE ControlDesk write; see `read_mat_variables` for how its
+      variables are named).
     - `sep`, `decimal`: for lab exports with `;` separators and decimal commas.
     - `units`: explicit units of columns whose values are not SI, e.g.
       `{"radius_m": "mm", "voltage_V": "kV"}` (values are converted to SI).
-    - `rename`: header names of a lab export mapped to the record's, e.g.
-      `{"R [mm]": "radius_m", "U [kV]": "voltage_V"}` (applied before `units`).
+    - `rename`: header names of a lab export (or a `.mat` file's variable names) mapped
+      to the record's, e.g. `{"R [mm]": "radius_m", "U [kV]": "voltage_V"}` or
+      `{"yout.time": "time_s", "yout.signals(2).values": "radius_m"}` (applied before
+      `units`).
     - `encoding`: the file's text encoding; default UTF-8, with or without the byte-order
       mark Excel writes (`"cp1252"` for Excel's plain CSV on Windows).
+    - `metadata`: metadata lines to add (e.g. `{"campaign": "theta2-step"}`); they win over
+      the file's own.
 
-    Raises `RecordError` naming the file, the line and the problem.
+    Raises `RecordError` naming the file, the line (or the variable) and the problem.
     """
-    from . import units as _units
-
     path = os.fspath(path)
+    if path.lower().endswith(".mat"):
+        return read_mat_record(path, units=units, rename=rename, metadata=metadata, finish=_finish)
     lines = _read_lines(path, encoding)
-    metadata: dict[str, str] = {}
+    found: dict[str, str] = {}
+    lines_of: dict[str, int] = {}
     header_line = None
     for i, line in enumerate(lines, start=1):
         stripped = line.strip()
@@ -180,7 +194,8 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
             if ":" not in body:
                 raise RecordError(f"{path}: line {i}: metadata must be '# key: value', got {line!r}")
             key, value = body.split(":", 1)
-            metadata[key.strip()] = value.strip()
+            found[key.strip()] = value.strip()
+            lines_of[key.strip()] = i
             continue
         header_line = i
         break
@@ -192,6 +207,13 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
             raise RecordError(f"{path}: line {header_line}: rename names column {old!r}, which the header "
                               f"does not have (columns: {', '.join(names)})")
     names = [(rename or {}).get(n, n) for n in names]
+    missing = [c for c in REQUIRED if c not in names]
+    if missing:
+        others = [c for c in (",", ";", "\t") if c != sep and c in lines[header_line - 1]]
+        hint = (f"; its columns look separated by {others[0]!r}, not {sep!r} (sep=)" if len(names) == 1 and others
+                else "; map the export's names with rename=")
+        raise RecordError(f"{path}: line {header_line}: missing required column(s) {', '.join(missing)} "
+                          f"(the header has {', '.join(repr(n) for n in names)}){hint}")
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")
@@ -215,16 +237,65 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
         rows.append((i + 1, row))
     data = np.array([r for _, r in rows], dtype=float).reshape(len(rows), len(names))
     columns = {name: data[:, j].copy() for j, name in enumerate(names)}
+    first = rows[0][0] if rows else header_line + 1
+    return _finish(columns, found, lines_of, path, first, units, metadata)
+
+
+_DIMENSIONS = {"time_s": "time", "pressure_Pa": "pressure", "voltage_V": "voltage", "command_V": "voltage",
+               "radius_m": "length", "reference_m": "length", "current_A": "current"}
+
+
+def _finish(columns, found, lines_of, path, first, units, metadata) -> Record:
+    """Add the caller's `metadata` to the file's (`found`, at lines `lines_of`), convert
+    the columns with explicit `units` to SI, validate, and build the record."""
+    from . import units as _units
+
+    found = {**found, **(metadata or {})}
+    lines_of = {k: v for k, v in lines_of.items() if k not in (metadata or {})}
     for name, unit in (units or {}).items():
         if name not in columns:
             raise RecordError(f"{path}: units given for {name!r}, which is not a column")
-        dim = {"time_s": "time", "pressure_Pa": "pressure", "voltage_V": "voltage", "command_V": "voltage",
-               "radius_m": "length", "reference_m": "length", "current_A": "current"}.get(name)
-        factor = _units.parse(f"1{unit}", dim)
+        try:
+            factor = _units.parse(f"1{unit}", _DIMENSIONS.get(name))
+        except _units.UnitError as e:
+            raise RecordError(f"{path}: units for {name!r}: {e}") from None
         columns[name] = columns[name] * factor
-    first = rows[0][0] if rows else header_line + 1
     _validate(columns, path, first, trusted=set(units or ()))
-    return Record(columns=columns, metadata=metadata, path=path)
+    _check_time_axis(columns["time_s"], found, lines_of, path, first)
+    return Record(columns=columns, metadata=found, path=path)
+
+
+# a step this many times the record's median step is a gap in the recording
+GAP_FACTOR = 10.0
+
+
+def _check_time_axis(t, metadata, metadata_lines, where, first_data_line):
+    """A record is sampled at a steady rate: its median step agrees with
+    `sample_rate_hz` (when the metadata give one) within 1 %, and no step is a gap
+    (longer than `GAP_FACTOR` median steps)."""
+    steps = np.diff(t)
+    median = float(np.median(steps))
+    text = metadata.get("sample_rate_hz", "").strip()
+    if text:
+        line = metadata_lines.get("sample_rate_hz")
+        at = f"{where}: line {line}" if line else where
+        try:
+            rate = float(text)
+        except ValueError:
+            rate = math.nan
+        if not (math.isfinite(rate) and rate > 0):
+            raise RecordError(f"{at}: sample_rate_hz = {text!r} is not a positive number of samples per second")
+        if abs(median * rate - 1.0) > 1e-2:
+            hint = (" (is the time column in ms? read with units={'time_s': 'ms'})"
+                    if abs(median * rate / 1e3 - 1.0) <= 1e-2 else "")
+            raise RecordError(f"{at}: sample_rate_hz = {text} says a step of {1.0 / rate:g} s, but time_s advances "
+                              f"by {median:g} per sample{hint}; correct the time column or sample_rate_hz")
+    big = np.flatnonzero(steps > GAP_FACTOR * median)
+    if big.size:
+        i = int(big[0]) + 1
+        raise RecordError(f"{_at(where, first_data_line, i)}: time_s jumps from {float(t[i - 1])!r} to "
+                          f"{float(t[i])!r} s, a gap of {float(steps[i - 1]):g} s in a record sampled every "
+                          f"{median:g} s; a record must have no gaps: split it there into two records")
 
 
 def _fmt(x: float) -> str:
@@ -233,9 +304,13 @@ def _fmt(x: float) -> str:
 
 def write_record(path: str | os.PathLike, record: Record, *, overwrite: bool = False) -> None:
     """Write a record in the SPEC §7 format (full float precision: reading it back
-    gives the same numbers). Refuses to replace an existing file unless `overwrite`."""
+    gives the same numbers), or as a MATLAB file when `path` ends in `.mat`. Refuses to
+    replace an existing file unless `overwrite`."""
     path = os.fspath(path)
-    _validate(record.columns, path, warn=True)  # never discard a finished run
+    _validate(record.columns, path, None, warn=True)  # never discard a finished run
+    if path.lower().endswith(".mat"):
+        write_mat_record(path, record, overwrite=overwrite)
+        return
     meta = {"jaxdea-record": "1", **record.metadata}
     out = [f"# {k}: {v}" for k, v in meta.items()]
     names = list(record.columns)
