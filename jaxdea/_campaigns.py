@@ -24,7 +24,7 @@ import numpy as np
 
 from ._errors import JaxdeaError, OverwriteError, ParameterError
 from ._inputs import Constant, Ramp, RateLimitedStep
-from ._misc import check_output_folder, write_text
+from ._misc import check_output_folder, is_incomplete, mark_complete, mark_incomplete, write_text
 from ._model import Tube
 from ._params import TubeParams, params_to_dict
 from ._records import Record, write_record
@@ -203,9 +203,9 @@ def _output_names(conds: Sequence[Condition], figures: bool = True) -> list[str]
 
 def check_outputs(out_dir: str, conds: Sequence[Condition], *, overwrite: bool = False, figures: bool = True) -> None:
     """Refuse early (before any run) when `out_dir` cannot hold the outputs or already
-    holds one of the files."""
+    holds one of the files (unless they are those of a write that did not finish)."""
     check_output_folder(out_dir)
-    if overwrite or not os.path.isdir(out_dir):
+    if overwrite or not os.path.isdir(out_dir) or is_incomplete(out_dir):
         return
     existing = [n for n in _output_names(conds, figures) if os.path.exists(os.path.join(out_dir, n))]
     if existing:
@@ -215,11 +215,15 @@ def check_outputs(out_dir: str, conds: Sequence[Condition], *, overwrite: bool =
 def write_campaigns(out_dir: str, results: Sequence[CampaignRecord], rig: VirtualRig, *, seed: int,
                     tube_source: str, spread: float = 0.0, overwrite: bool = False, figures: bool = True) -> str:
     """Write records, PNGs and `manifest.json` into `out_dir`; returns the manifest path.
-    Refuses to replace any existing file unless `overwrite` (other files are left alone)."""
+    Refuses to replace any existing file unless `overwrite` (other files are left alone).
+    The folder is marked incomplete (`jaxdea._misc.INCOMPLETE`) until the manifest, the
+    last file, is written: an interrupted write is replaced by the next one."""
     from ._plot import plot_record
 
     check_outputs(out_dir, [r.condition for r in results], overwrite=overwrite, figures=figures)
     os.makedirs(out_dir, exist_ok=True)
+    overwrite = overwrite or is_incomplete(out_dir)
+    mark_incomplete(out_dir, "jaxdea rig")
     entries = []
     for r in results:
         path = os.path.join(out_dir, f"{r.condition.name}.csv")
@@ -241,4 +245,5 @@ def write_campaigns(out_dir: str, results: Sequence[CampaignRecord], rig: Virtua
     }
     path = os.path.join(out_dir, "manifest.json")
     write_text(path, json.dumps(manifest, indent=2, allow_nan=False) + "\n", overwrite=overwrite)
+    mark_complete(out_dir)
     return path

@@ -1,5 +1,6 @@
 """Small helpers shared by the modules."""
 
+import contextlib
 import os
 import tempfile
 
@@ -108,3 +109,39 @@ def check_outputs(paths, *, overwrite: bool = False) -> None:
 def _check_writable(folder: str, what: str) -> None:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"{what}: folder {folder} is not writable")
+
+
+# a run in progress, or one that failed or was interrupted, leaves this file in its output
+# folder; a later run of the same command replaces such a folder's outputs without --force
+INCOMPLETE = ".jaxdea-incomplete"
+
+
+def is_incomplete(folder: str) -> bool:
+    """Whether `folder` holds the outputs of a run that did not finish."""
+    return os.path.exists(os.path.join(folder, INCOMPLETE))
+
+
+def mark_incomplete(folder: str, command: str) -> None:
+    """Mark `folder` as being written by `command` (until `mark_complete`)."""
+    write_text(os.path.join(folder, INCOMPLETE), f"a {command} run that has not finished wrote this folder; "
+               "rerunning it replaces its outputs\n", overwrite=True)
+
+
+def mark_complete(folder: str) -> None:
+    """Remove `mark_incomplete`'s mark: the run finished."""
+    os.remove(os.path.join(folder, INCOMPLETE))
+
+
+@contextlib.contextmanager
+def all_or_nothing(paths):
+    """A block that writes the files `paths`: if it fails or is interrupted, the ones it
+    created are removed again (files that existed before it are left as they are), so
+    that the same command reruns without `--force`."""
+    before = {p for p in paths if os.path.exists(p)}
+    try:
+        yield
+    except BaseException:
+        for p in paths:
+            if p not in before and os.path.isfile(p):
+                os.remove(p)
+        raise

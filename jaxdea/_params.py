@@ -156,6 +156,18 @@ class TubeParams(eqx.Module):
     def n_branches(self) -> int:
         return self.k.shape[-1]
 
+    def out_of_range(self):
+        """Whether any parameter is outside what `__check_init__` allows (non-finite, or
+        not > 0 where it must be): a boolean array, for checks under `jit` and `vmap`,
+        where `__check_init__` cannot see the values."""
+        bad = jnp.zeros((), bool)
+        for name in ("K1", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p"):
+            v = getattr(self, name)
+            bad = bad | jnp.any(~jnp.isfinite(v) | (v <= 0))
+        for name in ("C1", "C2", "C3"):
+            bad = bad | ~jnp.isfinite(getattr(self, name))
+        return bad
+
 
 DEFAULT_PARAMS = TubeParams()
 """The paper's Table 1 parameters (four creep branches; ρ_s and ρ_p by role, SPEC §3)."""
@@ -272,6 +284,8 @@ def params_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> TubePar
 def load_params(path: str | os.PathLike) -> TubeParams:
     """Read a parameter file (JSON, SI units, SPEC §7)."""
     path = os.fspath(path)
+    if not path.strip():
+        raise RecordError(f"parameter file {path!r}: an empty name; give the path of a JSON parameter file")
     try:
         with open(path, encoding="utf-8-sig") as f:
             data = json.load(f)
@@ -296,7 +310,7 @@ def save_params(path: str | os.PathLike, params: TubeParams, extra: Mapping[str,
     if extra:
         clash = set(extra) & set(data)
         if clash:
-            raise ValueError(f"extra keys {sorted(clash)} would shadow parameters")
+            raise ParameterError(f"extra keys {sorted(clash)} would shadow parameters")
         data.update(extra)
     write_text(path, json.dumps(data, indent=2) + "\n", overwrite=overwrite)
 

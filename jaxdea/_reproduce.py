@@ -50,7 +50,7 @@ from ._identify import (
     replay_substeps,
     validation_rmse,
 )
-from ._misc import check_output_folder, save_figure, write_text
+from ._misc import check_output_folder, is_incomplete, mark_complete, mark_incomplete, save_figure, write_text
 from ._model import Tube
 from ._observe import EKF
 from ._params import TubeParams, params_to_dict, save_params
@@ -119,17 +119,12 @@ class Settings:
                         pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
 
 
-# a run in progress, or one that failed or was interrupted, leaves this file in its folder;
-# a later run replaces such a folder's outputs without being forced
-INCOMPLETE = ".jaxdea-incomplete"
-
-
 def check_outputs(out_dir: str, overwrite: bool) -> None:
     """Refuse before anything runs if any file the run would write exists (unless
     `overwrite`, or the files are those of a run that did not finish); other files in
     `out_dir` are never touched."""
     check_output_folder(out_dir)
-    if overwrite or not os.path.isdir(out_dir) or os.path.exists(os.path.join(out_dir, INCOMPLETE)):
+    if overwrite or not os.path.isdir(out_dir) or is_incomplete(out_dir):
         return
     existing = [n for n in OUTPUTS if os.path.exists(os.path.join(out_dir, n))]
     if os.path.isdir(os.path.join(out_dir, "records")):
@@ -845,11 +840,9 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     s = settings or (Settings.quick() if quick else Settings())
     check_outputs(out_dir, overwrite)
     os.makedirs(out_dir, exist_ok=True)
-    marker = os.path.join(out_dir, INCOMPLETE)
     # the outputs of an unfinished run are replaced by the next one
-    overwrite = overwrite or os.path.exists(marker)
-    write_text(marker, "a jaxdea reproduce run that has not finished wrote this folder; rerunning it replaces "
-               "its outputs\n", overwrite=True)
+    overwrite = overwrite or is_incomplete(out_dir)
+    mark_incomplete(out_dir, "jaxdea reproduce")
     t_start = time.perf_counter()
     timing = {}
     steps = 11
@@ -937,6 +930,6 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     res["seconds"] = time.perf_counter() - t_start
     write_text(os.path.join(out_dir, "results.json"), json.dumps(_json_ready(res), indent=2) + "\n",
                overwrite=overwrite)
-    os.remove(marker)
+    mark_complete(out_dir)
     say(f"wrote {out_dir}/report.md, report.html, results.json and {len(FIGURES)} figures")
     return res

@@ -29,7 +29,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._errors import SimulationError
+from ._errors import ParameterError, SimulationError
 from ._inputs import AbstractInput, as_input
 from ._misc import is_traced
 from ._model import Tube
@@ -81,13 +81,13 @@ class SolverOptions(eqx.Module):
 
     def __check_init__(self):
         if self.method not in _SOLVERS:
-            raise ValueError(f"unknown solver method {self.method!r}; choose from {sorted(_SOLVERS)}")
+            raise ParameterError(f"unknown solver method {self.method!r}; choose from {sorted(_SOLVERS)}")
         if self.adjoint not in ("reverse", "forward", "checkpoint"):
-            raise ValueError(f"adjoint must be 'reverse', 'forward' or 'checkpoint', got {self.adjoint!r}")
+            raise ParameterError(f"adjoint must be 'reverse', 'forward' or 'checkpoint', got {self.adjoint!r}")
         if self.dt is not None and not self.dt > 0:
-            raise ValueError(f"fixed step dt = {self.dt} s must be > 0")
+            raise ParameterError(f"fixed step dt = {self.dt} s must be > 0")
         if not (self.rtol > 0 and self.atol > 0):
-            raise ValueError(f"tolerances must be > 0, got rtol={self.rtol}, atol={self.atol}")
+            raise ParameterError(f"tolerances must be > 0, got rtol={self.rtol}, atol={self.atol}")
 
     def controller(self, t0, t1, n_fixed, breakpoints, jumps):
         if self.dt is not None:
@@ -179,12 +179,12 @@ def simulate(
     if x0 is not None:
         x0 = jnp.asarray(x0, jnp.float64)
         if x0.shape != (tube.n_state,):
-            raise ValueError(f"x0 has shape {x0.shape}, but this tube has {tube.n_state} states "
+            raise ParameterError(f"x0 has shape {x0.shape}, but this tube has {tube.n_state} states "
                              f"[r, p, d_1..d_{tube.n_branches}, Q]")
     n_fixed = None
     if options.dt is not None:
         if is_traced(ts):
-            raise ValueError("fixed-step simulation needs concrete save times ts (close over them "
+            raise ParameterError("fixed-step simulation needs concrete save times ts (close over them "
                              "instead of passing them through jit)")
         ts_np = np.asarray(ts)
         span = float(ts_np[-1] - ts_np[0])
@@ -195,6 +195,11 @@ def simulate(
     # without x0 the starting equilibrium is found inside the compiled run; when there is
     # none (traced arguments aside), it is looked for again to raise a StaticsError
     concrete = not is_traced((tube, pressure, voltage, ts))
+    if is_traced(tube.params):  # the checks of TubeParams cannot see traced values: check them in the run
+        tube = eqx.tree_at(lambda t: t.params, tube,
+                           eqx.error_if(tube.params, tube.params.out_of_range(), _OUT_OF_RANGE))
+    elif bool(tube.params.out_of_range()):
+        tube.params.__check_init__()  # a tube built around the checks (eqx.tree_at): name the value
     traj, status = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
     if is_traced(status):
         failed = (status[0] != 0) | (status[1] >= 0)
@@ -213,13 +218,17 @@ def simulate(
     return traj
 
 
+_OUT_OF_RANGE = ("jaxdea.simulate: a tube parameter is out of range: K1, eta0, k, eta, eps_r, rho_s and rho_p "
+                 "must be finite and > 0, C1, C2, C3 finite")
+
+
 def _check_ts(ts):
     if np.ndim(ts) != 1 or ts.shape[0] < 2:
-        raise ValueError(f"ts must be a 1-d array of at least two save times, got shape {np.shape(ts)}")
+        raise ParameterError(f"ts must be a 1-d array of at least two save times, got shape {np.shape(ts)}")
     if not is_traced(ts):
         t = np.asarray(ts)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-            raise ValueError("ts must be finite and strictly increasing")
+            raise ParameterError("ts must be finite and strictly increasing")
 
 
 _MAX_REVERSE_INPUT_SIZE = 256

@@ -12,7 +12,7 @@ import time
 from . import units
 from ._cache import enable_compilation_cache
 from ._errors import JaxdeaError
-from ._misc import check_output_folder, check_outputs, save_figure
+from ._misc import all_or_nothing, check_output_folder, check_outputs, save_figure
 
 EPILOG_MAIN = """\
 examples:
@@ -30,19 +30,31 @@ Compiled programs are kept in ~/.cache/jaxdea/jax, so a repeated command starts 
 """
 
 
-def _quantity(dimension, *, minimum: float | None = None, strict: bool = False):
-    """A value with a unit of `dimension`, checked at parse time: finite, and at least
-    (`strict`: above) `minimum` where one is given."""
+def _quantity(dimension, *, minimum: float | None = None, strict: bool = False,
+              maximum: tuple[float, str] | None = None):
+    """A value with a unit of `dimension`, checked at parse time: finite, at least
+    (`strict`: above) `minimum`, and at most `maximum = (value, what it is)` where given."""
 
     def parse(text):
         try:
             value = units.parse(text, dimension)
         except units.UnitError as e:
             raise argparse.ArgumentTypeError(str(e)) from None
-        return _check_range(text, value, minimum, strict)
+        value = _check_range(text, value, minimum, strict)
+        if maximum is not None and value > maximum[0]:
+            raise argparse.ArgumentTypeError(f"{text!r} is above {maximum[1]}")
+        return value
 
     parse.__name__ = dimension
     return parse
+
+
+def _seed(text):
+    """A random seed: an integer >= 0."""
+    return _number(minimum=0, integer=True)(text)
+
+
+_seed.__name__ = "seed"
 
 
 def _positive(dimension):
@@ -92,6 +104,40 @@ def _number(*, minimum: float | None = None, strict: bool = False, integer: bool
     return parse
 
 
+def _mapping(kind: str):
+    """`KEY=VALUE` (one entry of a repeatable option)."""
+
+    def parse(text):
+        key, sep, value = text.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}")
+        return key.strip(), value.strip()
+
+    parse.__name__ = kind
+    return parse
+
+
+def _add_record_options(p) -> None:
+    """How to read a rig's own export: separators, encoding, column names and units."""
+    p.add_argument("--encoding", default=None, metavar="NAME",
+                   help="the records' text encoding (default UTF-8, with or without a byte-order mark; "
+                        "cp1252 for Excel's plain CSV)")
+    p.add_argument("--sep", default=",", metavar="CHAR", help="the records' column separator (default ',')")
+    p.add_argument("--decimal", default=".", metavar="CHAR", help="the records' decimal mark (default '.')")
+    p.add_argument("--rename", type=_mapping("COLUMN=NAME"), action="append", default=[], metavar="COLUMN=NAME",
+                   help="a column of the export (or a .mat file's variable) that holds one of the record's "
+                        "columns, e.g. --rename 'R [mm]=radius_m' or --rename yout.time=time_s; repeatable")
+    p.add_argument("--units", type=_mapping("NAME=UNIT"), action="append", default=[], metavar="NAME=UNIT",
+                   help="the unit of a column that is not SI, e.g. --units radius_m=mm; repeatable")
+    p.add_argument("--metadata", type=_mapping("KEY=VALUE"), action="append", default=[], metavar="KEY=VALUE",
+                   help="a metadata line the records lack, e.g. --metadata sample_rate_hz=1000; repeatable")
+
+
+def _record_options(args) -> dict:
+    return {"encoding": args.encoding, "sep": args.sep, "decimal": args.decimal,
+            "rename": dict(args.rename), "units": dict(args.units), "metadata": dict(args.metadata)}
+
+
 def _out_paths(out: str, force: bool, suffixes=(".png",)):
     """The output file and its siblings (PNG...); refuse to overwrite unless forced."""
     stem, ext = os.path.splitext(out)
@@ -102,8 +148,12 @@ def _out_paths(out: str, force: bool, suffixes=(".png",)):
     return paths
 
 
+_STARTED = [time.perf_counter()]  # when the command began (reset by main)
+
+
 def _progress(msg: str) -> None:
-    print(f"[jaxdea] {msg}", file=sys.stderr, flush=True)
+    """A progress line on stderr, with the time since the command began."""
+    print(f"[jaxdea {time.perf_counter() - _STARTED[0]:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
 def cmd_simulate(args) -> int:
@@ -121,7 +171,7 @@ def cmd_simulate(args) -> int:
     params = load_params(args.params) if args.params is not None else TubeParams()
     tube = Tube(params)
     if args.inputs:
-        rec = read_record(args.inputs, encoding=args.encoding)
+        rec = read_record(args.inputs, **_record_options(args))
         ts = np.asarray(rec.time)
         pressure = PiecewiseLinear(ts, rec.pressure)
         voltage = PiecewiseLinear(ts, rec.voltage)
@@ -162,8 +212,9 @@ def cmd_simulate(args) -> int:
         "solver": f"{options.method} rtol=atol={options.rtol:g}",
     }
     record = record_from_trajectory(traj, meta)
-    write_record(out, record, overwrite=args.force)
-    plot_record(record, png, title=source, overwrite=args.force)
+    with all_or_nothing([out, png]):
+        plot_record(record, png, title=source, overwrite=args.force)
+        write_record(out, record, overwrite=args.force)
     R = np.asarray(traj.radius)
     print(f"radius   {units.format(R[0], 'length', 'cm')} -> {units.format(R[-1], 'length', 'cm')} "
           f"(max {units.format(R.max(), 'length', 'cm')})")
@@ -180,10 +231,12 @@ def cmd_statics(args) -> int:
     from ._statics import equilibrium, pull_in
 
     tube = Tube(load_params(args.params) if args.params is not None else TubeParams())
+    _progress(f"equilibrium at {units.format(args.pressure, 'pressure')}, {units.format(args.voltage, 'voltage')}")
     x = equilibrium(tube, args.pressure, args.voltage)
     R = float(x[0] + tube.geometry.r0)
     print(f"equilibrium at P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')}: "
           f"R = {units.format(R, 'length', 'cm')}, C = {float(tube.capacitance(x[0])) * 1e9:.4g} nF")
+    _progress("pull-in voltage (the largest voltage with an equilibrium)")
     pi = pull_in(tube, args.pressure)
     print(f"pull-in at P={units.format(args.pressure, 'pressure')}: u = {units.format(pi.voltage, 'voltage')}, "
           f"R = {units.format(pi.radius, 'length', 'cm')}")
@@ -287,9 +340,6 @@ def cmd_control(args) -> int:
     columns = {"time_s": run.ts, "pressure_Pa": run.pressure, "voltage_V": run.voltage, "radius_m": R,
                "current_A": run.current, "reference_m": run.reference, **cols}
     record = Record(columns=columns, metadata=meta)
-    write_record(paths[0], record, overwrite=args.force)
-    plot_record(record, paths[1], f"{args.controller} ({args.mode}) to {args.target * 100:.4g} cm",
-                overwrite=args.force)
     m = step_metrics(run)
     if run.tripped is not None:
         m["breakdown_guard_tripped"] = bool(np.any(run.tripped))
@@ -302,8 +352,12 @@ def cmd_control(args) -> int:
             m["radius_shift_after_pressure_step_m"] = float(run.radius[after].mean() - run.radius[before].mean())
             m["peak_radius_move_after_pressure_step_m"] = float(
                 np.max(np.abs(run.radius[ts >= args.pressure_step_at] - run.radius[before].mean())))
-    _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target, "controller": args.controller,
-                           "mode": args.mode}, args.force)
+    with all_or_nothing(paths):
+        plot_record(record, paths[1], f"{args.controller} ({args.mode}) to {args.target * 100:.4g} cm",
+                    overwrite=args.force)
+        write_record(paths[0], record, overwrite=args.force)
+        _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target,
+                               "controller": args.controller, "mode": args.mode}, args.force)
     settle = (f"{m['settling_time_s']:.3f} s" if np.isfinite(m["settling_time_s"])
               else "not within the run (creep residue, Remark 6)")
     print(f"settling (2 %): {settle}; overshoot {m['overshoot_percent']:.2f} %; steady-state error "
@@ -316,6 +370,26 @@ def cmd_control(args) -> int:
               f"{m['peak_radius_move_after_pressure_step_m'] * 1e6:.1f} µm)")
     print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _fixed(names) -> tuple:
+    """`--fix` names: the parameter file's (K1, C1, C2, C3, eta0, k, eta, eps_r, rho_s,
+    rho_p) or the fit's own coordinates of the Yeoh block (Ca, Cb, Cg); C1, C2 and C3
+    are held together, as the block they are fitted in."""
+    import difflib
+
+    file_names = ("K1", "C1", "C2", "C3", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p")
+    allowed = file_names + ("Ca", "Cb", "Cg")
+    for name in names:
+        if name not in allowed:
+            close = difflib.get_close_matches(name, allowed, n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise JaxdeaError(f"--fix {name!r} is not a parameter's name{hint}; choose from {', '.join(file_names)}")
+    yeoh = {n for n in names if n in ("C1", "C2", "C3")}
+    if yeoh and yeoh != {"C1", "C2", "C3"}:
+        raise JaxdeaError(f"--fix {', '.join(sorted(yeoh))}: the Yeoh constants are fitted as one block; "
+                          "fix C1, C2 and C3 together, or none of them")
+    return tuple(dict.fromkeys({"C1": "Ca", "C2": "Cb", "C3": "Cg"}.get(n, n) for n in names))
 
 
 def _orders(text, start=None):
@@ -356,7 +430,9 @@ def cmd_identify(args) -> int:
         names[name] = p
     figures = [f"{stem}-{name}.png" for name in names]
     check_outputs([args.out, report, *figures], overwrite=args.force)
-    records = [read_record(p, encoding=args.encoding) for p in args.records]
+    fixed = _fixed(args.fix)
+    orders = _orders(args.orders, args.start)
+    records = [read_record(p, **_record_options(args)) for p in args.records]
     stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
     start = Tube(load_params(args.start)) if args.start else None
     fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
@@ -366,9 +442,9 @@ def cmd_identify(args) -> int:
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
                           sigma_radius=sigma_radius, sigma_current=sigma_current,
-                          max_steps=args.max_steps, progress=_progress, fixed=tuple(args.fix),
+                          max_steps=args.max_steps, progress=_progress, fixed=fixed,
                           jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
-                          coordinates=args.coordinates, orders=_orders(args.orders, args.start), static=not args.no_static_start)
+                          coordinates=args.coordinates, orders=orders, static=not args.no_static_start)
     last = fits[-1]
     extra = {"identification": {
         "stages": [f.summary() | information_criteria(f) for f in fits],
@@ -382,7 +458,6 @@ def cmd_identify(args) -> int:
     if val_recs:
         rows = validation_rmse(tube, val_recs)
         extra["identification"]["validation_rmse"] = rows
-    save_params(args.out, tube.params, extra, overwrite=args.force)
     lines = [f"# Identification report ({', '.join(stages)})", "",
              f"Records: {', '.join(r.path for r in fit_recs)}; optimizer {args.optimizer}; "
              f"{time.perf_counter() - t0:.1f} s.", "", "| parameter | value |", "|---|---|"]
@@ -409,12 +484,14 @@ def cmd_identify(args) -> int:
         for row in rows:
             cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
             lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
-    figs = []
-    for r, png in zip(records, figures):
-        plot_fit(tube, r, png, overwrite=args.force)
-        figs.append(png)
+    figs = figures
     lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
-    write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
+    # the parameter file last; an interrupted or failed write leaves none of the three kinds
+    with all_or_nothing([args.out, report, *figures]):
+        for r, png in zip(records, figures):
+            plot_fit(tube, r, png, overwrite=args.force)
+        write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
+        save_params(args.out, tube.params, extra, overwrite=args.force)
     for f, r in zip(fits, rms):
         print(f"{f.stage}: loss {f.loss:.6g}, rms residual {r:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
               + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else "")
@@ -488,24 +565,21 @@ def cmd_tune(args) -> int:
         a.legend()
     axes[0].set_title("tuning history (cf. Fig. 12)")
     fig.tight_layout()
-    save_figure(fig, png, overwrite=args.force)
-    _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
-                     "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
-                     "results": {m: {**r.values, "values": r.values, "cost": r.cost,
-                                     "forward_evaluations": r.forward_evaluations, "seconds": r.seconds,
-                                     "gradient_cost_ratio": r.gradient_cost_ratio, "corrections": r.corrections,
-                                     "history": r.history}
-                                 for m, r in results.items()}}, args.force)
+    with all_or_nothing([js, png]):
+        save_figure(fig, png, overwrite=args.force)
+        _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
+                         "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
+                         "results": {m: {**r.values, "values": r.values, "cost": r.cost,
+                                         "forward_evaluations": r.forward_evaluations, "seconds": r.seconds,
+                                         "gradient_cost_ratio": r.gradient_cost_ratio,
+                                         "corrections": r.corrections, "history": r.history}
+                                     for m, r in results.items()}}, args.force)
     print(f"wrote {js} and {png}")
     return 0
 
 
 def cmd_sweep(args) -> int:
     import jax
-    import numpy as np
-
-    from ._plot import _plt
-    from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, monte_carlo, sensitivities
 
     # multi-host (after jax.distributed.initialize()): every process computes, process 0 writes
     lead = jax.process_index() == 0
@@ -515,6 +589,17 @@ def cmd_sweep(args) -> int:
         if os.path.isdir(args.out):
             check_outputs(paths, overwrite=args.force)
         os.makedirs(args.out, exist_ok=True)
+    with all_or_nothing(paths if lead else []):  # a failed or interrupted run leaves none of them
+        return _sweep(args, paths, lead)
+
+
+def _sweep(args, paths, lead) -> int:
+    import jax
+    import numpy as np
+
+    from ._plot import _plt
+    from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, monte_carlo, sensitivities
+
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
     _progress(f"Fig. 14 sweep: 7 parameters at ±{args.spread * 100:g} % on {len(jax.devices())} device(s)")
@@ -633,7 +718,9 @@ def cmd_rig(args) -> int:
 def cmd_reproduce(args) -> int:
     from ._reproduce import reproduce
 
-    res = reproduce(args.out, quick=args.quick, seed=args.seed, overwrite=args.force, progress=_progress)
+    # reproduce's own progress lines carry the time since it began
+    res = reproduce(args.out, quick=args.quick, seed=args.seed, overwrite=args.force,
+                    progress=lambda msg: print(f"[jaxdea] {msg}", file=sys.stderr, flush=True))
     idn = res["identification"]["parameters"]
     print(f"identified eps_r {idn['eps_r']['relative_error'] * 100:+.3f} %, C1 {idn['C1']['relative_error'] * 100:+.3f} %, "
           f"rho_s {idn['rho_s']['relative_error'] * 100:+.3f} % from the truth; "
@@ -678,9 +765,10 @@ def cmd_heartbeat(args) -> int:
     study = heartbeat_study(rig, heart=heart, hand=hand, beats=args.beats,
                             optimise_steps=args.steps if args.optimize else 0, progress=_progress)
     s = study["summary"]
-    _write_json(paths[0], s, args.force)
-    save_heartbeat_csv(paths[1], study, overwrite=args.force)
-    plot_heartbeat(paths[2], study, overwrite=args.force)
+    with all_or_nothing(paths):
+        plot_heartbeat(paths[2], study, overwrite=args.force)
+        save_heartbeat_csv(paths[1], study, overwrite=args.force)
+        _write_json(paths[0], s, args.force)
     ina = s["inactive_last_beat"]
     print(f"inactive tube: heart work {ina['heart_work_J'] * 1e3:.1f} mJ per beat, systolic "
           f"{ina['systolic_Pa'] / MMHG:.1f}, end-diastolic {ina['end_diastolic_Pa'] / MMHG:.1f} mmHg")
@@ -700,8 +788,16 @@ def cmd_heartbeat(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with an error in one line (the value, what is allowed, where the help is)
+    instead of the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxdea",
         description="Differentiable simulator, identifier and controller-design bench for the DEA tube.",
         epilog=EPILOG_MAIN,
@@ -727,7 +823,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="jaxdea-reproduce", metavar="DIR", help="output folder (default jaxdea-reproduce)")
     p.add_argument("--quick", action="store_true", help="short records and horizons, fewer gain sets (CI, first look)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the rig's sensor noise and of the second tube (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the rig's sensor noise and of the second tube (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite the files of an earlier run in DIR")
     p.set_defaults(func=cmd_reproduce)
 
@@ -750,9 +846,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
-    p.add_argument("--encoding", default=None, metavar="NAME",
-                   help="the record's text encoding (default UTF-8, with or without a byte-order mark; "
-                        "cp1252 for Excel's plain CSV)")
+    _add_record_options(p)
     p.add_argument("--method", default="rodas4",
                    help="ODE solver: rodas4 (default, jaxdea's adaptive Rosenbrock) or diffrax's kvaerno3/4/5")
     p.add_argument("--rtol", type=_number(minimum=0.0, strict=True), default=None,
@@ -769,9 +863,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="example:\n  jaxdea statics --pressure 107.4mmHg --voltage 4kV",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--pressure", type=_quantity("pressure"), default=units.parse("107.4mmHg"))
-    p.add_argument("--voltage", type=_quantity("voltage"), default=0.0)
-    p.add_argument("--params", metavar="FILE")
+    p.add_argument("--pressure", type=_quantity("pressure"), default=units.parse("107.4mmHg"),
+                   help="transmural pressure (default 107.4mmHg)")
+    p.add_argument("--voltage", type=_quantity("voltage"), default=0.0, help="held voltage (default 0kV)")
+    p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.set_defaults(func=cmd_statics)
 
     p = sub.add_parser(
@@ -787,9 +882,10 @@ def build_parser() -> argparse.ArgumentParser:
         "  jaxdea rig validation --out mine --tube tube.json --no-noise",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("campaign", choices=["theta1", "theta2", "validation", "all"])
+    p.add_argument("campaign", choices=["theta1", "theta2", "validation", "all"],
+                   help="theta1: the slow pressure ramp; theta2: the voltage steps; validation: Table 2's runs; all")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the records (created if missing)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (and of --spread)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise (and of --spread)")
     p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
                    help="the true tube's parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--spread", type=_percent, default=0.0,
@@ -815,13 +911,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--out pid.csv",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc")
+    p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
+                   help="idapbc: the paper's energy-shaping law (default); pid: the PID it is compared with")
     p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"), help="target radius R*")
     p.add_argument("--prestretch", type=_positive("length"), default=units.parse("1.85cm"),
                    help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
-    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("0.3s"), help="rise of the reference")
+    p.add_argument("--rise", type=_positive("time"), default=units.parse("0.3s"), help="rise of the reference")
     p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the reference (default 0s)")
-    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"))
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="length of the run (default 3s)")
     p.add_argument("--cq", type=_si_or_unit("capacitance"), default=2.9973e-7, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
     p.add_argument("--delta", type=_si_or_unit("resistance"), default=9.3064e4, help="IDA-PBC delta [Ohm]")
     p.add_argument("--kp", type=_number(minimum=0.0), default=3e7, help="PID proportional gain [V/m]")
@@ -829,7 +926,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kd", type=_number(minimum=0.0), default=9e4, help="PID derivative gain [V s/m]")
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
     p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
-    p.add_argument("--mode", choices=["continuous", "rig"], default="continuous")
+    p.add_argument("--mode", choices=["continuous", "rig"], default="continuous",
+                   help="continuous: the controller inside the vector field (the paper's simulations); rig: "
+                   "sampled at 1 kHz on the virtual rig, with its sensors, amplifier and an observer")
     p.add_argument("--observer", choices=["luenberger", "extended", "ekf", "none"], default="luenberger",
                    help="rig mode: estimate p, d, Q from the radius — luenberger: the paper's linear observer; "
                    "extended: the same gain with the nonlinear model's prediction; ekf: extended Kalman filter on "
@@ -855,7 +954,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continuous mode: a matched disturbance added to the voltage (e.g. 200V)")
     p.add_argument("--params", metavar="FILE", help="the controller's model (JSON); default Table 1")
     p.add_argument("--tube", metavar="FILE", help="the plant, if not the model (e.g. a second tube)")
-    p.add_argument("--seed", type=int, default=0, help="rig mode: seed of the sensor noise")
+    p.add_argument("--seed", type=_seed, default=0, help="rig mode: seed of the sensor noise")
     p.add_argument("--out", required=True, metavar="RUN.csv", help="record; PNG and JSON go next to it")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_control)
@@ -879,7 +978,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stroke-volume", type=_quantity("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
     p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
-    p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("4.5kV"), help="peak voltage")
+    p.add_argument("--voltage", type=_quantity("voltage", minimum=0.0, maximum=(10e3, "the 10 kV the rig's amplifier gives")), default=units.parse("4.5kV"), help="peak voltage")
     p.add_argument("--lead", type=_nonnegative("time"), default=units.parse("30ms"),
                    help="voltage on this long before the start of ejection (default 30ms)")
     p.add_argument("--lag", type=_nonnegative("time"), default=0.0,
@@ -890,7 +989,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
     p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
                    help="the tube's parameter file (JSON); default Table 1")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the study's JSON, CSV and figure")
     p.add_argument("--force", action="store_true", help="overwrite earlier heartbeat outputs in DIR")
     p.set_defaults(func=cmd_heartbeat)
 
@@ -906,20 +1005,23 @@ def build_parser() -> argparse.ArgumentParser:
         "  jaxdea identify rig-data/theta*.csv --orders 1,2 --jacobian frozen --out tube.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("records", nargs="+", metavar="RECORD")
-    p.add_argument("--encoding", default=None, metavar="NAME",
-                   help="the records' text encoding (default UTF-8, with or without a byte-order mark; "
-                        "cp1252 for Excel's plain CSV)")
-    p.add_argument("--out", required=True, metavar="PARAMS.json")
-    p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all")
-    p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm")
+    p.add_argument("records", nargs="+", metavar="RECORD",
+                   help="records (CSV or .mat); those whose campaign is 'validation' are scored, not fitted")
+    _add_record_options(p)
+    p.add_argument("--out", required=True, metavar="PARAMS.json",
+                   help="the parameter file to write; its report and figures go next to it")
+    p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all",
+                   help="one stage, or all four in turn (default)")
+    p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm",
+                   help="lm: MINPACK's Levenberg-Marquardt on the compiled Jacobians (default); trf: scipy's "
+                   "trust region; lm-jax: optimistix's Levenberg-Marquardt; optax: Adam")
     p.add_argument("--params", "--start", dest="start", metavar="FILE",
                    help="the starting parameter file (default: Table 1 scaled by 1.2/0.8)")
     p.add_argument("--max-steps", "--steps", dest="max_steps", type=_number(minimum=1, integer=True), default=60,
                    help="the most optimiser iterations per stage (default 60)")
     p.add_argument("--fix", action="append", default=[], metavar="NAME",
-                   help="a parameter to hold at its start value (repeatable), e.g. --fix K1 (not determined by the "
-                   "paper's experiments)")
+                   help="a parameter to hold at its start value, by its name in the parameter file (repeatable), "
+                   "e.g. --fix K1 (not determined by the paper's experiments); C1, C2, C3 are held together")
     p.add_argument("--radius-noise", type=_noise("length"), default=None, metavar="SIGMA",
                    help="the radius sensor's noise, e.g. 1um (default: the records' radius_noise_m, else 1um); "
                    "0: noise-free records, fitted to the nanometre and the noise estimated from the residual")
@@ -943,7 +1045,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "linear solve, used when it lowers the loss)")
     p.add_argument("--bootstrap", type=int, default=0, metavar="K",
                    help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's noise")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the bootstrap's noise")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_identify)
 
@@ -954,23 +1056,30 @@ def build_parser() -> argparse.ArgumentParser:
                "  jaxdea tune --controller pid --duration 1s --start-kp 3e6 --out pid.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"))
-    p.add_argument("--prestretch", type=_positive("length"), default=units.parse("1.85cm"))
-    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("0.3s"))
+    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"),
+                   help="target radius (default 1.95cm)")
+    p.add_argument("--prestretch", type=_positive("length"), default=units.parse("1.85cm"),
+                   help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
+    p.add_argument("--rise", type=_positive("time"), default=units.parse("0.3s"),
+                   help="rise of the reference (default 0.3s)")
     p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="t_f of cost (30)")
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
                    help="idapbc: tune C_Q and delta (the paper's problem); pid: tune kp, ki, kd")
-    p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7)
-    p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4)
+    p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7,
+                   help="IDA-PBC start, F or e.g. 899nF (default 3x the paper's)")
+    p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4,
+                   help="IDA-PBC start, Ohm or e.g. 279kOhm (default 3x the paper's)")
     p.add_argument("--start-kp", type=_number(minimum=0.0, strict=True), default=3e6, help="PID start, V/m")
     p.add_argument("--start-ki", type=_number(minimum=0.0, strict=True), default=9e7, help="PID start, V/(m s)")
     p.add_argument("--start-kd", type=_number(minimum=0.0, strict=True), default=3e3, help="PID start, V s/m")
-    p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient")
+    p.add_argument("--method", choices=["gradient", "nelder-mead", "both"], default="gradient",
+                   help="gradient (default), the paper's Nelder-Mead, or both side by side")
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs",
                    help="gradient method: L-BFGS with a line search (default) or optax Adam")
     p.add_argument("--steps", "--max-steps", dest="steps", type=_number(minimum=1, integer=True), default=60,
                    help="iterations (Nelder-Mead: at most 4x as many evaluations)")
-    p.add_argument("--out", required=True, metavar="TUNED.json")
+    p.add_argument("--out", required=True, metavar="TUNED.json",
+                   help="the result (JSON, with the history); its figure goes next to it")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_tune)
 
@@ -980,17 +1089,25 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  jaxdea sweep --spread 10% --out sweep\n  jaxdea sweep --samples 10000 --seed 1 --out mc",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--spread", type=_percent, default=0.1)
+    p.add_argument("--spread", type=_percent, default=0.1, help="each parameter's error (default 10%%)")
     p.add_argument("--samples", type=_number(minimum=0, integer=True), default=0, help="Monte-Carlo joint perturbations (0: none)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"))
-    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"))
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the Monte Carlo's draws")
+    p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"),
+                   help="the controller's target radius (default 1.95cm)")
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"),
+                   help="length of each closed loop (default 3s)")
     p.add_argument("--keep-pressure", action="store_true",
                    help="keep the nominal pressure for every plant (default: re-set it to the same start radius)")
     p.add_argument("--sensitivities", action="store_true", help="also the local gradients of the metrics")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for sweep.json and the figures")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_sweep)
+    for choice in sub._choices_actions:  # every command's --help opens with what it does
+        sp = sub.choices[choice.dest]
+        sp.description = sp.description or choice.help[:1].upper() + choice.help[1:] + "."
+        for action in sp._actions:
+            if action.dest == "force" and not action.help:
+                action.help = "replace existing outputs (without it, a run refuses to overwrite any file)"
     return parser
 
 
@@ -1001,6 +1118,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     enable_compilation_cache()
+    _STARTED[0] = time.perf_counter()
     default_hook = sys.unraisablehook
 
     def redeliver_interrupt(unraisable):
@@ -1017,7 +1135,7 @@ def main(argv=None) -> int:
     sys.unraisablehook = redeliver_interrupt
     try:
         return args.func(args)
-    except (JaxdeaError, ValueError) as e:
+    except JaxdeaError as e:  # the user's input; any other exception is a bug, with its traceback
         print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # permission, missing folder, is-a-directory, disk full...

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 import re
 
+from ._errors import JaxdeaError
+
 MMHG = 133.322387415
 """One millimetre of mercury in pascals (exact by definition)."""
 
@@ -81,7 +83,7 @@ _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 _PATTERN = re.compile(rf"^\s*({_NUMBER})\s*([^\s\d.+-][^\s]*)?\s*$")
 
 
-class UnitError(ValueError):
+class UnitError(JaxdeaError, ValueError):
     """A value with a missing, unknown or wrong-dimension unit."""
 
 

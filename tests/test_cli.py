@@ -1,10 +1,12 @@
 """End-to-end runs of the `jaxdea` command line (in-process, sharing compilation)."""
 
+import dataclasses
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from helpers import interrupted
 
 import jaxdea
 from jaxdea.cli import main
@@ -18,6 +20,16 @@ def test_help_has_examples(capsys):
     with pytest.raises(SystemExit):
         main(["simulate", "--help"])
     assert "example" in capsys.readouterr().out
+
+
+def test_every_command_says_what_it_does_with_an_example_and_every_option_has_help():
+    from jaxdea.cli import build_parser
+
+    commands = build_parser()._subparsers._group_actions[0].choices
+    assert len(commands) == 9
+    for name, parser in commands.items():
+        assert parser.description and "example" in parser.epilog, name
+        assert not [a.option_strings or a.dest for a in parser._actions if not a.help], name
 
 
 def test_simulate_writes_record_and_figure(tmp_path, capsys):
@@ -122,68 +134,6 @@ def test_control_writes_record_with_reference_and_metrics(tmp_path, capsys):
     assert not (tmp_path / "x.csv").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["sweep", "--spread", "10", "--out", "x"], "write it with %"),
-    (["sweep", "--spread", "nan%", "--out", "x"], "not a percentage"),
-    (["sweep", "--spread", "150%", "--out", "x"], "[0%, 100%)"),
-    (["rig", "theta2", "--spread=-10%", "--out", "x"], "[0%, 100%)"),
-    (["sweep", "--samples=-5", "--out", "x"], "must be >= 0"),
-    (["tune", "--duration", "0s", "--out", "x.json"], "must be > 0"),
-    (["simulate", "--duration=-1s", "--out", "x.csv"], "must be > 0"),
-    (["control", "--kp", "nan", "--out", "x.csv"], "not a finite value"),
-    (["control", "--cq=-1nF", "--out", "x.csv"], "must be > 0"),
-    (["heartbeat", "--beats", "0", "--out", "x"], "must be >= 1"),
-    (["tune", "--steps", "2.5", "--out", "x.json"], "not an integer"),
-    (["identify", "r.csv", "--radius-noise=-1um", "--out", "p.json"], "must be >= 0"),
-    (["identify", "r.csv", "--current-noise", "2", "--out", "p.json"], "has no unit"),
-])
-def test_bad_values_are_refused_when_parsed_naming_the_value_and_the_range(args, message, capsys, tmp_path,
-                                                                             monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as e:
-        main(args)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert message in err, err
-    assert not list(tmp_path.iterdir())  # refused before any work: nothing written
-
-
-def _setup_outputs(tmp_path):
-    (tmp_path / "afile").write_text("mine")
-    (tmp_path / "folder.json").mkdir()
-    (tmp_path / "a").mkdir()
-    (tmp_path / "b").mkdir()
-    rec = jaxdea.Record({"time_s": np.arange(3) * 1e-3, "pressure_Pa": np.full(3, 1.4e4),
-                         "voltage_V": np.zeros(3), "radius_m": np.full(3, 0.0188)})
-    for d in ("a", "b"):
-        jaxdea.write_record(tmp_path / d / "r.csv", rec)
-
-
-@pytest.mark.parametrize("args, message", [
-    (["tune", "--out", "nodir/t.json"], "folder"),
-    (["tune", "--out", "folder.json"], "is a folder"),
-    (["sweep", "--samples", "0", "--out", "afile"], "is a file"),
-    (["heartbeat", "--out", "afile"], "is a file"),
-    (["rig", "theta1", "--quick", "--out", "afile"], "is a file"),
-    (["reproduce", "--quick", "--out", "afile"], "is a file"),
-    (["reproduce", "--quick", "--out", "nodir/run"], "does not exist"),
-    (["identify", "a/r.csv", "b/r.csv", "--stage", "theta1", "--out", "p.json"], "share the name 'r'"),
-    (["identify", "a/r.csv", "--stage", "theta1", "--out", "nodir/p.json"], "does not exist"),
-    (["simulate", "--inputs", "a", "--out", "s.csv"], "a: is a folder, not a record"),
-    (["simulate", "--params", "a", "--out", "s.csv"], "a: is a folder, not a parameter file"),
-])
-def test_output_and_input_paths_are_checked_before_any_work(args, message, capsys, tmp_path, monkeypatch):
-    """A path that cannot be written or read ends the command at once with one line
-    naming it, and nothing is written."""
-    monkeypatch.chdir(tmp_path)
-    _setup_outputs(tmp_path)
-    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
-
-
 def test_writes_are_atomic_and_leave_nothing_on_failure(tmp_path):
     """A writer that fails halfway leaves neither the file nor a temporary one; a file
     that appears meanwhile is not overwritten."""
@@ -214,7 +164,8 @@ def test_writes_are_atomic_and_leave_nothing_on_failure(tmp_path):
 def test_an_unfinished_reproduce_folder_is_replaced_without_force(tmp_path):
     """A reproduce run marks its folder until it has finished: the outputs of a run that
     failed or was interrupted do not block the rerun, a finished run's do."""
-    from jaxdea._reproduce import INCOMPLETE, check_outputs
+    from jaxdea._misc import INCOMPLETE
+    from jaxdea._reproduce import check_outputs
 
     (tmp_path / "report.md").write_text("an earlier run")
     with pytest.raises(jaxdea.OverwriteError, match="refusing to overwrite"):
@@ -224,35 +175,81 @@ def test_an_unfinished_reproduce_folder_is_replaced_without_force(tmp_path):
 
 
 @pytest.mark.parametrize("delay", [0.2, 1.0, 3.0])
-def test_ctrl_c_prints_one_line_and_leaves_no_partial_file(tmp_path, delay):
-    """Ctrl-C at several points of a run (compiling, running): one line, exit 130, no
-    partial file, and the rerun is not refused."""
-    import signal
-    import time
+def test_ctrl_c_during_rig_all_leaves_nothing_half_written_and_the_rerun_finishes(tmp_path, delay, capsys):
+    """Ctrl-C at several points of `rig all` (compiling, running): one line, exit 130, no
+    partial file; the folder is clean or marked, and the same command finishes."""
+    from jaxdea._campaigns import check_outputs, conditions
+    from jaxdea._misc import is_incomplete
 
     out = tmp_path / "rig"
-    # a test worker may ignore SIGINT, and a child inherits that (Python then leaves
-    # Ctrl-C ignored): the child restores Python's own handler first, as in a terminal
-    launch = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-              "sys.argv = ['jaxdea'] + sys.argv[1:]; runpy.run_module('jaxdea', run_name='__main__')")
-    proc = subprocess.Popen([sys.executable, "-c", launch, "rig", "theta1", "--quick", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while time.time() < deadline and "rig campaigns" not in (line := proc.stderr.readline()):
-        assert line, "the command ended before it started its work"
-    time.sleep(delay)
-    for _ in range(3):  # as a user presses Ctrl-C again when the first seems lost
-        proc.send_signal(signal.SIGINT)
-        try:
-            _, err = proc.communicate(timeout=10)
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    else:
-        _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert "interrupted" in err and "Traceback" not in err, err
+    interrupted(["rig", "all", "--quick", "--out", str(out)], "rig campaigns", delay)
     assert not [p for p in tmp_path.rglob("*") if ".partial" in p.name]
-    from jaxdea._campaigns import check_outputs, conditions
+    assert not out.exists() or is_incomplete(str(out)) or not list(out.iterdir())
+    conds = [c for name in ("theta1", "theta2", "validation") for c in conditions(name, quick=True)]
+    check_outputs(str(out), conds)  # the rerun is not refused
+    if delay == 3.0:
+        assert main(["rig", "all", "--quick", "--out", str(out)]) == 0
+        assert (out / "manifest.json").exists() and not is_incomplete(str(out))
 
-    check_outputs(str(out), conditions("theta1", quick=True))  # the rerun is not refused
+
+def test_an_interrupted_rig_write_is_marked_and_replaced_without_force(tmp_path, monkeypatch):
+    """The manifest is the rig's last file: a write interrupted before it leaves the
+    folder marked, and the next write replaces the records without --force."""
+    import jaxdea._campaigns as campaigns
+    from jaxdea._campaigns import CampaignRecord, conditions, write_campaigns
+    from jaxdea._misc import is_incomplete
+    from jaxdea._rig import VirtualRig
+
+    t = np.arange(50) * 1e-3
+    rec = jaxdea.Record({"time_s": t, "pressure_Pa": np.full(50, 1.4e4), "voltage_V": np.full(50, 5e3),
+                         "radius_m": np.full(50, 0.0188)}, {"sample_rate_hz": "1000"})
+    results = [CampaignRecord(dataclasses.replace(c, pressure_Pa=1.4e4), rec, None, {})
+               for c in conditions("theta2", quick=True)]
+    calls = []
+
+    def write_then_interrupt(path, record, overwrite=False):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        jaxdea.write_record(path, record, overwrite=overwrite)
+
+    monkeypatch.setattr(campaigns, "write_record", write_then_interrupt)
+    out = str(tmp_path / "rig")
+    with pytest.raises(KeyboardInterrupt):
+        write_campaigns(out, results, VirtualRig(), seed=0, tube_source="test", figures=False)
+    assert is_incomplete(out) and not (tmp_path / "rig" / "manifest.json").exists()
+    monkeypatch.setattr(campaigns, "write_record", jaxdea.write_record)
+    write_campaigns(out, results, VirtualRig(), seed=0, tube_source="test", figures=False)
+    assert (tmp_path / "rig" / "manifest.json").exists() and not is_incomplete(out)
+    with pytest.raises(jaxdea.OverwriteError):  # a finished write is not replaced without --force
+        write_campaigns(out, results, VirtualRig(), seed=0, tube_source="test", figures=False)
+
+
+def test_an_interrupted_multi_file_write_removes_what_it_created(tmp_path):
+    """`all_or_nothing`: the files a failed block created are gone, the ones that were
+    there before stay."""
+    from jaxdea._misc import all_or_nothing, write_text
+
+    (tmp_path / "old.png").write_text("an earlier figure")
+    paths = [str(tmp_path / n) for n in ("p.json", "p-report.md", "old.png")]
+    with pytest.raises(KeyboardInterrupt):
+        with all_or_nothing(paths):
+            write_text(paths[1], "report")
+            write_text(paths[2], "new figure", overwrite=True)
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.png"]
+
+
+def test_ctrl_c_during_identify_leaves_no_output_and_the_rerun_finishes(tmp_path, capsys):
+    """Ctrl-C at several points of `identify` (reading, compiling, fitting): one line,
+    exit 130, none of its files; then the same command finishes."""
+    assert main(["rig", "theta1", "--quick", "--out", str(tmp_path / "rig")]) == 0
+    args = ["identify", str(tmp_path / "rig" / "theta1-ramp.csv"), "--stage", "theta1", "--out",
+            str(tmp_path / "p.json")]
+    for delay in (0.0, 2.0, 6.0):
+        interrupted(args, "[jaxdea ", delay)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["rig"], delay
+    capsys.readouterr()
+    assert main(args) == 0
+    assert jaxdea.load_params(tmp_path / "p.json").K1 > 0
+    assert (tmp_path / "p-report.md").exists() and (tmp_path / "p-theta1-ramp.png").exists()

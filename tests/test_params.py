@@ -124,5 +124,5 @@ def test_an_empty_params_path_is_an_error_not_table1(tmp_path, capsys):
     from jaxdea.cli import main
 
     assert main(["simulate", "--params", "", "--duration", "0.1s", "--out", str(tmp_path / "r.csv")]) == 2
-    assert "no such parameter file" in capsys.readouterr().err
+    assert "an empty name" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

@@ -1,6 +1,7 @@
 """End to end: `jaxdea reproduce --quick` on the virtual rig, and the numbers of its report.
 
-One run per module (a few minutes on 2 cores); every test below reads its outputs.
+One run per module (a few minutes on 2 cores), after two runs interrupted by Ctrl-C in the
+same folder; every test below reads its outputs.
 """
 
 import json
@@ -9,8 +10,10 @@ import os
 import re
 
 import pytest
+from helpers import interrupted
 
 from jaxdea import cli
+from jaxdea._misc import is_incomplete
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +21,19 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "study"
     out.mkdir()
     (out / "my-notes.txt").write_text("a user's file that the run must leave alone\n")
-    rc = cli.main(["reproduce", "--quick", "--out", str(out), "--seed", "0"])
+    args = ["reproduce", "--quick", "--out", str(out), "--seed", "0"]
+    # Ctrl-C first, while the rig compiles and once the identification has begun (its
+    # records written): each time the folder is left marked, and the same command then
+    # finishes without --force (the run below)
+    for started, delay in (("campaigns on the virtual rig", 0.5), ("identification", 1.0)):
+        interrupted(args, started, delay)
+        assert not [p for p in out.rglob("*") if ".partial" in p.name]
+        assert is_incomplete(str(out)), sorted(p.name for p in out.iterdir())
+        assert (out / "my-notes.txt").read_text().startswith("a user's file")
+    assert (out / "records" / "manifest.json").exists()
+    rc = cli.main(args)
     assert rc == 0
+    assert not is_incomplete(str(out))
     with open(out / "results.json") as f:
         res = json.load(f)
     return out, res
