@@ -325,6 +325,20 @@ class PID(eqx.Module):
         self.tube = tube
         self.pressure = as_input(pressure)
 
+    def __check_init__(self):
+        for name in ("kp", "ki", "kd"):
+            v = getattr(self, name)
+            if not is_traced(v) and not (np.isfinite(float(v)) and float(v) >= 0):
+                raise ControlError(f"PID gain {name} = {float(v)} must be finite and >= 0")
+        for name in ("tau_d", "t_aw"):
+            v = getattr(self, name)
+            if not is_traced(v) and not float(v) > 0:
+                raise ControlError(f"PID {name} = {float(v)} s must be > 0")
+        lo, hi = self.u_min, self.u_max
+        if not is_traced((lo, hi)) and not float(lo) < float(hi):
+            raise ControlError(f"PID output limits u_min = {float(lo)} V, u_max = {float(hi)} V: u_min must be "
+                               "below u_max")
+
     def aux0(self, R0):
         return jnp.stack([jnp.zeros(()), jnp.asarray(R0, jnp.float64)])
 

@@ -829,18 +829,18 @@ def _records_for_stage(stage: str, records: Sequence[Record]) -> list[Record]:
         chosen = [r for r, c in zip(records, campaigns) if c.startswith(("theta1", "theta2"))]
         what = "Θ1 or Θ2 records"
     if not chosen:
-        # records without campaign metadata: use all of them
-        chosen = [r for r, c in zip(records, campaigns) if not c] or []
-    if not chosen:
-        raise RecordError(f"stage {stage} needs {what}; got campaigns {campaigns}")
+        got = ", ".join(f"{r.path or 'a record'} ({c or 'neither a ramp at u = 0 nor a voltage step'})"
+                        for r, c in zip(records, campaigns))
+        raise RecordError(f"stage {stage} needs {what}; got {got}")
     if stage == "rho":
         missing = [r.path or r.metadata.get("condition", "?") for r in chosen if not r.has("current_A")]
         if missing:
             raise RecordError(f"stage rho fits the current, but {', '.join(missing)} has no current_A column")
-    if stage == "theta2":
+    if stage in ("theta2", "rho"):
         for r in chosen:
             if not np.any(np.abs(r.voltage) > 0):
-                raise RecordError(f"stage theta2 needs a voltage step, but {r.path or 'a record'} has u = 0 throughout")
+                raise RecordError(f"stage {stage} needs a voltage step, but {r.path or 'a record'} has u = 0 "
+                                  "throughout")
     return chosen
 
 

@@ -173,7 +173,14 @@ class Sum(AbstractInput):
 
 
 def as_input(value) -> AbstractInput:
-    """A number becomes a `Constant`; inputs pass through."""
+    """A number becomes a `Constant`; inputs pass through. Anything else (text, a list,
+    an array with more than one entry) is refused with what to give instead."""
     if isinstance(value, AbstractInput):
         return value
+    if isinstance(value, (str, bytes)):
+        raise ParameterError(f"an input is a number in SI units or an AbstractInput, got the text {value!r}; "
+                             f"for a value with a unit give jaxdea.units.parse({value!r})")
+    if np.ndim(value) != 0:
+        raise ParameterError(f"an input is a number or an AbstractInput, got an array of shape {np.shape(value)}; "
+                             "for a signal sampled at times ts give PiecewiseLinear(ts, values)")
     return Constant(value)

@@ -34,7 +34,12 @@ def write_atomically(path: str, write, *, overwrite: bool = False) -> None:
     name in one step: a reader never sees a half-written file, and a failure or an
     interrupt leaves no file behind. Without `overwrite` an existing file is refused, also
     one that appeared while `write` ran."""
+    if os.path.isdir(path):
+        raise OutputError(f"{path} is a folder; give a file name")
     check_overwrite(path, overwrite)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise OutputError(f"{path}: folder {folder} does not exist")
     tmp = _temporary_beside(path)
     try:
         write(tmp)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._errors import ParameterError
 from ._params import Geometry, TubeParams
 
 Scalar = Float[Array, ""]
@@ -57,6 +58,13 @@ class Tube(eqx.Module):
 
     params: TubeParams = eqx.field(default_factory=TubeParams)
     geometry: Geometry = eqx.field(default_factory=Geometry)
+
+    def __check_init__(self):
+        for name, kind in (("params", TubeParams), ("geometry", Geometry)):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise ParameterError(f"Tube.{name} must be a {kind.__name__}, got {type(value).__name__}"
+                                     + (" (jaxdea.load_params reads one from a file)" if name == "params" else ""))
 
     # --- layout -------------------------------------------------------------
     @property

@@ -86,6 +86,10 @@ def _validate(columns: Mapping[str, np.ndarray], where: str, first_data_line: in
     if n < 2:
         raise RecordError(f"{where}: needs at least two samples, has {n}")
     for name, values in columns.items():
+        if np.shape(values) != (n,):
+            raise RecordError(f"{where}: column {name} has shape {np.shape(values)}, but time_s has {n} samples; "
+                              "every column needs one value per sample")
+    for name, values in columns.items():
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             i = int(bad[0])
@@ -179,6 +183,11 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
     Raises `RecordError` naming the file, the line (or the variable) and the problem.
     """
     path = os.fspath(path)
+    if not sep or any(c in sep for c in "\r\n"):
+        raise RecordError(f"{path}: sep={sep!r}: give the column separator, e.g. ',' or ';'")
+    if not decimal or decimal == sep:
+        raise RecordError(f"{path}: decimal={decimal!r} with sep={sep!r}: the decimal mark must be one character "
+                          "other than the separator, e.g. decimal=',' with sep=';'")
     if path.lower().endswith(".mat"):
         return read_mat_record(path, units=units, rename=rename, metadata=metadata, finish=_finish)
     lines = _read_lines(path, encoding)
@@ -212,8 +221,10 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
         others = [c for c in (",", ";", "\t") if c != sep and c in lines[header_line - 1]]
         hint = (f"; its columns look separated by {others[0]!r}, not {sep!r} (sep=)" if len(names) == 1 and others
                 else "; map the export's names with rename=")
+        header = ", ".join(repr(n) for n in names)
+        header = header if len(header) <= 200 else header[:200] + "..."
         raise RecordError(f"{path}: line {header_line}: missing required column(s) {', '.join(missing)} "
-                          f"(the header has {', '.join(repr(n) for n in names)}){hint}")
+                          f"(the header has {header}){hint}")
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")

@@ -86,6 +86,8 @@ class SolverOptions(eqx.Module):
             raise ParameterError(f"adjoint must be 'reverse', 'forward' or 'checkpoint', got {self.adjoint!r}")
         if self.dt is not None and not self.dt > 0:
             raise ParameterError(f"fixed step dt = {self.dt} s must be > 0")
+        if not (isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1):
+            raise ParameterError(f"max_steps = {self.max_steps!r} must be an integer >= 1")
         if not (self.rtol > 0 and self.atol > 0):
             raise ParameterError(f"tolerances must be > 0, got rtol={self.rtol}, atol={self.atol}")
 

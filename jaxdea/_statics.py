@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import StaticsError
+from ._errors import ParameterError, StaticsError
 from ._misc import is_traced
 from ._model import Tube
 
@@ -122,6 +122,8 @@ def equilibrium_charge(tube: Tube, pressure, charge):
 def prestretch_pressure(tube: Tube, radius):
     """Pressure [Pa] that holds the tube at radius $R$ [m] with $u = 0$:
     $P = \\partial_r H_{mr}(r) / S(r)$."""
+    if not is_traced(radius) and not np.all(np.asarray(radius, float) > 0):
+        raise ParameterError(f"prestretch radius {np.asarray(radius).tolist()} m must be > 0")
     r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
     return jax.grad(tube.elastic_energy)(r) / tube.surface(r)
 

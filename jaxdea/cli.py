@@ -138,6 +138,25 @@ def _record_options(args) -> dict:
             "rename": dict(args.rename), "units": dict(args.units), "metadata": dict(args.metadata)}
 
 
+# the longest closed loop a tuning step or a sweep member runs (a sweep holds thousands)
+MAX_LOOP = 30.0
+# the most Monte-Carlo plants one sweep runs (each a compiled loop: about an hour per million)
+MAX_PLANTS = 1_000_000
+# the most beats one heartbeat study simulates
+MAX_BEATS = 1000
+
+# the most samples one run keeps (its states, the record and the figure: about a gigabyte)
+MAX_SAMPLES = 10_000_000
+
+
+def _check_samples(duration: float, rate: float, what: str = "the run") -> None:
+    """Refuse a run too long to hold in memory, before any work."""
+    n = duration * rate
+    if n > MAX_SAMPLES:
+        raise JaxdeaError(f"--duration {duration:g}s at {rate:g} Hz is {n:.3g} samples for {what}; at most "
+                          f"{MAX_SAMPLES:.0e} fit in memory: shorten the run or lower the rate")
+
+
 def _out_paths(out: str, force: bool, suffixes=(".png",)):
     """The output file and its siblings (PNG...); refuse to overwrite unless forced."""
     stem, ext = os.path.splitext(out)
@@ -177,6 +196,7 @@ def cmd_simulate(args) -> int:
         voltage = PiecewiseLinear(ts, rec.voltage)
         source = f"replay of {args.inputs}"
     else:
+        _check_samples(args.duration, args.rate)
         n = int(round(args.duration * args.rate))
         ts = np.arange(n + 1) / args.rate
         pressure = Constant(args.pressure)
@@ -289,6 +309,7 @@ def cmd_control(args) -> int:
         raise JaxdeaError("--voltage-offset is a continuous-mode disturbance (the rig's amplifier has none)")
     if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
         raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
+    _check_samples(args.duration, 1000.0, "the loop at its 1 kHz output")
     paths = _out_paths(args.out, args.force, (".png", ".json"))
     model = Tube(load_params(args.params) if args.params is not None else TubeParams())
     plant = Tube(load_params(args.tube) if args.tube else model.params)
@@ -530,6 +551,9 @@ def cmd_tune(args) -> int:
     from ._tuning import Scenario, idapbc_gains, pid_gains, tune
 
     js, png = _json_out(args.out, args.force)
+    if args.duration > MAX_LOOP:
+        raise JaxdeaError(f"--duration {args.duration:g}s: tuning runs the loop and its gradient at every step; "
+                          f"at most {MAX_LOOP:g} s (the paper's cost (30) is over 3 s)")
     sc = Scenario(prestretch=args.prestretch, target=args.target, rise=args.rise, duration=args.duration)
     if args.controller == "pid":
         controller, start = pid_gains, {"kp": args.start_kp, "ki": args.start_ki, "kd": args.start_kd}
@@ -581,6 +605,12 @@ def cmd_tune(args) -> int:
 def cmd_sweep(args) -> int:
     import jax
 
+    if args.duration > MAX_LOOP:
+        raise JaxdeaError(f"--duration {args.duration:g}s: a sweep runs thousands of such loops at once; at most "
+                          f"{MAX_LOOP:g} s (the paper's Fig. 14 uses 3 s)")
+    if args.samples > MAX_PLANTS:
+        raise JaxdeaError(f"--samples {args.samples}: at most {MAX_PLANTS:.0e} plants in one sweep (split the study "
+                          "over seeds)")
     # multi-host (after jax.distributed.initialize()): every process computes, process 0 writes
     lead = jax.process_index() == 0
     paths = [os.path.join(args.out, n) for n in ("sweep.json", "fig14.png", "monte_carlo.png")]
@@ -752,8 +782,9 @@ def cmd_heartbeat(args) -> int:
     check_output_folder(args.out)
     if os.path.isdir(args.out):
         check_outputs(paths, overwrite=args.force)
-    if args.beats < 2:
-        raise JaxdeaError(f"--beats {args.beats} must be >= 2 (the last two beats show whether the run is periodic)")
+    if not 2 <= args.beats <= MAX_BEATS:
+        raise JaxdeaError(f"--beats {args.beats} must lie in 2..{MAX_BEATS} (the last two beats show whether the run "
+                          "is periodic)")
     if args.steps < 0:
         raise JaxdeaError(f"--steps {args.steps} must be >= 0")
     heart = Heart(rate=args.rate, stroke_volume=args.stroke_volume)
