@@ -161,6 +161,10 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
     if freeze_jacobian:
         J, ft = jax.lax.stop_gradient(J), jax.lax.stop_gradient(ft)
     solve, sound = LINALG[linalg](jnp.eye(n, dtype=z.dtype) / (h * tab.gamma) - J)
+    if STAGE_LOOP and _all_stage_points_distinct(tab):
+        ks = _stages_in_a_loop(f, t, z, h, args, tab, freeze_jacobian, f0, J, ft, solve)
+        z1 = z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
+        return z1, ks, sound
     ks = []
     for i in range(n_stages):
         if i == 0:
@@ -182,6 +186,51 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
         ks.append(solve(rhs))
     z1 = z + sum(tab.M[i] * ks[i] for i in range(n_stages) if tab.M[i] != 0.0)
     return z1, ks, sound
+
+
+# trace the stages after the first once, as a loop, instead of writing each out: the
+# compiled program is several times smaller (a stage is an evaluation of f and a solve)
+# and the arithmetic is the same, in the same order
+STAGE_LOOP = True
+
+
+def _all_stage_points_distinct(tab: Tableau) -> bool:
+    """Whether every stage evaluates f at a new point (no stage reuses the one before)."""
+    return all(np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1]
+               for i in range(1, tab.M.shape[0]))
+
+
+def _stages_in_a_loop(f, t, z, h, args, tab: Tableau, freeze_jacobian, f0, J, ft, solve):
+    """Stages 2..s of `rosenbrock_stages` as a `lax.fori_loop` over the tableau's rows.
+    The sums run over every column in order; the columns not yet reached hold zeros,
+    whose products add exactly nothing, so each stage is the written-out one's, bit for
+    bit."""
+    s = tab.M.shape[0]
+    A, C = jnp.asarray(tab.A), jnp.asarray(tab.C)
+    alpha, gamma_i = jnp.asarray(tab.alpha), jnp.asarray(tab.gamma_i)
+    rhs0 = f0 + h * tab.gamma_i[0] * ft if tab.gamma_i[0] != 0.0 else f0
+    K = jnp.zeros((s,) + z.shape, z.dtype).at[0].set(solve(rhs0))
+
+    def stage(i, K):
+        a, c = A[i], C[i]
+        step = a[0] * K[0]
+        for j in range(1, s - 1):
+            step = step + a[j] * K[j]
+        zi = z + step
+        ti = t + alpha[i] * h
+        if freeze_jacobian:
+            zc = jax.lax.stop_gradient(zi)
+            fi = f(ti, zc, args) + jnp.sum(J * (zi - zc)[None, :], axis=1)
+        else:
+            fi = f(ti, zi, args)
+        mix = c[0] / h * K[0]
+        for j in range(1, s - 1):
+            mix = mix + c[j] / h * K[j]
+        rhs = fi + mix + h * gamma_i[i] * ft
+        return K.at[i].set(solve(rhs))
+
+    K = jax.lax.fori_loop(1, s, stage, K)
+    return [K[i] for i in range(s)]
 
 
 def rosenbrock_integrate(f: Callable, t0, z0, h, n_steps: int, args, method: str = "rodas4",

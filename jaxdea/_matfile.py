@@ -16,7 +16,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ._errors import RecordError
-from ._misc import write_atomically
+from ._misc import read_bytes, write_atomically
 
 METADATA = "metadata"
 
@@ -67,14 +67,9 @@ def read_mat_variables(path: str) -> tuple[dict[str, np.ndarray], dict[str, str]
     from scipy.io import loadmat
     from scipy.io.matlab import MatReadError
 
+    data = read_bytes(path)
     try:
-        raw = loadmat(path, squeeze_me=True, simplify_cells=True)
-    except FileNotFoundError:
-        raise RecordError(f"{path}: no such record") from None
-    except IsADirectoryError:
-        raise RecordError(f"{path}: is a folder, not a record") from None
-    except PermissionError:
-        raise RecordError(f"{path}: not readable (permission denied)") from None
+        raw = loadmat(io.BytesIO(data), squeeze_me=True, simplify_cells=True)
     except NotImplementedError:
         raise RecordError(f"{path}: a MATLAB v7.3 (HDF5) file, which jaxdea does not read; save it with "
                           "save(..., '-v7') or export CSV") from None

@@ -6,7 +6,7 @@ import tempfile
 
 import jax
 
-from ._errors import OutputError, OverwriteError
+from ._errors import OutputError, OverwriteError, RecordError
 
 
 def is_traced(tree) -> bool:
@@ -150,3 +150,17 @@ def all_or_nothing(paths):
             if p not in before and os.path.isfile(p):
                 os.remove(p)
         raise
+
+
+def read_bytes(path: str, what: str = "record") -> bytes:
+    """The bytes of the input file `path`; a missing, unreadable or folder path is a
+    `RecordError` naming it."""
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise RecordError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise RecordError(f"{path}: is a folder, not a {what}") from None
+    except PermissionError:
+        raise RecordError(f"{path}: not readable (permission denied)") from None

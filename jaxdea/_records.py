@@ -21,7 +21,7 @@ import numpy as np
 
 from ._errors import RecordError
 from ._matfile import read_mat_record, write_mat_record
-from ._misc import write_text
+from ._misc import read_bytes, write_text
 
 REQUIRED = ("time_s", "pressure_Pa", "voltage_V", "radius_m")
 OPTIONAL = ("current_A", "reference_m", "command_V")
@@ -137,15 +137,7 @@ def _magnitude_problems(columns, where, first_data_line):
 def _read_lines(path: str, encoding: str | None) -> list[str]:
     """The file's lines: UTF-8 (a leading byte-order mark, as Excel writes, is dropped)
     unless `encoding` names another; a file that is not in it is refused with the line."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except FileNotFoundError:
-        raise RecordError(f"{path}: no such record") from None
-    except IsADirectoryError:
-        raise RecordError(f"{path}: is a folder, not a record") from None
-    except PermissionError:
-        raise RecordError(f"{path}: not readable (permission denied)") from None
+    data = read_bytes(path)
     try:
         return data.decode(encoding or "utf-8-sig").splitlines()
     except UnicodeDecodeError as e:

@@ -182,12 +182,12 @@ def simulate(
         x0 = jnp.asarray(x0, jnp.float64)
         if x0.shape != (tube.n_state,):
             raise ParameterError(f"x0 has shape {x0.shape}, but this tube has {tube.n_state} states "
-                             f"[r, p, d_1..d_{tube.n_branches}, Q]")
+                                 f"[r, p, d_1..d_{tube.n_branches}, Q]")
     n_fixed = None
     if options.dt is not None:
         if is_traced(ts):
             raise ParameterError("fixed-step simulation needs concrete save times ts (close over them "
-                             "instead of passing them through jit)")
+                                 "instead of passing them through jit)")
         ts_np = np.asarray(ts)
         span = float(ts_np[-1] - ts_np[0])
         n_fixed = max(1, int(np.ceil(span / options.dt - 1e-9)))
@@ -200,7 +200,7 @@ def simulate(
     if is_traced(tube.params):  # the checks of TubeParams cannot see traced values: check them in the run
         tube = eqx.tree_at(lambda t: t.params, tube,
                            eqx.error_if(tube.params, tube.params.out_of_range(), _OUT_OF_RANGE))
-    elif bool(tube.params.out_of_range()):
+    else:
         tube.params.__check_init__()  # a tube built around the checks (eqx.tree_at): name the value
     traj, status = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
     if is_traced(status):

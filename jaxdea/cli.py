@@ -871,7 +871,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="constant pressure (default 107.4mmHg: pre-stretch to R = 1.85 cm)")
     p.add_argument("--voltage", type=_quantity("voltage"), default=units.parse("5kV"),
                    help="step amplitude (default 5kV)")
-    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("20ms"), help="rise time of the step (default 20ms)")
+    p.add_argument("--rise", type=_positive("time"), default=units.parse("20ms"),
+                   help="rise time of the step (default 20ms; a rate-limited step, as an amplifier gives)")
     p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the step (default 0s)")
     p.add_argument("--duration", type=_positive("time"), default=units.parse("10s"), help="length of the run (default 10s)")
     p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
@@ -956,7 +957,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ki", type=_number(minimum=0.0), default=9e8, help="PID integral gain [V/(m s)]")
     p.add_argument("--kd", type=_number(minimum=0.0), default=9e4, help="PID derivative gain [V s/m]")
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
-    p.add_argument("--u-max", type=_quantity("voltage"), default=units.parse("10kV"), help="output limit")
+    p.add_argument("--u-max", type=_quantity("voltage", minimum=0.0, strict=True, maximum=(10e3, "the 10 kV the rig's "
+                                            "amplifier gives")), default=units.parse("10kV"), help="output limit")
     p.add_argument("--mode", choices=["continuous", "rig"], default="continuous",
                    help="continuous: the controller inside the vector field (the paper's simulations); rig: "
                    "sampled at 1 kHz on the virtual rig, with its sensors, amplifier and an observer")
@@ -1006,7 +1008,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--rate", type=_positive("frequency"), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
-    p.add_argument("--stroke-volume", type=_quantity("volume"), default=None,
+    p.add_argument("--stroke-volume", type=_positive("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
     p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
     p.add_argument("--voltage", type=_quantity("voltage", minimum=0.0, maximum=(10e3, "the 10 kV the rig's amplifier gives")), default=units.parse("4.5kV"), help="peak voltage")
@@ -1014,8 +1016,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="voltage on this long before the start of ejection (default 30ms)")
     p.add_argument("--lag", type=_nonnegative("time"), default=0.0,
                    help="voltage off this long after the end of ejection (default 0ms)")
-    p.add_argument("--rise", type=_nonnegative("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
-    p.add_argument("--fall", type=_nonnegative("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
+    p.add_argument("--rise", type=_positive("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
+    p.add_argument("--fall", type=_positive("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
     p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
     p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
     p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
@@ -1074,7 +1076,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-static-start", action="store_true",
                    help="theta1: do not start from the Yeoh constants of the ramp's static force balance (one "
                    "linear solve, used when it lowers the loss)")
-    p.add_argument("--bootstrap", type=int, default=0, metavar="K",
+    p.add_argument("--bootstrap", type=_number(minimum=0, integer=True), default=0, metavar="K",
                    help="check the standard errors by K parametric-bootstrap refits per stage (fresh sensor noise)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the bootstrap's noise")
     p.add_argument("--force", action="store_true")
