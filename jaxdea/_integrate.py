@@ -189,8 +189,8 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
 
 
 # trace the stages after the first once, as a loop, instead of writing each out: the
-# compiled program is several times smaller (a stage is an evaluation of f and a solve)
-# and the arithmetic is the same, in the same order
+# compiled program is smaller and compiles faster (a stage is an evaluation of f and a
+# solve), and the arithmetic is the same, in the same order
 STAGE_LOOP = True
 
 
@@ -203,8 +203,9 @@ def _all_stage_points_distinct(tab: Tableau) -> bool:
 def _stages_in_a_loop(f, t, z, h, args, tab: Tableau, freeze_jacobian, f0, J, ft, solve):
     """Stages 2..s of `rosenbrock_stages` as a `lax.fori_loop` over the tableau's rows.
     The sums run over every column in order; the columns not yet reached hold zeros,
-    whose products add exactly nothing, so each stage is the written-out one's, bit for
-    bit."""
+    whose products add exactly nothing, so each stage does the written-out one's
+    arithmetic in the same order (results agree to round-off: XLA may fuse a product and
+    a sum into one operation in one program and not in the other)."""
     s = tab.M.shape[0]
     A, C = jnp.asarray(tab.A), jnp.asarray(tab.C)
     alpha, gamma_i = jnp.asarray(tab.alpha), jnp.asarray(tab.gamma_i)

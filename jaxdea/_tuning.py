@@ -111,6 +111,14 @@ def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenari
     return v, g
 
 
+def cost(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario = Scenario(), *,
+         names: Sequence[str] = ("C_Q", "delta"), controller: Callable = idapbc_gains):
+    """The tuner's cost (30) at the log values, the very program `tune` runs (compiled
+    once per scenario and controller, and shared with it)."""
+    model = plant if model is None else model
+    return _cost_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+
+
 def cost_and_gradient(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario = Scenario(), *,
                       names: Sequence[str] = ("C_Q", "delta"), controller: Callable = idapbc_gains):
     """The tuner's cost (30) and its fast (frozen-Jacobian) gradient in the log values,

@@ -114,3 +114,30 @@ def test_diffrax_solver_matches_jaxdea_loop():
     # both at their tolerance against the reference, and the same method
     assert np.abs(np.asarray(sol.ys) - ref).max() < 1e-6
     np.testing.assert_allclose(sol.ys, ys, atol=1e-6)
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_the_stage_loop_is_the_written_out_step(freeze, monkeypatch):
+    """A RODAS4 step with its stages traced as a loop equals the written-out one, value and
+    forward tangent, on the tube's stiff nonlinear vector field, to round-off (XLA may
+    contract a product and a sum into one operation in one program and not the other)."""
+    import jaxdea
+    import jaxdea._integrate as integ
+
+    tube = jaxdea.Tube()
+    s = tube.state_scale()
+
+    def rhs(t, z, args):
+        return tube.vector_field(z * s, 14323.0, args * jnp.minimum(t / 0.02, 1.0)) / s
+
+    z0 = jaxdea.equilibrium(tube, 14323.0, 0.0) / s
+
+    def step(u):
+        return integ.rosenbrock_step(rhs, 0.01, z0, 5e-4, u, "rodas4", freeze)
+
+    out = {}
+    for loop in (False, True):
+        monkeypatch.setattr(integ, "STAGE_LOOP", loop)
+        out[loop] = [np.asarray(v) for v in jax.jit(lambda u: jax.jvp(step, (u,), (1.0,)))(5e3)]
+    for a, b in zip(out[False], out[True]):
+        np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-13 * np.abs(a).max())
