@@ -178,6 +178,7 @@ CLI_CASES = [
     (["sweep", "--duration", "1000000s", "--out", "sweep"], "at most 30 s"),
     (["sweep", "--samples", "100000000", "--out", "sweep"], "at most 1e+06 plants"),
     (["heartbeat", "--beats", "100000", "--out", "heart"], "must lie in 2..1000"),
+    (["simulate", "--step-at=-1s", "--out", "s.csv"], "'-1s' must be >= 0"),
     # statics
     (["statics", "--pressure", "abc"], "'abc'"),
     (["statics", "--voltage", "5mmHg"], "5mmHg"),
@@ -205,7 +206,24 @@ CLI_CASES = [
     (["control", "--u-max=-1kV", "--out", "c.csv"], "'-1kV' must be > 0"),
     (["control", "--u-max", "20kV", "--out", "c.csv"], "above the 10 kV"),
     (["control", "--out", "existing.csv"], "refusing to overwrite"),
+    (["control", "--prestretch", "0cm", "--out", "c.csv"], "'0cm' must be > 0"),
+    (["control", "--step-at=-1s", "--out", "c.csv"], "'-1s' must be >= 0"),
+    (["control", "--ki=-1", "--out", "c.csv"], "'-1' must be >= 0"),
+    (["control", "--kd", "nan", "--out", "c.csv"], "'nan' is not a finite value"),
+    (["control", "--mode", "manual", "--out", "c.csv"], "invalid choice: 'manual'"),
+    (["control", "--observer", "kalman", "--out", "c.csv"], "invalid choice: 'kalman'"),
+    (["control", "--integral-bandwidth", "0", "--out", "c.csv"], "'0' must be > 0"),
+    (["control", "--pressure-step", "5kV", "--out", "c.csv"], "5kV"),
+    (["control", "--pressure-step-at=-1s", "--out", "c.csv"], "'-1s' must be >= 0"),
+    (["control", "--pressure-step-rise=-1ms", "--out", "c.csv"], "'-1ms' must be >= 0"),
+    (["control", "--voltage-offset", "abc", "--out", "c.csv"], "'abc'"),
+    (["control", "--tube", "missing.json", "--out", "c.csv"], "missing.json"),
+    (["control", "--seed=-1", "--out", "c.csv"], "'-1' must be >= 0"),
+    (["control", "--integral", "--controller", "pid", "--out", "c.csv"], "IDA-PBC options"),
     # heartbeat
+    (["heartbeat", "--lag=-1ms", "--out", "heart"], "'-1ms' must be >= 0"),
+    (["heartbeat", "--rise", "0s", "--out", "heart"], "'0s' must be > 0"),
+    (["heartbeat", "--steps", "0", "--out", "heart"], "'0' must be >= 1"),
     (["heartbeat", "--beats", "0", "--out", "heart"], "must be >= 1"),
     (["heartbeat", "--rate", "0bpm", "--out", "heart"], "'0bpm' must be > 0"),
     (["heartbeat", "--voltage", "20kV", "--out", "heart"], "above the 10 kV"),
@@ -237,7 +255,22 @@ CLI_CASES = [
     (["identify", "good.csv", "--start", "negative.json", "--out", "p.json"], "eps_r = -4.3"),
     (["identify", "still.csv", "--stage", "rho", "--out", "p.json"], "neither a ramp at u = 0 nor a voltage step"),
     (["identify", "good.csv", "--stage", "theta1", "--out", "p.json"], "stage theta1 needs a Θ1 record"),
+    (["identify", "good.csv", "--encoding", "klingon", "--out", "p.json"], "unknown encoding 'klingon'"),
+    (["identify", "good.csv", "--sep", "", "--out", "p.json"], "give the column separator"),
+    (["identify", "good.csv", "--sep", ";", "--decimal", ";", "--out", "p.json"], "other than the separator"),
+    (["identify", "good.csv", "--rename", "radius", "--out", "p.json"], "'radius' is not COLUMN=NAME"),
+    (["identify", "good.csv", "--units", "radius_m=kV", "--out", "p.json"], "a length is expected"),
+    (["identify", "good.csv", "--metadata", "campaign", "--out", "p.json"], "'campaign' is not KEY=VALUE"),
+    (["identify", "good.csv", "--coordinates", "polar", "--out", "p.json"], "invalid choice: 'polar'"),
+    (["identify", "good.csv", "--seed=-1", "--out", "p.json"], "'-1' must be >= 0"),
     # tune
+    (["tune", "--target", "0cm", "--out", "t.json"], "'0cm' must be > 0"),
+    (["tune", "--prestretch", "abc", "--out", "t.json"], "'abc'"),
+    (["tune", "--start-delta=-1kOhm", "--out", "t.json"], "must be > 0"),
+    (["tune", "--start-kp", "0", "--out", "t.json"], "'0' must be > 0"),
+    (["tune", "--start-ki=-1", "--out", "t.json"], "'-1' must be > 0"),
+    (["tune", "--start-kd", "nan", "--out", "t.json"], "'nan' is not a finite value"),
+    (["tune", "--optimizer", "sgd", "--out", "t.json"], "invalid choice: 'sgd'"),
     (["tune", "--duration", "0s", "--out", "t.json"], "must be > 0"),
     (["tune", "--steps", "2.5", "--out", "t.json"], "not an integer"),
     (["tune", "--method", "simplex", "--out", "t.json"], "invalid choice: 'simplex'"),
@@ -255,6 +288,7 @@ CLI_CASES = [
     (["sweep", "--target", "abc", "--out", "sweep"], "'abc'"),
     (["sweep", "--samples", "0", "--out", "afile"], "is a file"),
     (["sweep", "--out", "sweep-done"], "refusing to overwrite"),
+    (["sweep", "--seed=-1", "--out", "sweep"], "'-1' must be >= 0"),
     # reproduce
     (["reproduce", "--quick", "--out", "afile"], "is a file"),
     (["reproduce", "--quick", "--out", "nodir/run"], "does not exist"),
@@ -410,9 +444,21 @@ def test_a_bug_is_not_reported_as_bad_input(monkeypatch):
         main(["statics"])
 
 
-def test_the_case_list_is_long_enough():
+def test_the_case_list_is_long_enough_and_covers_every_command_and_flag():
+    import argparse
+
+    from jaxdea.cli import build_parser
+
     assert len(CLI_CASES) + len(API_CASES) >= 80
     assert len({" ".join(a) for a, _ in CLI_CASES}) == len(CLI_CASES)
+    used = {}
+    for args, _ in CLI_CASES:
+        used.setdefault(args[0], set()).update(a.split("=")[0] for a in args[1:] if a.startswith("--"))
+    for name, parser in build_parser()._subparsers._group_actions[0].choices.items():
+        takes_a_value = [a for a in parser._actions if a.option_strings and a.dest != "help"
+                         and not isinstance(a, argparse._StoreTrueAction)]
+        untried = [a.option_strings[0] for a in takes_a_value if not set(a.option_strings) & used.get(name, set())]
+        assert not untried, (name, untried)
 
 
 def test_mat_round_trip_and_a_simulink_export(tmp_path):
