@@ -169,7 +169,7 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
     for i in range(n_stages):
         if i == 0:
             fi = f0
-        elif np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1]:
+        elif _new_stage_point(tab, i):
             zi = z + sum(tab.A[i, j] * ks[j] for j in range(i) if tab.A[i, j] != 0.0)
             if freeze_jacobian:
                 # the stage's tangent through the step-start Jacobian (the value is
@@ -194,10 +194,14 @@ def rosenbrock_stages(f: Callable, t, z, h, args, tab: Tableau, freeze_jacobian:
 STAGE_LOOP = True
 
 
+def _new_stage_point(tab: Tableau, i: int) -> bool:
+    """Whether stage `i` evaluates f at another point than stage `i - 1`."""
+    return bool(np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1])
+
+
 def _all_stage_points_distinct(tab: Tableau) -> bool:
     """Whether every stage evaluates f at a new point (no stage reuses the one before)."""
-    return all(np.any(tab.A[i, :i] != tab.A[i - 1, : i - 1].tolist() + [0.0]) or tab.alpha[i] != tab.alpha[i - 1]
-               for i in range(1, tab.M.shape[0]))
+    return all(_new_stage_point(tab, i) for i in range(1, tab.M.shape[0]))
 
 
 def _stages_in_a_loop(f, t, z, h, args, tab: Tableau, freeze_jacobian, f0, J, ft, solve):

@@ -87,12 +87,9 @@ def read_mat_variables(path: str) -> tuple[dict[str, np.ndarray], dict[str, str]
     return variables, meta
 
 
-def read_mat_record(path: str, *, units: Mapping[str, str] | None, rename: Mapping[str, str] | None,
-                    metadata: Mapping[str, str] | None, finish):
-    """The record in a `.mat` file: its variables named by `rename` (or already named
-    like the record's columns), completed by `finish` (units, validation)."""
-    from ._records import OPTIONAL, REQUIRED
-
+def read_mat_columns(path: str, rename: Mapping[str, str] | None, required: tuple, optional: tuple):
+    """A record's columns from a `.mat` file: its variables named by `rename`, or already
+    named like the `required` and `optional` columns, in that order; and its metadata."""
     variables, found = read_mat_variables(path)
     rename = dict(rename or {})
     for old in rename:
@@ -102,11 +99,11 @@ def read_mat_record(path: str, *, units: Mapping[str, str] | None, rename: Mappi
     columns = {}
     for name, values in variables.items():
         new = rename.get(name, name)
-        if new in REQUIRED + OPTIONAL or name in rename:
+        if new in required + optional or name in rename:
             if new in columns:
                 raise RecordError(f"{path}: two variables map to column {new!r}")
             columns[new] = values
-    missing = [c for c in REQUIRED if c not in columns]
+    missing = [c for c in required if c not in columns]
     if missing:
         raise RecordError(f"{path}: no variable for {', '.join(missing)} (numeric vectors: "
                           f"{', '.join(sorted(variables)) or 'none'}); map them with rename=, e.g. "
@@ -115,9 +112,9 @@ def read_mat_record(path: str, *, units: Mapping[str, str] | None, rename: Mappi
     for name, values in columns.items():
         if len(values) != n:
             raise RecordError(f"{path}: column {name!r} has {len(values)} samples, time_s has {n}")
-    ordered = {c: columns[c] for c in REQUIRED + OPTIONAL if c in columns}
+    ordered = {c: columns[c] for c in required + optional if c in columns}
     ordered.update({c: v for c, v in columns.items() if c not in ordered})
-    return finish(ordered, found, {}, path, None, units, metadata)
+    return ordered, found
 
 
 def write_mat_record(path: str, record, *, overwrite: bool = False) -> None:

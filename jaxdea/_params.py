@@ -95,6 +95,11 @@ class Geometry(eqx.Module):
             _check(f"Geometry.{name}", getattr(self, name))
 
 
+# the identifiable parameters that must be > 0, and those that need only be finite
+_POSITIVE = ("K1", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p")
+_FINITE = ("C1", "C2", "C3")
+
+
 class TubeParams(eqx.Module):
     """The identifiable parameters of the tube (SPEC §4), SI units.
 
@@ -147,9 +152,9 @@ class TubeParams(eqx.Module):
                 f"k has {self.k.shape[-1]} creep branches but eta has {self.eta.shape[-1]}; "
                 "give one stiffness and one damping per branch"
             )
-        for name in ("K1", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p"):
+        for name in _POSITIVE:
             _check(f"TubeParams.{name}", getattr(self, name))
-        for name in ("C1", "C2", "C3"):
+        for name in _FINITE:
             _check(f"TubeParams.{name}", getattr(self, name), positive=False)
 
     @property
@@ -161,10 +166,10 @@ class TubeParams(eqx.Module):
         not > 0 where it must be): a boolean array, for checks under `jit` and `vmap`,
         where `__check_init__` cannot see the values."""
         bad = jnp.zeros((), bool)
-        for name in ("K1", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p"):
+        for name in _POSITIVE:
             v = getattr(self, name)
             bad = bad | jnp.any(~jnp.isfinite(v) | (v <= 0))
-        for name in ("C1", "C2", "C3"):
+        for name in _FINITE:
             bad = bad | ~jnp.isfinite(getattr(self, name))
         return bad
 

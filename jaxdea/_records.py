@@ -20,7 +20,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ._errors import RecordError
-from ._matfile import read_mat_record, write_mat_record
+from ._matfile import read_mat_columns, write_mat_record
 from ._misc import read_bytes, write_text
 
 REQUIRED = ("time_s", "pressure_Pa", "voltage_V", "radius_m")
@@ -181,7 +181,8 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
         raise RecordError(f"{path}: decimal={decimal!r} with sep={sep!r}: the decimal mark must be one character "
                           "other than the separator, e.g. decimal=',' with sep=';'")
     if path.lower().endswith(".mat"):
-        return read_mat_record(path, units=units, rename=rename, metadata=metadata, finish=_finish)
+        columns, found = read_mat_columns(path, rename, REQUIRED, OPTIONAL)
+        return _finish(columns, found, {}, path, None, units, metadata)
     lines = _read_lines(path, encoding)
     found: dict[str, str] = {}
     lines_of: dict[str, int] = {}

@@ -200,14 +200,14 @@ def simulate(
     if is_traced(tube.params):  # the checks of TubeParams cannot see traced values: check them in the run
         tube = eqx.tree_at(lambda t: t.params, tube,
                            eqx.error_if(tube.params, tube.params.out_of_range(), _OUT_OF_RANGE))
-    else:
-        tube.params.__check_init__()  # a tube built around the checks (eqx.tree_at): name the value
     traj, status = _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, not concrete)
     if is_traced(status):
         failed = (status[0] != 0) | (status[1] >= 0)
         states = eqx.error_if(traj.states, failed, _failure_message(options))
         return eqx.tree_at(lambda t: t.states, traj, states)
-    code, first_bad = (int(v) for v in np.asarray(status))  # one transfer from the device
+    code, first_bad, out_of_range = (int(v) for v in np.asarray(status))  # one transfer from the device
+    if out_of_range:
+        tube.params.__check_init__()  # a tube built around the checks (eqx.tree_at): name the value
     if x0 is None and first_bad == 0:
         t0 = jnp.asarray(ts[0])
         equilibrium(tube, pressure(t0), voltage(t0))  # raises StaticsError with the details
@@ -371,7 +371,9 @@ def _simulate(tube, pressure, voltage, ts, x0, options, energy, n_fixed, check_s
     else:
         finite = jnp.all(jnp.isfinite(xs), axis=1)
         first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
-    return traj, jnp.stack([jnp.asarray(result, jnp.int32), first_bad.astype(jnp.int32)])
+    # and whether a parameter is out of range (a tube built around TubeParams' checks)
+    return traj, jnp.stack([jnp.asarray(result, jnp.int32), first_bad.astype(jnp.int32),
+                            tube.params.out_of_range().astype(jnp.int32)])
 
 
 def _failure_message(options, code=None) -> str:

@@ -49,14 +49,6 @@ def _quantity(dimension, *, minimum: float | None = None, strict: bool = False,
     return parse
 
 
-def _seed(text):
-    """A random seed: an integer >= 0."""
-    return _number(minimum=0, integer=True)(text)
-
-
-_seed.__name__ = "seed"
-
-
 def _positive(dimension):
     return _quantity(dimension, minimum=0.0, strict=True)
 
@@ -102,6 +94,11 @@ def _number(*, minimum: float | None = None, strict: bool = False, integer: bool
 
     parse.__name__ = "integer" if integer else "number"
     return parse
+
+
+_seed = _number(minimum=0, integer=True)  # a random seed: an integer >= 0
+# the rig amplifier's range, the bound of every voltage it is asked for
+_AMPLIFIER_MAX = (10e3, "the 10 kV the rig's amplifier gives")
 
 
 def _mapping(kind: str):
@@ -505,8 +502,8 @@ def cmd_identify(args) -> int:
         for row in rows:
             cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
             lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
-    figs = figures
-    lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs]
+    lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
+                                                   for p in figures]
     # the parameter file last; an interrupted or failed write leaves none of the three kinds
     with all_or_nothing([args.out, report, *figures]):
         for r, png in zip(records, figures):
@@ -526,7 +523,7 @@ def cmd_identify(args) -> int:
               f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit estimates it")
     for row in rows:
         print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
-    print(f"wrote {args.out}, {report} and {len(figs)} figures")
+    print(f"wrote {args.out}, {report} and {len(figures)} figures")
     return 0
 
 
@@ -957,8 +954,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ki", type=_number(minimum=0.0), default=9e8, help="PID integral gain [V/(m s)]")
     p.add_argument("--kd", type=_number(minimum=0.0), default=9e4, help="PID derivative gain [V s/m]")
     p.add_argument("--feedforward", action="store_true", help="PID: add the static voltage of the target")
-    p.add_argument("--u-max", type=_quantity("voltage", minimum=0.0, strict=True, maximum=(10e3, "the 10 kV the rig's "
-                                            "amplifier gives")), default=units.parse("10kV"), help="output limit")
+    p.add_argument("--u-max", type=_quantity("voltage", minimum=0.0, strict=True, maximum=_AMPLIFIER_MAX),
+                   default=units.parse("10kV"), help="output limit")
     p.add_argument("--mode", choices=["continuous", "rig"], default="continuous",
                    help="continuous: the controller inside the vector field (the paper's simulations); rig: "
                    "sampled at 1 kHz on the virtual rig, with its sensors, amplifier and an observer")
@@ -1011,7 +1008,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stroke-volume", type=_positive("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
     p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
-    p.add_argument("--voltage", type=_quantity("voltage", minimum=0.0, maximum=(10e3, "the 10 kV the rig's amplifier gives")), default=units.parse("4.5kV"), help="peak voltage")
+    p.add_argument("--voltage", type=_quantity("voltage", minimum=0.0, maximum=_AMPLIFIER_MAX),
+                   default=units.parse("4.5kV"), help="peak voltage")
     p.add_argument("--lead", type=_nonnegative("time"), default=units.parse("30ms"),
                    help="voltage on this long before the start of ejection (default 30ms)")
     p.add_argument("--lag", type=_nonnegative("time"), default=0.0,
