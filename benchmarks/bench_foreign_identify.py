@@ -3,7 +3,9 @@
 branches), noise-free and with the rig's sensor noise, each run as a user types it:
 
     jaxdea identify theta1-ramp.csv theta2-step-4kV.csv theta2-step-5kV.csv --out p.json
-    (noise-free: with --radius-noise 0 --current-noise 0)
+
+(the noise-free set as typed, its noise estimated from the records; `--declare-noise-free`
+adds --radius-noise 0 --current-noise 0)
 
 Prints, per record set, each stage's wall time, Jacobian evaluations, loss and rms residual
 (in units of the weights' σ) and why it stopped; the command's wall time against the
@@ -13,12 +15,13 @@ errors; and the validation RMSE on a third record (100 mmHg, 5 kV) beside the tr
 Writes bench_foreign_identify.json into --out.
 
     python benchmarks/bench_foreign_identify.py [--out DIR] [--tube-seed 0] [--seed 0] [--sets clean,noisy]
-        [--args '--jacobian frozen']
+        [--args '--jacobian frozen'] [--declare-noise-free] [--records DIR]
 """
 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -84,6 +87,11 @@ def main():
     ap.add_argument("--tube-seed", type=int, default=0, help="seed of the ±10 %% true tube")
     ap.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     ap.add_argument("--sets", default="clean,noisy", help="record sets to run: clean, noisy or both")
+    ap.add_argument("--declare-noise-free", action="store_true",
+                    help="run the noise-free set with --radius-noise 0 --current-noise 0 (default: as typed, "
+                    "the noise estimated from the records)")
+    ap.add_argument("--records", default=None, help="a folder of record sets written by an earlier run "
+                    "(clean/, noisy/) to use instead of writing them again")
     ap.add_argument("--args", default="", help="more arguments of the command, e.g. '--jacobian frozen'")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -95,10 +103,16 @@ def main():
     results = {"tube_seed": args.tube_seed, "noise_seed": args.seed, "target_s": TARGET_S}
     for name in args.sets.split(","):
         folder = tempfile.mkdtemp(prefix=f"foreign-{name}-")
-        t0 = time.perf_counter()
-        write_campaign(folder, truth, geometry, noise=name == "noisy", seed=args.seed)
-        print(f"{name}: records written by scipy's Radau into {folder} in {time.perf_counter() - t0:.1f} s")
-        extra = (["--radius-noise", "0", "--current-noise", "0"] if name == "clean" else []) + args.args.split()
+        if args.records:  # the same tube and noise seeds as the run that wrote them
+            for f in FIT_RECORDS + ("validation-100mmHg-5kV.csv",):
+                shutil.copy(os.path.join(args.records, name, f), folder)
+        else:
+            t0 = time.perf_counter()
+            write_campaign(folder, truth, geometry, noise=name == "noisy", seed=args.seed)
+            print(f"{name}: records written by scipy's Radau into {folder} in {time.perf_counter() - t0:.1f} s")
+        noise_free = name == "clean" and args.declare_noise_free
+        declared = ["--radius-noise", "0", "--current-noise", "0"] if noise_free else []
+        extra = declared + args.args.split()
         results[name] = run_set(name, folder, truth, extra)
     with open(result_path, "x") as f:
         json.dump(results, f, indent=2)

@@ -37,7 +37,8 @@ from ._control import run_on_rig as run_on_rig
 from ._control import simulate_closed_loop as simulate_closed_loop
 from ._control import step_metrics as step_metrics
 from ._control import target_charge as target_charge
-from ._errors import JaxdeaError as JaxdeaError  # noqa: E402
+from ._errors import FitError as FitError  # noqa: E402
+from ._errors import JaxdeaError as JaxdeaError
 from ._errors import OutputError as OutputError
 from ._errors import OverwriteError as OverwriteError
 from ._errors import ParameterError as ParameterError
@@ -123,6 +124,7 @@ __all__ = [
     "Heart",
     "IDAPBC",
     "identify",
+    "FitError",
     "JaxdeaError",
     "Kinematics",
     "load_params",

@@ -28,3 +28,7 @@ class OverwriteError(JaxdeaError, FileExistsError):
 class OutputError(JaxdeaError, OSError):
     """An output that cannot be written: its folder is missing or not writable, it is a
     folder, or two outputs of one run share a name."""
+
+
+class FitError(JaxdeaError, RuntimeError):
+    """A fit that cannot start: its start's residuals are not finite on some record."""

@@ -19,6 +19,7 @@ in log space.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -29,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._errors import JaxdeaError, RecordError
+from ._errors import FitError, JaxdeaError, RecordError
 from ._integrate import rosenbrock_integrate
 from ._model import Tube
 from ._params import TubeParams, abc_to_yeoh, yeoh_to_abc
@@ -180,7 +181,8 @@ def noisy_signal(x) -> bool:
     return white > 1e-9 * float(np.max(np.abs(x)))
 
 
-RAMP_FIT_RATE = 100.0  # [Hz]: a Θ1 ramp sampled faster is fitted as block means at this rate
+FIT_RATE = 100.0  # [Hz]: a record sampled faster is fitted as block means at this rate where it is slow
+SETTLE_TIME = 1.0  # [s]: after a change of the voltage, the samples of this long are fitted one by one
 
 
 def block_means(record: Record, m: int) -> Record:
@@ -191,16 +193,69 @@ def block_means(record: Record, m: int) -> Record:
     return dataclasses.replace(record, columns=cols, metadata={**record.metadata, "averaged_samples": str(m)})
 
 
+def settled_blocks(t, u, rate: float = FIT_RATE, settle: float = SETTLE_TIME) -> np.ndarray | None:
+    """Lengths of consecutive blocks that partition a record's samples for the fit: a
+    block of one sample at the start, at the sample before each change of the voltage
+    `u` and over the `settle` seconds after it; blocks of m samples (about `rate`) where
+    the voltage has held for longer. None when the record is sampled at `rate` or slower.
+
+    Where the voltage has held for `settle` seconds, the electrical (ms) and mechanical
+    transients are gone and the radius creeps smoothly: a block's mean equals the value at
+    its centre to ~R'' h²/24, far below the sensor's noise over the block, so the means
+    carry the samples' information at a tenth of the replay's steps."""
+    t, u = np.asarray(t, float), np.asarray(u, float)
+    n = t.size
+    if n < 3:
+        return None
+    m = int(np.floor(1.0 / (rate * float(np.median(np.diff(t)))) + 1e-9))
+    if m < 2:
+        return None
+    changes = np.flatnonzero(np.diff(u) != 0)  # the sample before each change
+    fine = np.zeros(n, bool)
+    fine[0] = True
+    if changes.size:
+        j = np.arange(n)
+        last = np.searchsorted(changes, j, side="right") - 1  # the latest change at or before j
+        k = changes[np.maximum(last, 0)]
+        fine |= (last >= 0) & (t <= t[np.minimum(k + 1, n - 1)] + settle)
+    lengths = []
+    i = 0
+    while i < n:  # runs of fine samples one by one, runs of settled ones in blocks of m
+        if fine[i]:
+            lengths.append(1)
+            i += 1
+            continue
+        end = i + int(np.argmax(fine[i:])) if np.any(fine[i:]) else n
+        full, rest = divmod(end - i, m)
+        lengths += [m] * full + ([rest] if rest else [])
+        i = end
+    lengths = np.asarray(lengths)
+    return lengths if np.any(lengths > 1) else None
+
+
+def _block_means(x, lengths):
+    x = np.asarray(x, float)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    sums = np.add.reduceat(x, starts, axis=0)
+    return sums / (lengths if x.ndim == 1 else lengths[:, None])
+
+
 def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure: str = "auto",
-                           geometry=None, ramp_rate: float | None = RAMP_FIT_RATE) -> Experiment:
+                           geometry=None, fit_rate: float | None = FIT_RATE) -> Experiment:
     """Turn a record into an `Experiment`. The current (when present) is used over
     `rho_window` seconds from the first sample where the voltage is on.
 
-    A Θ1 ramp (`campaign: theta1...`, u = 0 throughout) sampled faster than `ramp_rate`
-    is fitted as `block_means` at about that rate: on a quasi-static ramp the radius is
-    smooth over a block (its curvature changes a block's mean by ~R'' h²/24), so the
-    means carry the samples' information at a tenth of the replay's steps. Each mean's
-    residual is weighted by √m (None: every sample).
+    A record sampled faster than `fit_rate` is fitted as block means at about that rate
+    where it is slow (None: every sample). Each mean's residual is weighted by √m, the
+    mean's noise being σ/√m.
+
+    - A Θ1 ramp (`campaign: theta1...`, u = 0 throughout) in `block_means` throughout:
+      on a quasi-static ramp the radius is smooth over a block (its curvature changes a
+      block's mean by ~R'' h²/24).
+    - Any other record (a voltage step) where its voltage has held for `SETTLE_TIME`
+      (`settled_blocks`); the samples around each change of the voltage are fitted one by
+      one. The pressure input is found from every sample first (smoothed, or the gas
+      law) and then averaged over the same blocks, so the decimation does not touch it.
 
     `pressure`: `"measured"` drives the replay with the pressure sensor's samples;
     `"syringe"` with `syringe_pressure` (the gas law of the blocked syringe fitted to
@@ -221,8 +276,8 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
         raise JaxdeaError(f"pressure={pressure!r}: choose 'auto', 'measured', 'syringe', 'gas-law' or 'smoothed'")
     campaign = str(record.metadata.get("campaign", ""))
     m = 1
-    if ramp_rate and campaign.startswith("theta1") and not np.any(np.asarray(record.voltage)):
-        m = int(np.floor(1.0 / (ramp_rate * float(np.median(np.diff(np.asarray(record.time, float))))) + 1e-9))
+    if fit_rate and campaign.startswith("theta1") and not np.any(np.asarray(record.voltage)):
+        m = int(np.floor(1.0 / (fit_rate * float(np.median(np.diff(np.asarray(record.time, float))))) + 1e-9))
         if m >= 2:
             record = block_means(record, m)
     if pressure == "auto":
@@ -258,19 +313,29 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     # (the tube's inertia and fastest branch): it is not fitted
     radius_mask = np.ones(t.shape, bool)
     radius_mask[0] = m < 2
+    R = np.asarray(record.radius, float)
+    samples = None if m < 2 else np.full(t.shape, float(m))
+    blocks = settled_blocks(t, u, fit_rate) if fit_rate and m < 2 else None
+    if blocks is not None:  # a block is fitted where every one of its samples would be
+        mean = functools.partial(_block_means, lengths=blocks)
+        t, P, u, R, i = mean(t), mean(P), mean(u), mean(R), mean(i)
+        radius_mask, cmask = (mean(radius_mask) == 1.0), (mean(cmask) == 1.0)
+        basis = None if basis is None else mean(basis)
+        samples = blocks.astype(float)
     return Experiment(jnp.asarray(t), jnp.asarray(P), jnp.asarray(u),
-                      jnp.asarray(record.radius, float), jnp.asarray(i), jnp.asarray(radius_mask),
+                      jnp.asarray(R), jnp.asarray(i), jnp.asarray(radius_mask),
                       jnp.asarray(cmask), record.metadata.get("voltage_hold", "linear") == "zoh",
                       gas, gas is not None, level_std, slope_std,
                       None if basis is None else jnp.asarray(basis), None if info is None else jnp.asarray(info),
-                      None if m < 2 else jnp.full(t.shape, float(m)))
+                      None if samples is None else jnp.asarray(samples))
 
 
-def replay_substeps(ts, max_step: float = 1e-3) -> int:
+def replay_substeps(ts, max_step: float = 1e-3, decimated: bool = False) -> int:
     """RODAS4 steps per sample interval for replaying a record: at most `max_step` per
-    step, except that slow records (sampled at 200 Hz or slower: the Θ1 ramp) take one
-    L-stable step per sample, at most 10 ms."""
-    slow = float(np.median(np.diff(np.asarray(ts)))) > 5e-3
+    step, except that slow records (sampled at 200 Hz or slower: the Θ1 ramp) and records
+    fitted as block means where they are slow (`decimated`) take one L-stable step per
+    interval, at most 10 ms."""
+    slow = decimated or float(np.median(np.diff(np.asarray(ts)))) > 5e-3
     return substeps_for(ts, max(max_step, 1e-2) if slow else max_step)
 
 
@@ -602,7 +667,7 @@ def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signa
     if pressure_slopes and not pressure_offsets:
         raise JaxdeaError("pressure_slopes=True needs pressure_offsets=True (θ holds the levels before the slopes)")
     stacked, members = _groups(exps)
-    subs = tuple(max(replay_substeps(e.ts, max_step) for e in m) for m in members)
+    subs = tuple(max(replay_substeps(e.ts, max_step, e.samples is not None) for e in m) for m in members)
     nuisances = _nuisances(pressure_offsets, pressure_slopes, ramp_pressure)
 
     def residuals(theta, _=None):
@@ -757,13 +822,32 @@ SENSOR_NOISE = {"radius_noise_m": 1e-6, "current_noise_A": 2e-6}  # the virtual 
 NOISE_FREE = 1e-3
 
 
-def sensor_noise(records: Sequence[Record], radius: float | None = None,
-                 current: float | None = None) -> tuple[float, float]:
+def white_noise(x) -> float | None:
+    """The standard deviation of a signal's white noise from its second differences,
+    robustly: $1.4826\\,\\mathrm{MAD}(\\Delta^2 x)/\\sqrt 6$ (the median absolute deviation
+    ignores the few differences a step's transient dominates). None for fewer than 16
+    samples."""
+    x = np.asarray(x, float)
+    if x.size < 16:
+        return None
+    d = np.diff(x, 2)
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(6.0))
+
+
+_NOISE_COLUMN = {"radius_noise_m": "radius_m", "current_noise_A": "current_A"}
+
+
+def sensor_noise(records: Sequence[Record], radius: float | None = None, current: float | None = None, *,
+                 explain: bool = False):
     """The weights' σ of the radius and the current [m, A]: the values given, else the
     records' `radius_noise_m` / `current_noise_A` metadata (the largest where they differ),
-    else `SENSOR_NOISE`. A noise of 0 becomes `NOISE_FREE` times the default."""
-    out = []
+    else the records' own white noise (`white_noise`, the largest over the records), else
+    `SENSOR_NOISE`. A noise of 0, declared or estimated, becomes `NOISE_FREE` times the
+    default: the fit then goes to the nanometre. With `explain`, also where each came
+    from: `{"radius": ..., "current": ...}`, each "given", "metadata", "records" or "rig"."""
+    out, source = [], {}
     for key, given in (("radius_noise_m", radius), ("current_noise_A", current)):
+        where = "given"
         if given is None:
             declared = []
             for r in records:
@@ -773,11 +857,20 @@ def sensor_noise(records: Sequence[Record], radius: float | None = None,
                     except ValueError:
                         raise RecordError(f"{r.path or 'record'}: metadata {key}: {r.metadata[key]!r} is not a "
                                           "number (give the noise's standard deviation in SI units)") from None
-            given = max(declared) if declared else SENSOR_NOISE[key]
+            estimated = [w for r in records if r.has(_NOISE_COLUMN[key])
+                         for w in [white_noise(r.columns[_NOISE_COLUMN[key]])] if w is not None]
+            if declared:
+                given, where = max(declared), "metadata"
+            elif estimated:
+                given, where = max(estimated), "records"
+            else:
+                given, where = SENSOR_NOISE[key], "rig"
         if not (np.isfinite(given) and given >= 0):
             raise JaxdeaError(f"{key} = {given}: a noise level must be finite and ≥ 0")
-        out.append(given if given > 0 else NOISE_FREE * SENSOR_NOISE[key])
-    return out[0], out[1]
+        out.append(max(given, NOISE_FREE * SENSOR_NOISE[key]) if where == "records"
+                   else given if given > 0 else NOISE_FREE * SENSOR_NOISE[key])
+        source[key.split("_")[0]] = where
+    return (out[0], out[1], source) if explain else (out[0], out[1])
 
 
 def guess_campaign(record: Record) -> str:
@@ -1134,7 +1227,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     t0 = time.perf_counter()
     history = [float(jnp.sum(res_jit(theta0) ** 2))]
     if not np.isfinite(history[0]):
-        raise JaxdeaError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
+        raise FitError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
     if guess is not None:
         theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
         loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
@@ -1305,13 +1398,18 @@ def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, to
         dec = gauss_newton_decrement(J, r)
         if dec < tol:
             raise _Converged(th.copy(), dec)
+        losses.append(float(r @ r))
+        crawl = _crawling(losses, dec)
+        if crawl:
+            raise _Converged(th.copy(), dec, crawl)
         return J
 
+    losses = []  # at each Jacobian: MINPACK takes them at accepted points only
     try:
         out = scipy.optimize.least_squares(fun, np.asarray(theta0), jac=jacobian, method=method, x_scale="jac",
                                            xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=4 * max_steps)
     except _Converged as done:
-        return jnp.asarray(done.theta), njev[0], _converged_reason(done.decrement, tol)
+        return jnp.asarray(done.theta), njev[0], done.reason or _converged_reason(done.decrement, tol)
     reason = {0: f"ran out of its {4 * max_steps} evaluations (raise max_steps)", 1: "the gradient vanished",
               2: "the loss stopped falling (relative change below 1e-10)", 3: "the steps shrank below 1e-10",
               4: "the loss and the steps stopped changing"}.get(out.status, out.message)
@@ -1335,9 +1433,26 @@ class _StageClock:
 
 
 class _Converged(Exception):
-    def __init__(self, theta, decrement):
+    def __init__(self, theta, decrement, reason=None):
         super().__init__()
-        self.theta, self.decrement = theta, decrement
+        self.theta, self.decrement, self.reason = theta, decrement, reason
+
+
+CRAWL_WINDOW = 10  # Jacobians
+
+
+def _crawling(losses: Sequence[float], decrement: float) -> str | None:
+    """Why a fit is crawling, or None: over the last `CRAWL_WINDOW` Jacobians the loss
+    fell by under a hundredth of what one Gauss–Newton step from here would remove, and
+    by under 1e-4 of itself (the steps are held back, as on a boundary of the Yeoh cone
+    in log coordinates, or in a curved valley): more of the same steps cannot pay."""
+    if len(losses) <= CRAWL_WINDOW:
+        return None
+    fell = losses[-CRAWL_WINDOW - 1] - losses[-1]
+    if fell < 0.01 * decrement and fell < 1e-4 * abs(losses[-1]):
+        return (f"crawling: its last {CRAWL_WINDOW} Jacobians lowered the loss by {fell:.2g}, under a hundredth "
+                f"of what one Gauss–Newton step would ({decrement:.2g})")
+    return None
 
 
 def _converged_reason(decrement: float, tol: float) -> str:
@@ -1363,6 +1478,7 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
     tol = STOP_DECREMENT if tol is None else tol
     reason = f"ran its {max_steps} iterations (raise max_steps)"
     clock = _StageClock(progress, stage, max_steps)
+    losses = []
     for iters in range(1, max_steps + 1):
         J = np.asarray(jac(theta))
         clock.tick()
@@ -1370,6 +1486,12 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
         dec = gauss_newton_decrement(J, rn)
         if dec < tol:
             reason = _converged_reason(dec, tol)
+            iters -= 1
+            break
+        losses.append(loss)
+        crawl = _crawling(losses, dec)
+        if crawl:
+            reason = crawl
             iters -= 1
             break
         A = J.T @ J
@@ -1561,6 +1683,66 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     return OrderResult(fits, crit, chosen, criterion)
 
 
+RESOLVED_SAMPLES = 10  # a creep branch's time scale must span this many sample intervals to be grown
+
+
+def _more_branches(fit: FitResult, records, geometry, common: dict, progress, criterion: str = "bic") -> FitResult:
+    """The joint refinement grown by one creep branch at a time (`_grow`, from the
+    converged fit) while the information criterion falls. Stage Θ2 cannot see a branch
+    that the elastic and resistive mismatch of its start hides; with every parameter
+    free, the joint fit can.
+
+    A branch more is tried only where the records ask for one: while the loss exceeds
+    what the sensors' noise explains (n + 5√(2n) for n data residuals: at the noise floor
+    no branch can pay its way), and while the next branch's time scale exceeds
+    `RESOLVED_SAMPLES` sample intervals (a faster branch acts at the samples as a dashpot
+    beside η0, and trades with the RC circuit's time constant)."""
+    dt = min(float(np.median(np.diff(np.asarray(r.time, float)))) for r in records)
+    table = TubeParams()
+    best = fit
+    for _ in range(len(_BRANCH_LADDER)):
+        # a branch the fit switched off (k → 0) counts as none: the next one grows in its place
+        live = _live_branches(best.params)
+        n = int(np.sum(live))
+        crit = _criterion(best.loss, best.n_residuals, len(best.labels) - 2 * int(np.sum(~live)), criterion)
+        if n >= len(_BRANCH_LADDER):
+            break
+        j = _BRANCH_LADDER[n]
+        if not best.loss > best.n_residuals + 5 * math.sqrt(2 * best.n_residuals):
+            break
+        if float(table.eta[j] / table.k[j]) < RESOLVED_SAMPLES * dt:
+            break
+        k, eta = _grow(list(np.asarray(best.params.k)[live]), list(np.asarray(best.params.eta)[live]), j)
+        try:
+            cand = fit_stage("joint", records, Tube(_with_branches(best.params, k, eta), geometry), **common)
+        except FitError:
+            break
+        c = information_criteria(cand)[criterion]
+        if progress:
+            progress(f"joint with {n + 1} branches: loss {cand.loss:.6g}, {criterion.upper()} {c:.1f} "
+                     f"(with {n}: {crit:.1f})")
+        spent = dict(seconds=best.seconds + cand.seconds, iterations=best.iterations + cand.iterations)
+        if not c < crit:  # the time spent on the order that was not kept counts to the stage
+            if progress:
+                progress(f"joint: {n + 1} branches do not lower the {criterion.upper()}: {n} kept")
+            return dataclasses.replace(best, **spent)
+        best = dataclasses.replace(cand, **spent)
+    return best
+
+
+DEAD_BRANCH = 1e-6  # a creep branch stiffer than this fraction of the stiffest one is live
+
+
+def _live_branches(params: TubeParams) -> np.ndarray:
+    k = np.asarray(params.k, float)
+    return k > DEAD_BRANCH * float(np.max(k))
+
+
+def _criterion(loss: float, n: int, k: int, criterion: str) -> float:
+    rss = max(loss, 1e-300)
+    return n * math.log(rss / n) + (2 * k if criterion == "aic" else k * math.log(n))
+
+
 def joint_starts(theta2: OrderResult, tube: Tube) -> dict:
     """The joint order loop's start: Θ2's fit of its smallest order with `tube`'s
     resistivities (the ρ stage's), as `fit_creep_order(stage="joint", starts=)` takes it."""
@@ -1600,16 +1782,14 @@ def reduced_truth(truth: TubeParams, fitted: TubeParams, *, dashpot_below: float
 
 
 def information_criteria(fit: FitResult) -> dict:
-    n, k = fit.n_residuals, len(fit.labels)
-    rss = max(fit.loss, 1e-300)
-    return {"aic": n * math.log(rss / n) + 2 * k, "bic": n * math.log(rss / n) + k * math.log(n)}
+    return {c: _criterion(fit.loss, fit.n_residuals, len(fit.labels), c) for c in ("aic", "bic")}
 
 
 def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 1e-3) -> list[dict]:
     """RMSE of radius and current per record (the paper's Table 2)."""
     out = []
     for rec in records:
-        e = experiment_from_record(rec, ramp_rate=None)
+        e = experiment_from_record(rec, fit_rate=None)
         R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts, max_step))
         row = {"record": rec.metadata.get("condition") or rec.path or "record", "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
         if rec.has("current_A"):
@@ -1636,7 +1816,9 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     smallest order from Θ2's fit of that order (with the ρ stage's resistivities), so the
     order is chosen again where every parameter moves. `"auto"`: stage Θ2 fits 2, 3, 4
     branches, each grown from the last, and stops at the first that does not lower the
-    BIC (`AUTO_ORDERS`); the joint refinement keeps Θ2's choice. None: the start's
+    BIC (`AUTO_ORDERS`); the joint refinement starts from Θ2's choice and grows one branch
+    at a time while its residual exceeds the noise's and the BIC falls (`_more_branches`).
+    None: the start's
     branches.
 
     Every stage's prior (`fit_stage(prior=)`) is `start` unless `prior` is given. Each
@@ -1650,6 +1832,7 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
     fits = []
     max_step = kw.pop("max_step", None)
     theta2_orders = None
+    elastic = None  # stage Θ1's K1, C1, C2, C3
     for n_stage, stage in enumerate(stages):
         common = dict(optimizer=optimizer, max_steps=max_steps, progress=progress, max_step=max_step or 1e-3, **kw)
         if n_stage < len(stages) - 1:  # only a start for the next stage: a looser stop, a third of the budget
@@ -1669,7 +1852,23 @@ def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "t
             if progress:
                 progress(f"{stage}: {loop.chosen} creep branch(es) chosen by BIC")
         else:
-            fit = fit_stage(stage, records, tube, **common)
+            try:
+                fit = fit_stage(stage, records, tube, **common)
+            except FitError:
+                # Θ2 at a prescribed pressure fits the Yeoh constants on the steps alone, which
+                # may carry the tube past its limit point at the ramp's top: start from Θ1's
+                if stage != "joint" or elastic is None:
+                    raise
+                tube = Tube(eqx.tree_at(lambda p: [p.K1, p.C1, p.C2, p.C3], tube.params, list(elastic)),
+                            tube.geometry)
+                if progress:
+                    progress(f"{stage}: the previous stage's elastic constants fail on some record; "
+                             "started from stage theta1's")
+                fit = fit_stage(stage, records, tube, **common)
+        if stage == "theta1":
+            elastic = (fit.params.K1, fit.params.C1, fit.params.C2, fit.params.C3)
+        if orders == "auto" and stage == "joint":
+            fit = _more_branches(fit, records, tube.geometry, common, progress)
         tube = Tube(fit.params, tube.geometry)
         fits.append(fit)
         if progress:
@@ -1685,7 +1884,7 @@ def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) 
     from ._plot import _plt
 
     check_overwrite(path, overwrite)
-    e = experiment_from_record(record, ramp_rate=None)
+    e = experiment_from_record(record, fit_rate=None)
     R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
     plt = _plt()
     rows = 2 if record.has("current_A") else 1

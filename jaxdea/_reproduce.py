@@ -491,7 +491,7 @@ def _fit_figure(path, tube, recs, title, current=False, window=None):
     plt = _plt()
     fig, axes = plt.subplots(len(recs), 1, figsize=(7, 2.4 * len(recs)), squeeze=False)
     for ax, rec in zip(axes[:, 0], recs):
-        e = experiment_from_record(rec, ramp_rate=None)
+        e = experiment_from_record(rec, fit_rate=None)
         R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
         y, sim, unit, sc = ((rec.current, i, "current i [mA]", 1e3) if current else
                             (rec.radius, R, "radius R [cm]", 1e2))

@@ -428,8 +428,13 @@ def _orders(text, start=None):
 FAR_FROM_NOISE = 3.0
 
 
+_NOISE_SOURCE = {"given": "from the command line", "metadata": "the records' metadata",
+                 "records": "estimated from the records' second differences", "rig": "the virtual rig's sensors"}
+
+
 def cmd_identify(args) -> int:
-    from ._identify import identify, information_criteria, plot_fit, sensor_noise, validation_rmse
+    from ._identify import (NOISE_FREE, SENSOR_NOISE, identify, information_criteria, plot_fit, sensor_noise,
+                            validation_rmse)
     from ._misc import write_text
     from ._model import Tube
     from ._params import load_params, params_to_dict, save_params
@@ -455,8 +460,13 @@ def cmd_identify(args) -> int:
     start = Tube(load_params(args.start)) if args.start else None
     fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
     val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
-    sigma_radius, sigma_current = sensor_noise(fit_recs, args.radius_noise, args.current_noise)
-    noise_free = args.radius_noise == 0
+    sigma_radius, sigma_current, source = sensor_noise(fit_recs, args.radius_noise, args.current_noise,
+                                                       explain=True)
+    noise_free = sigma_radius <= NOISE_FREE * SENSOR_NOISE["radius_noise_m"]
+    where = sorted({_NOISE_SOURCE[source["radius"]], _NOISE_SOURCE[source["current"]]})
+    _progress(f"weights: radius σ = {sigma_radius * 1e6:.4g} µm, current σ = {sigma_current * 1e6:.4g} µA "
+              f"({'; '.join(where)})"
+              + ("; noise-free records: fitted to the nanometre" if noise_free else ""))
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
                           sigma_radius=sigma_radius, sigma_current=sigma_current,
@@ -482,8 +492,9 @@ def cmd_identify(args) -> int:
     pd = params_to_dict(tube.params)
     for k, v in pd.items():
         lines.append(f"| {k} | {v} |")
-    lines += ["", f"Weights: radius σ = {sigma_radius * 1e6:.4g} µm, current σ = {sigma_current * 1e6:.4g} µA"
-              + (" (the records declared noise-free)" if noise_free else "") + ".", "",
+    lines += ["", f"Weights: radius σ = {sigma_radius * 1e6:.4g} µm ({_NOISE_SOURCE[source['radius']]}), "
+              f"current σ = {sigma_current * 1e6:.4g} µA ({_NOISE_SOURCE[source['current']]})"
+              + (": noise-free records" if noise_free else "") + ".", "",
               "| stage | loss | rms weighted residual | iterations | seconds | stopped | not determined |",
               "|---|---|---|---|---|---|---|"]
     for f in fits:
@@ -1065,8 +1076,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "of the replay as run)")
     p.add_argument("--orders", default=None, metavar="N,N|auto",
                    help="numbers of creep branches to fit in theta2 and the joint refinement, BIC chooses "
-                   "(e.g. 1,2); auto: theta2 grows from 2 branches while the BIC falls, and the joint keeps "
-                   "that choice (default without --params; with --params: the start's branches)")
+                   "(e.g. 1,2); auto: theta2 grows from 2 branches while the BIC falls, and the joint grows "
+                   "one more at a time while the records ask for it and the BIC falls (default without "
+                   "--params; with --params: the start's branches)")
     p.add_argument("--coordinates", choices=["log", "linear", "auto"], default="auto",
                    help="fit coordinates of K1 and the Yeoh constants: log K1, log Ca, Cb, Cg (SPEC); linear "
                    "(steps out of W > 0 refused); auto (default; theta1: linear from the ramp's static force "

@@ -6,6 +6,7 @@ import dataclasses
 import pathlib
 import sys
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -20,7 +21,10 @@ from jaxdea._identify import (
     default_start,
     experiment_from_record,
     guess_campaign,
+    replay,
+    replay_substeps,
     sensor_noise,
+    settled_blocks,
     static_start,
     validation_rmse,
     with_campaigns,
@@ -95,7 +99,35 @@ def test_a_fast_ramp_is_fitted_as_block_means_weighted_by_their_count(ramp):
     assert np.max(np.abs(clean.radius - centre)[1:]) < 1e-9
     assert not bool(e.radius_mask[0]) and bool(np.all(e.radius_mask[1:]))
     # the whole-rate view (figures, validation) keeps every sample
-    assert experiment_from_record(noisy, ramp_rate=None).ts.shape[0] == ramp.time.size
+    assert experiment_from_record(noisy, fit_rate=None).ts.shape[0] == ramp.time.size
+
+
+def test_a_step_is_fitted_sample_by_sample_while_it_settles_and_as_block_means_after():
+    """A 4 s record at 1 kHz, the voltage stepped at 0.5 s with a 20 ms rise: every sample
+    from the one before the step to 1 s after its rise is its own row, the rest are
+    means of 10; replayed on those rows, the tube's radius is the block means of its
+    replay on every sample, far below the noise-free records' weights (1 nm)."""
+    n, t_on = 4001, 0.5
+    t = np.linspace(0.0, 4.0, n)
+    u = 4e3 * np.clip((t - t_on) / 0.02, 0.0, 1.0)
+    lengths = settled_blocks(t, u)
+    assert lengths.sum() == n and lengths[0] == 1
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    one = starts[lengths == 1]
+    assert one[0] == 0 and set(range(500, 1521)) <= set(one.tolist())  # the sample before the step .. rise + 1 s
+    assert set(lengths[(starts > 1520)].tolist()) <= {10, 10 - 1, 1} and np.sum(lengths == 10) >= 240
+    rec = Record({"time_s": t, "pressure_Pa": np.full(n, 107.4 * MMHG), "voltage_V": u,
+                  "radius_m": np.full(n, 0.0188), "current_A": np.zeros(n)})
+    every, means = experiment_from_record(rec, fit_rate=None), experiment_from_record(rec)
+    assert means.ts.shape[0] == lengths.size and np.array_equal(np.asarray(means.samples), lengths)
+    assert replay_substeps(means.ts, 1e-3, decimated=True) == 1
+    tube = jaxdea.Tube()
+    R_every, _ = eqx.filter_jit(replay)(tube, every, 1)
+    R_means, _ = eqx.filter_jit(replay)(tube, means, 1)
+    block = np.add.reduceat(np.asarray(R_every), starts) / lengths
+    assert np.max(np.abs(np.asarray(R_means) - block)) < 5e-10
+    # the current's window (1 s from the step) lies in the sample-by-sample part
+    assert int(np.asarray(means.current_mask).sum()) == int(np.asarray(every.current_mask).sum())
 
 
 def test_the_ramps_creep_lag_is_fitted_in_the_static_start(ramp):
@@ -159,7 +191,7 @@ def test_a_noisy_prescribed_pressure_is_smoothed_and_a_clean_one_used_as_given()
                     "radius_m": np.full(n, 0.0188)})
     noise = 13.3 * np.random.default_rng(3).standard_normal(n)
     noisy = dataclasses.replace(clean, columns={**clean.columns, "pressure_Pa": clean.pressure + noise})
-    np.testing.assert_array_equal(np.asarray(experiment_from_record(clean).pressure), clean.pressure)
+    np.testing.assert_array_equal(np.asarray(experiment_from_record(clean, fit_rate=None).pressure), clean.pressure)
     e = experiment_from_record(noisy)
     # the level to the noise's σ/√n, and its coefficients carried as nuisances with that information
     assert np.max(np.abs(np.asarray(e.pressure) - 107.4 * MMHG)) < 5 * 13.3 / np.sqrt(n) * 3
@@ -182,3 +214,112 @@ def test_a_stage_says_how_long_its_budget_can_take(optimizer):
     lines = [s for s in said if "per Jacobian" in s]
     assert iters >= 3 and len(lines) == 1, (iters, said)
     assert lines[0].startswith("valley: ") and "within about" in lines[0]
+
+
+def test_a_fit_that_crawls_is_named_and_one_that_converges_is_not():
+    from jaxdea._identify import CRAWL_WINDOW, _crawling
+    crawl = [1e8 - 10.0 * j for j in range(CRAWL_WINDOW + 1)]  # 100 in loss, against 1e6 a step would remove
+    assert "crawling" in _crawling(crawl, 1e6)
+    assert _crawling(crawl[:-1], 1e6) is None  # not yet a window of Jacobians
+    assert _crawling(crawl, 1e3) is None  # the steps take what Gauss–Newton promises
+    fast = [1e8 * 0.5 ** j for j in range(CRAWL_WINDOW + 1)]
+    assert _crawling(fast, 1e6) is None
+
+
+def _fit_of(params, loss, n=1000):
+    from jaxdea._identify import FitResult
+    labels = [f"k{j}" for j in range(np.size(params.k))] + [f"eta{j}" for j in range(np.size(params.k))]
+    return FitResult("joint", params, labels, np.zeros(0), loss, n, 1, 1.0, np.zeros(0), np.zeros((0, 0)),
+                     np.zeros(0), [], [loss])
+
+
+def test_the_joint_grows_a_branch_only_where_the_records_ask_for_one(monkeypatch):
+    """At the noise floor, or where the next branch is faster than the samples resolve, no
+    fit is run; otherwise a grown fit is kept while the BIC falls."""
+    from jaxdea import _identify
+    records = [step_record(4e3, 107.4, 0.1)]  # 1 kHz
+    two = dataclasses.replace(jaxdea.DEFAULT_PARAMS, k=jaxdea.DEFAULT_PARAMS.k[:2], eta=jaxdea.DEFAULT_PARAMS.eta[:2])
+    ran = []
+
+    def fit_stage(stage, recs, start, **kw):
+        n = int(np.size(start.params.k))
+        ran.append(n)
+        return _fit_of(start.params, {3: 2e3, 4: 1.99e3}[n])
+
+    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    at_floor = _fit_of(two, 1000.0 + 5 * np.sqrt(2000.0))
+    assert _identify._more_branches(at_floor, records, GEOMETRY, {}, None) is at_floor and ran == []
+    far = _fit_of(two, 1e5)
+    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    # three branches pay their way; the fourth (Table 1's 0.67 ms) is faster than ten 1 ms samples
+    assert np.size(got.params.k) == 3 and ran == [3] and got.loss == 2e3 and got.seconds == 2.0
+    ran.clear()
+    monkeypatch.setattr(_identify, "RESOLVED_SAMPLES", 0.1)
+    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    # the fourth lowers the loss too little for its two parameters: three are kept, its time counted
+    assert ran == [3, 4] and np.size(got.params.k) == 3 and got.seconds == 3.0
+
+
+def test_a_joint_start_that_fails_on_the_ramp_starts_from_the_ramps_elastic_constants(monkeypatch):
+    """Θ2 at a prescribed pressure fits the Yeoh constants on the steps alone; where they
+    carry the ramp past the tube's limit point, the joint refinement starts from Θ1's."""
+    from jaxdea import _identify
+    theta1 = dataclasses.replace(jaxdea.DEFAULT_PARAMS, C1=jnp.asarray(2.9e5), C3=jnp.asarray(700.0))
+    theta2 = dataclasses.replace(theta1, C1=jnp.asarray(2.0e5), C3=jnp.asarray(1.0))
+    starts = []
+
+    def fit_stage(stage, recs, start, **kw):
+        starts.append((stage, float(start.params.C1), float(start.params.C3)))
+        if stage == "joint" and len(starts) == 3:
+            raise jaxdea.FitError("stage joint: the start gives a non-finite loss")
+        return _fit_of({"theta1": theta1, "theta2": theta2, "joint": start.params}[stage], 1.0)
+
+    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    said = []
+    tube, fits = _identify.identify([ramp_record(1.0, 100.0)], stages=("theta1", "theta2", "joint"),
+                                    progress=said.append)
+    assert starts[2] == ("joint", 2.0e5, 1.0) and starts[3] == ("joint", 2.9e5, 700.0)
+    assert any("started from stage theta1's" in s for s in said)
+    # a failure of any other stage is the caller's to see
+    monkeypatch.setattr(_identify, "fit_stage", lambda *a, **k: (_ for _ in ()).throw(jaxdea.FitError("x")))
+    with pytest.raises(jaxdea.FitError):
+        _identify.identify([ramp_record(1.0, 100.0)], stages=("theta1", "joint"))
+
+
+def test_an_undeclared_noise_is_estimated_from_the_records():
+    """Neither flag nor metadata: the records' own white noise (second differences, robust
+    to a step's transient) sets the weights; noise-free records are fitted at the
+    nanometre; a record too short to tell falls back to the rig's sensors."""
+    t = np.linspace(0.0, 2.0, 2001)
+    smooth = 0.0188 + 1e-4 * (t > 0.5) * (1 - np.exp(-(t - 0.5) / 0.05))
+    current = 1e-5 * (t > 0.5) * np.exp(-(t - 0.5) / 0.0087)
+    noise = np.random.default_rng(4).standard_normal((2, t.size))
+    rec = lambda R, i: Record({"time_s": t, "pressure_Pa": np.zeros(t.size), "voltage_V": 4e3 * (t > 0.5),
+                               "radius_m": R, "current_A": i})
+    r, i, source = sensor_noise([rec(smooth + 1e-6 * noise[0], current + 3e-6 * noise[1])], explain=True)
+    assert r == pytest.approx(1e-6, rel=0.05) and i == pytest.approx(3e-6, rel=0.05)
+    assert source == {"radius": "records", "current": "records"}
+    r, i = sensor_noise([rec(smooth, current)])
+    assert r == pytest.approx(1e-9) and i == pytest.approx(2e-9)
+    # a declared value wins over the estimate
+    declared = dataclasses.replace(rec(smooth, current), metadata={"radius_noise_m": "5e-7"})
+    assert sensor_noise([declared], explain=True)[::2] == (5e-7, {"radius": "metadata", "current": "records"})
+
+
+def test_a_branch_the_joint_switched_off_is_grown_again_in_its_place(monkeypatch):
+    from jaxdea import _identify
+    records = [step_record(4e3, 107.4, 0.1)]
+    p = jaxdea.DEFAULT_PARAMS
+    k, eta = np.asarray(p.k[:3]).copy(), np.asarray(p.eta[:3]).copy()
+    k[1] = 1e-12  # switched off: two live branches
+    dead = dataclasses.replace(p, k=jnp.asarray(k), eta=jnp.asarray(eta))
+    ran = []
+
+    def fit_stage(stage, recs, start, **kw):
+        ran.append(np.asarray(start.params.k))
+        return _fit_of(start.params, 2e3)
+
+    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    got = _identify._more_branches(_fit_of(dead, 1e5), records, GEOMETRY, {}, None)
+    # the third branch grows beside the two live ones, the dead one dropped
+    assert len(ran) == 1 and ran[0].size == 3 and np.all(ran[0] > 1.0) and np.size(got.params.k) == 3

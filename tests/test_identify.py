@@ -45,7 +45,7 @@ def with_params(**scaled):
 
 def test_replay_reproduces_the_rig(records):
     for rec, tol in ((records["theta2"], 1e-12), (records["theta1"], 1e-7)):
-        e = experiment_from_record(rec)
+        e = experiment_from_record(rec, fit_rate=None)
         R, i = jax.jit(replay, static_argnums=2)(TRUE, e, substeps_for(e.ts, 1e-3))
         # the blocked syringe's gas law is closed in the replay as on the rig: the same
         # integrator on the same coupled system (the ramp's pressure is a fitted polynomial)
@@ -144,7 +144,7 @@ def test_syringe_pressure_removes_the_sensor_noise():
     # the floor is the laser's 1 µm noise through dP/dR (~1 Pa/µm on this step): ~10x below the sensor
     assert fitted < 0.15 * sensor
     assert float(np.ptp(true_P)) > 20 * sensor  # the step really moves the pressure
-    e = experiment_from_record(cr.record)  # "auto": blocked records close the gas law in the replay
+    e = experiment_from_record(cr.record, fit_rate=None)  # "auto": blocked records close the gas law in the replay
     assert e.closed_syringe
     # the law's slope (the syringe's stiffness) against the true air's, (P_b + P_atm) V_a:
     # within 4 of the regression's standard error, which the fits use as its prior row
@@ -160,7 +160,7 @@ def test_syringe_pressure_removes_the_sensor_noise():
     rep = jax.jit(replay, static_argnums=2)
     stats = {}
     for mode in ("syringe", "gas-law"):
-        em = experiment_from_record(cr.record, pressure=mode)
+        em = experiment_from_record(cr.record, pressure=mode, fit_rate=None)
         R, _ = rep(TRUE, em, substeps_for(em.ts, 1e-3))
         res = (np.asarray(R) - cr.record.radius) / float(rig.radius_sensor.noise)
         stats[mode] = (float(np.sqrt(np.mean(res ** 2))), float(np.corrcoef(res[:-1], res[1:])[0, 1]))
