@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 import time
 from collections.abc import Callable, Sequence
 
@@ -1658,6 +1659,7 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
     if not orders or orders[0] < 1 or orders[-1] > len(_BRANCH_LADDER):
         raise JaxdeaError(f"orders {orders} must lie in 1..{len(_BRANCH_LADDER)}")
     fits, crit = {}, {}
+    unsupported = set()  # orders whose added branches the records do not determine
     k, eta = [], []
     params = start.params
     for n in range(1, orders[-1] + 1):
@@ -1679,8 +1681,19 @@ def fit_creep_order(records: Sequence[Record], start: Tube, *, orders: Sequence[
             if progress:
                 progress(f"{stage}: {n} branches do not lower the {criterion.upper()}: no more branches fitted")
             break
-    chosen = min(fits, key=lambda n: crit[n][criterion])
+        if greedy and previous and _undetermined_branches(fit):
+            unsupported.add(n)
+            if progress:
+                progress(f"{stage}: these records do not determine the branches of {n} "
+                         f"({', '.join(_undetermined_branches(fit))}): no more branches fitted")
+            break
+    chosen = min((n for n in fits if n not in unsupported), key=lambda n: crit[n][criterion])
     return OrderResult(fits, crit, chosen, criterion)
+
+
+def _undetermined_branches(fit: FitResult) -> list[str]:
+    """The creep branches' stiffnesses and viscosities a fit names as not determined."""
+    return [lab for lab in fit.unidentifiable if re.fullmatch(r"k\d+|eta[1-9]\d*", lab)]
 
 
 RESOLVED_SAMPLES = 10  # a creep branch's time scale must span this many sample intervals to be grown
@@ -1722,9 +1735,11 @@ def _more_branches(fit: FitResult, records, geometry, common: dict, progress, cr
             progress(f"joint with {n + 1} branches: loss {cand.loss:.6g}, {criterion.upper()} {c:.1f} "
                      f"(with {n}: {crit:.1f})")
         spent = dict(seconds=best.seconds + cand.seconds, iterations=best.iterations + cand.iterations)
-        if not c < crit:  # the time spent on the order that was not kept counts to the stage
+        if not c < crit or _undetermined_branches(cand):  # the time spent on it counts to the stage
             if progress:
-                progress(f"joint: {n + 1} branches do not lower the {criterion.upper()}: {n} kept")
+                why = (f"do not lower the {criterion.upper()}" if not c < crit else
+                       f"are not determined by these records ({', '.join(_undetermined_branches(cand))})")
+                progress(f"joint: {n + 1} branches {why}: {n} kept")
             return dataclasses.replace(best, **spent)
         best = dataclasses.replace(cand, **spent)
     return best

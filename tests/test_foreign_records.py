@@ -323,3 +323,18 @@ def test_a_branch_the_joint_switched_off_is_grown_again_in_its_place(monkeypatch
     got = _identify._more_branches(_fit_of(dead, 1e5), records, GEOMETRY, {}, None)
     # the third branch grows beside the two live ones, the dead one dropped
     assert len(ran) == 1 and ran[0].size == 3 and np.all(ran[0] > 1.0) and np.size(got.params.k) == 3
+
+
+def test_a_branch_the_records_do_not_determine_is_not_kept(monkeypatch):
+    from jaxdea import _identify
+    records = [step_record(4e3, 107.4, 0.1)]
+    two = dataclasses.replace(jaxdea.DEFAULT_PARAMS, k=jaxdea.DEFAULT_PARAMS.k[:2], eta=jaxdea.DEFAULT_PARAMS.eta[:2])
+
+    def fit_stage(stage, recs, start, **kw):  # a far lower loss, but two branches trade
+        return dataclasses.replace(_fit_of(start.params, 2e3), unidentifiable=["k1", "eta3", "rho_p"])
+
+    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    far = _fit_of(two, 1e5)
+    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    assert np.size(got.params.k) == 2 and got.loss == 1e5
+    assert _identify._undetermined_branches(fit_stage(None, None, jaxdea.Tube())) == ["k1", "eta3"]
