@@ -826,13 +826,18 @@ NOISE_FREE = 1e-3
 def white_noise(x) -> float | None:
     """The standard deviation of a signal's white noise from its second differences,
     robustly: $1.4826\\,\\mathrm{MAD}(\\Delta^2 x)/\\sqrt 6$ (the median absolute deviation
-    ignores the few differences a step's transient dominates). None for fewer than 16
-    samples."""
+    ignores the few differences a step's transient dominates), and at least the rounding
+    error $q/\\sqrt{12}$ of its resolution $q$ (the smallest step between samples: a
+    quantised signal that varies slowly has mostly zero differences). None for fewer than
+    16 samples."""
     x = np.asarray(x, float)
     if x.size < 16:
         return None
     d = np.diff(x, 2)
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(6.0))
+    steps = np.abs(np.diff(x))
+    steps = steps[steps > 0]
+    q = float(np.min(steps)) if steps.size else 0.0
+    return max(float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(6.0)), q / math.sqrt(12.0))
 
 
 _NOISE_COLUMN = {"radius_noise_m": "radius_m", "current_noise_A": "current_A"}

@@ -1065,10 +1065,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a parameter to hold at its start value, by its name in the parameter file (repeatable), "
                    "e.g. --fix K1 (not determined by the paper's experiments); C1, C2, C3 are held together")
     p.add_argument("--radius-noise", type=_noise("length"), default=None, metavar="SIGMA",
-                   help="the radius sensor's noise, e.g. 1um (default: the records' radius_noise_m, else 1um); "
+                   help="the radius sensor's noise, e.g. 1um (default: the records' radius_noise_m, else estimated "
+                   "from the records' second differences); "
                    "0: noise-free records, fitted to the nanometre and the noise estimated from the residual")
     p.add_argument("--current-noise", type=_noise("current"), default=None, metavar="SIGMA",
-                   help="the current sensor's noise, e.g. 2uA (default: the records' current_noise_A, else 2uA); "
+                   help="the current sensor's noise, e.g. 2uA (default: the records' current_noise_A, else estimated "
+                   "from the records); "
                    "0: noise-free")
     p.add_argument("--jacobian", choices=["exact", "frozen"], default="frozen",
                    help="forward-mode Jacobian through the replay: through the integrator's frozen Jacobian "

@@ -301,6 +301,9 @@ def test_an_undeclared_noise_is_estimated_from_the_records():
     assert source == {"radius": "records", "current": "records"}
     r, i = sensor_noise([rec(smooth, current)])
     assert r == pytest.approx(1e-9) and i == pytest.approx(2e-9)
+    # a noise-free signal quantised at 0.1 µm carries at least its rounding error
+    r, _ = sensor_noise([rec(np.round(smooth / 1e-7) * 1e-7, current)])
+    assert 1e-7 / np.sqrt(12) * (1 - 1e-9) <= r < 1e-7
     # a declared value wins over the estimate
     declared = dataclasses.replace(rec(smooth, current), metadata={"radius_noise_m": "5e-7"})
     assert sensor_noise([declared], explain=True)[::2] == (5e-7, {"radius": "metadata", "current": "records"})

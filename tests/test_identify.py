@@ -337,7 +337,10 @@ def test_identify_cli_writes_the_parameter_file_report_and_figures(records, tmp_
     start = tmp_path / "start.json"
     jaxdea.save_params(start, with_params(rho_s=1.2).params)
     out = tmp_path / "tube.json"
-    args = ["identify", str(path), "--stage", "rho", "--start", str(start), "--jacobian", "frozen", "--out", str(out)]
+    # the rig's sensors' noise, declared: these records are noiseless, and at the nanometre weights
+    # an estimate of their noise would give, the frozen Jacobian's bias shows above the floor
+    args = ["identify", str(path), "--stage", "rho", "--start", str(start), "--jacobian", "frozen",
+            "--radius-noise", "1um", "--current-noise", "2uA", "--out", str(out)]
     assert main(args) == 0
     fitted = jaxdea.load_params(out)
     assert float(fitted.rho_s / TRUE.params.rho_s) == pytest.approx(1.0, abs=5e-3)
