@@ -189,9 +189,14 @@ SETTLE_TIME = 1.0  # [s]: after a change of the voltage, the samples of this lon
 def block_means(record: Record, m: int) -> Record:
     """`record` with every column averaged over consecutive blocks of `m` samples (a
     last, shorter block is dropped), with `averaged_samples: m` in its metadata."""
-    n = (len(record.time) // m) * m
-    cols = {k: np.asarray(v, float)[:n].reshape(-1, m).mean(axis=1) for k, v in record.columns.items()}
+    lengths = np.full(len(record.time) // m, m)
+    cols = {k: _block_means(np.asarray(v, float)[:lengths.sum()], lengths) for k, v in record.columns.items()}
     return dataclasses.replace(record, columns=cols, metadata={**record.metadata, "averaged_samples": str(m)})
+
+
+def _samples_per_block(t, rate: float) -> int:
+    """How many samples of the time axis `t` make one block at about `rate`."""
+    return int(np.floor(1.0 / (rate * float(np.median(np.diff(np.asarray(t, float))))) + 1e-9))
 
 
 def settled_blocks(t, u, rate: float = FIT_RATE, settle: float = SETTLE_TIME) -> np.ndarray | None:
@@ -208,7 +213,7 @@ def settled_blocks(t, u, rate: float = FIT_RATE, settle: float = SETTLE_TIME) ->
     n = t.size
     if n < 3:
         return None
-    m = int(np.floor(1.0 / (rate * float(np.median(np.diff(t)))) + 1e-9))
+    m = _samples_per_block(t, rate)
     if m < 2:
         return None
     changes = np.flatnonzero(np.diff(u) != 0)  # the sample before each change
@@ -278,7 +283,7 @@ def experiment_from_record(record: Record, *, rho_window: float = 1.0, pressure:
     campaign = str(record.metadata.get("campaign", ""))
     m = 1
     if fit_rate and campaign.startswith("theta1") and not np.any(np.asarray(record.voltage)):
-        m = int(np.floor(1.0 / (fit_rate * float(np.median(np.diff(np.asarray(record.time, float))))) + 1e-9))
+        m = _samples_per_block(record.time, fit_rate)
         if m >= 2:
             record = block_means(record, m)
     if pressure == "auto":
