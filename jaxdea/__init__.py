@@ -95,6 +95,11 @@ from ._statics import prestretch_pressure as prestretch_pressure
 from ._statics import pull_in as pull_in
 from ._statics import static_curve as static_curve
 from ._statics import static_voltage as static_voltage
+from ._deploy import Limits as Limits  # noqa: E402
+from ._deploy import PlantSet as PlantSet
+from ._deploy import evaluate_gains as evaluate_gains
+from ._deploy import tune_deployable as tune_deployable
+from ._deploy import tuning_problem as tuning_problem
 from ._tuning import Scenario as Scenario  # noqa: E402
 from ._tuning import cost30 as cost30
 from ._tuning import fig14_sweep as fig14_sweep
@@ -172,6 +177,11 @@ __all__ = [
     "Tube",
     "TubeParams",
     "tune",
+    "tune_deployable",
+    "tuning_problem",
+    "evaluate_gains",
+    "Limits",
+    "PlantSet",
     "units",
     "validation_rmse",
     "VirtualRig",

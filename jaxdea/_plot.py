@@ -72,3 +72,45 @@ def plot_runs(path, runs: dict, title: str, energy: bool = False) -> None:
         a.grid(alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path, overwrite=True, dpi=110)
+
+
+def plot_deployable_tuning(path: str, history: list, checks: dict, limits: dict, *, overwrite: bool = False) -> None:
+    """The barrier method's objective per iteration, and over a check set of plants each
+    gain set's cost (30) and peak electric field (empirical distributions, the field
+    against its limit and the film's breakdown field)."""
+    import numpy as np
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    weights = sorted({h["barrier_weight"] for h in history}, reverse=True)
+    k0 = 0
+    for w in weights:
+        rows = [h for h in history if h["barrier_weight"] == w]
+        axes[0].plot(range(k0, k0 + len(rows)), [h["objective"] for h in rows], ".-", ms=3,
+                     label=f"barrier weight {w:g}")
+        k0 += len(rows)
+    objective = [h["objective"] for h in history]
+    if objective and max(objective) > 10 * min(objective) > 0:
+        axes[0].set_yscale("log")
+    axes[0].set_xlabel("L-BFGS iteration")
+    axes[0].set_ylabel("barrier objective F_mu (cost in units of the start's)")
+    axes[0].set_title("tuning", fontsize=10)
+    for name, m in checks.items():
+        c = np.sort(np.asarray(m["cost"]))
+        c = c[np.isfinite(c)]
+        axes[1].semilogx(c, np.arange(1, c.size + 1) / c.size, label=name)
+        f = np.sort(np.asarray(m["peak_field_V_per_m"])) / 1e6
+        axes[2].plot(f, np.arange(1, f.size + 1) / f.size, label=name)
+    axes[1].set_xlabel("cost (30)")
+    axes[1].set_ylabel("fraction of the check plants")
+    axes[1].set_title("cost over a fresh Monte Carlo check set", fontsize=10)
+    axes[2].axvline(limits["max_field"] / 1e6, color="k", ls="--", lw=1, label="limit")
+    axes[2].axvline(limits["breakdown_field"] / 1e6, color="r", ls=":", lw=1, label="breakdown guard")
+    axes[2].set_xlabel("peak field u/h_a [V/µm]")
+    axes[2].set_title("peak field over the check set", fontsize=10)
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite, dpi=110)

@@ -64,6 +64,17 @@ _UNITS: dict[str, tuple[str, float]] = {
     # volume
     "mL": ("volume", 1e-6),
     "L": ("volume", 1e-3),
+    # electric field
+    "V/m": ("field", 1.0),
+    "V/um": ("field", 1e6),
+    "V/µm": ("field", 1e6),
+    "kV/mm": ("field", 1e6),
+    "MV/m": ("field", 1e6),
+    # voltage rate
+    "V/s": ("slew rate", 1.0),
+    "kV/s": ("slew rate", 1e3),
+    "V/ms": ("slew rate", 1e3),
+    "kV/ms": ("slew rate", 1e6),
 }
 
 _DISPLAY = {
@@ -77,6 +88,8 @@ _DISPLAY = {
     "resistance": "kOhm",
     "fraction": "%",
     "volume": "mL",
+    "field": "V/um",
+    "slew rate": "kV/s",
 }
 
 _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"

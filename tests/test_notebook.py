@@ -57,7 +57,8 @@ def test_cli_tune_pid_writes_history_and_refuses_to_overwrite(tmp_path, capsys):
     """`jaxdea tune --controller pid` end to end (the notebook's scenario and PID start:
     the same compiled loops)."""
     out = tmp_path / "pid.json"
-    args = ["tune", "--controller", "pid", "--duration", "0.3s", "--steps", "4", "--method", "both", "--out", str(out)]
+    args = ["tune", "--controller", "pid", "--duration", "0.3s", "--steps", "4", "--method", "both", "--paper",
+            "--out", str(out)]
     assert main(args) == 0
     d = json.loads(out.read_text())
     assert d["controller"] == "pid" and set(d["results"]) == {"gradient", "nelder-mead"}

@@ -1,0 +1,500 @@
+"""Tuning a controller that can be deployed: cost (30) under the rig's limits, over a set
+of perturbed plants, on the loop that runs.
+
+**Constraints.** On every plant of the batch and at every sample of the run:
+
+- the electric field $u/h_a \\le$ `Limits.max_field` (default 0.9 × the film's 80 V/µm);
+- the commanded voltage $\\le$ `Limits.max_voltage` (the amplifier's 10 kV; a command
+  below 0 V is clipped by the amplifier to 0 V, which is safe, and is not constrained);
+- optionally the slew rate $|\\Delta u|/\\Delta t \\le$ `Limits.slew_rate` and the
+  overshoot $R - R^* \\le$ `Limits.max_overshoot`.
+
+**Method: an interior-point (log-barrier) method.** Each constraint's peak over the run
+is replaced by a soft maximum, $\\tau \\log \\sum_k e^{x_k/\\tau}$ of the quantity in
+units of its limit ($\\tau$ = `Limits.sharpness`), which is never below the true peak, so
+a point feasible by the soft measure is feasible by the true one. The objective is
+
+$$F_\\mu(\\theta) = \\frac{S(\\{f_i(\\theta)\\})}{S_0} - \\mu \\frac{1}{n}\\sum_{i,c}\\log m_{ic}(\\theta),$$
+
+with $S$ the statistic of the batch's costs (mean, a quantile or CVaR), $S_0$ its value at
+the start and $m_{ic} = 1 - \\text{softmax}_{ic}$ the margins; outside the feasible set,
+or where a loop blew up or the rig's guard tripped, $F_\\mu = +\\infty$. optax's L-BFGS
+with its zoom line search minimises $F_\\mu$ for $\\mu$ = `BARRIER_WEIGHTS` in turn, each
+warm-started from the last. Every iterate stays feasible, so the reported optimum never
+violates a constraint; the start must be feasible (the paper's point is), and a start
+that is not is refused with the constraint, the plant and the margin named.
+
+The gradient is exact: forward mode through the fixed-step loop (every RODAS4 step's
+Jacobian differentiated too), all parameters' tangents in one pass, over the whole batch
+in one compiled program.
+
+**Loops.** `loop="rig"` (default): the virtual rig at 1 kHz — zero-order hold, the
+amplifier's range, the sensors' noise drawn from a fixed key (so that the objective is
+deterministic; their rounding to the resolution is left out, as it would make the
+objective piecewise constant), the breakdown guard — with the controller fed by an observer
+(`"luenberger"`, the paper's, designed at the target; `"ekf"`; or `None`, the true
+state). `loop="continuous"`: the controller inside the vector field (the paper's
+simulations, `Tuning` of Fig. 12). The continuous loop cannot see the sampling: its
+optimum drives the shaped charge dynamics ($\\delta C_Q$) down towards the 1 ms sample
+period, where the sampled loop rings and trips the guard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._control import Luenberger, SampledController, SmoothStep, _closed_loop
+from ._errors import ParameterError
+from ._inputs import Constant
+from ._model import Tube
+from ._observe import EKF
+from ._rig import VirtualRig
+from ._statics import equilibrium, prestretch_pressure
+from ._tuning import BREAKDOWN_FIELD, SWEEP_PARAMS, Scenario, _members, _scale_params, cost30, idapbc_gains
+
+# the barrier's weights, in units of the start's cost statistic, one L-BFGS run each
+BARRIER_WEIGHTS = (1e-2, 1e-3, 1e-4)
+OBSERVERS = ("luenberger", "ekf", None)
+LOOPS = ("rig", "continuous")
+
+
+class Limits(eqx.Module):
+    """What a tuned loop must respect on every plant at every sample.
+
+    - `max_field` [V/m]: the peak electric field $u/h_a$ (default 0.9 × 80 V/µm).
+    - `max_voltage` [V]: the peak commanded voltage (default the amplifier's 10 kV).
+    - `slew_rate` [V/s]: the peak $|\\Delta u|/\\Delta t$ (None: not constrained).
+    - `max_overshoot` [m]: the peak of $R - R^*$ (None: not constrained).
+    - `sharpness`: the soft maximum's temperature, in units of each limit.
+
+    The values are arrays (a problem with other limits reuses its compilation); which
+    limits are present is part of the problem's structure.
+    """
+
+    max_field: jax.Array
+    max_voltage: jax.Array
+    slew_rate: jax.Array | None
+    max_overshoot: jax.Array | None
+    sharpness: jax.Array
+
+    def __init__(self, max_field=0.9 * BREAKDOWN_FIELD, max_voltage=10e3, slew_rate=None, max_overshoot=None,
+                 sharpness=1e-3):
+        for name, v in (("max_field", max_field), ("max_voltage", max_voltage), ("slew_rate", slew_rate),
+                        ("max_overshoot", max_overshoot), ("sharpness", sharpness)):
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ParameterError(f"limit {name} = {v} must be finite and > 0")
+        if max_field > BREAKDOWN_FIELD:
+            raise ParameterError(f"max_field = {max_field / 1e6:g} V/um is above the film's breakdown field "
+                                 f"{BREAKDOWN_FIELD / 1e6:g} V/um")
+        f64 = lambda v: None if v is None else jnp.asarray(v, jnp.float64)  # noqa: E731
+        self.max_field, self.max_voltage = f64(max_field), f64(max_voltage)
+        self.slew_rate, self.max_overshoot, self.sharpness = f64(slew_rate), f64(max_overshoot), f64(sharpness)
+
+    @property
+    def names(self) -> tuple:
+        return ("field", "voltage") + (("slew",) if self.slew_rate is not None else ()) + \
+            (("overshoot",) if self.max_overshoot is not None else ())
+
+    def as_dict(self) -> dict:
+        return {k: None if getattr(self, k) is None else float(getattr(self, k))
+                for k in ("max_field", "max_voltage", "slew_rate", "max_overshoot", "sharpness")}
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantSet:
+    """The plants a controller is tuned or checked on: each row of `factors` scales the
+    model's parameters `params` (the controller keeps the model's values). Each plant is
+    pre-stretched to the scenario's radius by its own pressure, as on the rig."""
+
+    factors: np.ndarray
+    params: tuple = SWEEP_PARAMS
+    label: str = "nominal"
+
+    @classmethod
+    def nominal(cls) -> PlantSet:
+        return cls(np.ones((1, len(SWEEP_PARAMS))))
+
+    @classmethod
+    def corners(cls, spread: float = 0.1, params: Sequence[str] = SWEEP_PARAMS) -> PlantSet:
+        """The ±spread set of Fig. 14: each parameter alone at −spread and +spread, and
+        the nominal plant."""
+        _check_spread(spread)
+        f = np.ones((2 * len(params) + 1, len(params)))
+        for j in range(len(params)):
+            f[2 * j, j], f[2 * j + 1, j] = 1 - spread, 1 + spread
+        return cls(f, tuple(params), f"±{spread * 100:g} % one at a time")
+
+    @classmethod
+    def monte_carlo(cls, n: int, seed: int, spread: float = 0.1, params: Sequence[str] = SWEEP_PARAMS) -> PlantSet:
+        """`n` plants, each parameter uniform in ±spread, drawn from `seed`."""
+        _check_spread(spread)
+        if not (isinstance(n, int) and n >= 1):
+            raise ParameterError(f"samples = {n!r} must be an integer >= 1")
+        f = np.asarray(jax.random.uniform(jax.random.key(seed), (n, len(params)), minval=1 - spread,
+                                          maxval=1 + spread))
+        return cls(f, tuple(params), f"±{spread * 100:g} % Monte Carlo, {n} plants, seed {seed}")
+
+    def __len__(self) -> int:
+        return self.factors.shape[0]
+
+
+def _check_spread(spread):
+    if not (0 <= spread < 1):
+        raise ParameterError(f"spread = {spread} must be in [0, 1)")
+
+
+def _soft_max(x, tau):
+    """$\\tau\\log\\sum e^{x/\\tau}$: smooth, never below max(x), at most τ log n above it."""
+    return tau * jax.nn.logsumexp(x / tau)
+
+
+def _run_member(factor, log_values, names, make_controller, model, params, scenario, loop, observer, noise, key,
+                rounding=False):
+    """One plant's closed loop: (ts, true radius, reference, applied voltage, commanded
+    voltage, active thickness, tripped)."""
+    plant = Tube(_scale_params(model.params, dict(zip(params, factor))), model.geometry)
+    P_ctl = prestretch_pressure(model, scenario.prestretch)
+    P = prestretch_pressure(plant, scenario.prestretch)
+    ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
+    law = make_controller(dict(zip(names, jnp.exp(log_values))), model, ref, P_ctl)
+    n = int(round(scenario.duration * scenario.rate)) + 1
+    x0 = equilibrium(plant, P, 0.0, check=False)
+    if loop == "continuous":
+        run = _closed_loop(plant, law, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4")
+        ts, R, u, xs = run.ts, run.radius, run.voltage, run.states
+        u_cmd, tripped = u, jnp.zeros((), bool)
+    else:
+        rig = VirtualRig(tube=plant, sample_rate=scenario.rate)
+        if not rounding:
+            rig = eqx.tree_at(lambda r: (r.radius_sensor.resolution, r.pressure_sensor.resolution,
+                                         r.current_sensor.resolution), rig, (0.0, 0.0, 0.0))
+        rig = rig if noise else rig.noiseless()
+        obs = (Luenberger.design(model, scenario.target, P_ctl, rig.dt) if observer == "luenberger"
+               else EKF.design(model, rig.dt) if observer == "ekf" else None)
+        run = rig.run(n, SampledController(law, obs), Constant(P), key=key, x0=x0)
+        ts, R, u, xs = run.ts, run.true_radius, run.voltage, run.states
+        u_cmd, tripped = run.command * rig.amplifier.gain, jnp.any(run.tripped)
+    ha = jax.vmap(lambda x: plant.kinematics(x[0]).ha)(xs)
+    return ts, R, jax.vmap(ref)(ts), u, u_cmd, ha, tripped
+
+
+def _member_terms(factor, log_values, names, make_controller, model, params, scenario, loop, observer, noise, key,
+                  limits: Limits, rounding=False):
+    """Cost (30), the soft and the true peaks of each constraint in units of its limit,
+    the guard's trip, and the step's metrics of one plant's loop."""
+    ts, R, ref, u, u_cmd, ha, tripped = _run_member(factor, log_values, names, make_controller, model, params,
+                                                    scenario, loop, observer, noise, key, rounding)
+    u_amp = jnp.clip(u_cmd, 0.0, limits.max_voltage)
+    ratios = {"field": u_amp / ha / limits.max_field, "voltage": u_cmd / limits.max_voltage}
+    if limits.slew_rate is not None:
+        du = (u[1:] - u[:-1]) / (ts[1:] - ts[:-1])
+        ratios["slew"] = jnp.sqrt(du**2 + (1e-3 * limits.slew_rate) ** 2) / limits.slew_rate
+    if limits.max_overshoot is not None:
+        ratios["overshoot"] = (R - scenario.target) / limits.max_overshoot
+    soft = jnp.stack([_soft_max(ratios[c], limits.sharpness) for c in limits.names])
+    peak = jnp.stack([jnp.max(ratios[c]) for c in limits.names])
+    cost = cost30(ts, R, ref, u)
+    k = max(2, ts.shape[0] // 10)
+    tail = R[-k:] - scenario.target
+    step = abs(scenario.target - scenario.prestretch)
+    stable = (jnp.all(jnp.isfinite(R)) & ~tripped & (jnp.max(tail) - jnp.min(tail) < 0.1 * step)
+              & (jnp.max(jnp.abs(tail)) < 0.25 * step))
+    metrics = {"cost": cost, "steady_state_error_m": jnp.mean(jnp.abs(tail)),
+               "overshoot_m": jnp.maximum(jnp.max(R - scenario.target), 0.0),
+               "peak_field_V_per_m": jnp.max(u_amp / ha), "peak_voltage_V": jnp.max(u_cmd),
+               "tripped": tripped, "stable": stable}
+    return cost, soft, peak, tripped, metrics
+
+
+def statistic(costs, kind: str = "mean"):
+    """The batch's cost statistic: `"mean"`, `"quantile:q"` (e.g. `"quantile:0.95"`) or
+    `"cvar:a"` (the mean of the worst 1 − a of the plants, e.g. `"cvar:0.9"`)."""
+    name, _, arg = kind.partition(":")
+    if name == "mean":
+        return jnp.mean(costs)
+    q = float(arg)
+    if name == "quantile":
+        return jnp.quantile(costs, q)
+    k = max(1, int(np.ceil((1 - q) * costs.shape[0])))
+    return jnp.mean(jnp.sort(costs)[-k:])
+
+
+def _check_statistic(kind: str):
+    name, _, arg = kind.partition(":")
+    ok = name == "mean" and not arg
+    if name in ("quantile", "cvar"):
+        try:
+            ok = 0 <= float(arg) < 1 or (name == "quantile" and float(arg) == 1)
+        except ValueError:
+            ok = False
+    if not ok:
+        raise ParameterError(f"statistic {kind!r}: choose 'mean', 'quantile:q' (0 <= q <= 1) or 'cvar:a' "
+                             "(0 <= a < 1)")
+
+
+class TuningProblem(eqx.Module):
+    """Everything the robust objective depends on apart from the tuned values."""
+
+    names: tuple = eqx.field(static=True)
+    make_controller: Callable = eqx.field(static=True)
+    model: Tube
+    factors: jax.Array
+    params: tuple = eqx.field(static=True)
+    plants_label: str = eqx.field(static=True)
+    scenario: Scenario = eqx.field(static=True)
+    limits: Limits
+    loop: str = eqx.field(static=True)
+    observer: str | None = eqx.field(static=True)
+    noise: bool = eqx.field(static=True)
+    statistic: str = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+    rounding: bool = eqx.field(static=True, default=False)
+
+    def terms(self, log_values):
+        """Per plant: cost, soft peaks, true peaks, tripped, metrics."""
+        key = jax.random.key(self.seed)
+        args = (log_values, self.names, self.make_controller, self.model, self.params, self.scenario,
+                self.loop, self.observer, self.noise, key, self.limits, self.rounding)
+        return _members(_member_terms, self.factors, args)
+
+    @property
+    def plants(self) -> PlantSet:
+        return PlantSet(np.asarray(self.factors), self.params, self.plants_label)
+
+    def with_plants(self, plants: PlantSet) -> TuningProblem:
+        """The same problem on other plants (e.g. a fresh Monte Carlo check set)."""
+        return dataclasses.replace(self, factors=jnp.asarray(plants.factors, jnp.float64), params=tuple(plants.params),
+                                   plants_label=plants.label)
+
+    def barrier(self, log_values, mu, scale):
+        """$F_\\mu$ (module docstring) and the statistic of the costs."""
+        cost, soft, _, tripped, _ = self.terms(log_values)
+        stat = statistic(cost, self.statistic)
+        margin = 1.0 - soft
+        ok = jnp.all(margin > 0) & ~jnp.any(tripped) & jnp.all(jnp.isfinite(cost))
+        logs = jnp.log(jnp.where(margin > 0, margin, 1.0))
+        value = stat / scale - mu * jnp.sum(logs) / cost.shape[0]
+        return jnp.where(ok, value, jnp.inf), stat
+
+
+@eqx.filter_jit
+def _terms_jit(problem: TuningProblem, log_values):
+    return problem.terms(log_values)
+
+
+@eqx.filter_jit
+def _value_jit(problem: TuningProblem, log_values, mu, scale):
+    return problem.barrier(log_values, mu, scale)
+
+
+@eqx.filter_jit
+def _value_and_grad_jit(problem: TuningProblem, log_values, mu, scale):
+    """$F_\\mu$, its exact gradient (forward mode, one pass for all parameters) and the
+    statistic."""
+    def f(x):
+        v, stat = problem.barrier(x, mu, scale)
+        return v, (v, stat)
+
+    g, (v, stat) = jax.jacfwd(f, has_aux=True)(log_values)
+    return v, g, stat
+
+
+def _forward_mode_value(problem, mu, scale):
+    """$F_\\mu$ as a function optax can differentiate in reverse mode, whose reverse pass is
+    the forward-mode gradient computed with the value (few parameters, a long loop)."""
+
+    @jax.custom_vjp
+    def f(x):
+        return problem.barrier(x, mu, scale)[0]
+
+    def fwd(x):
+        g, v = jax.jacfwd(lambda y: (problem.barrier(y, mu, scale)[0],) * 2, has_aux=True)(x)
+        return v, g
+
+    def bwd(g, ct):
+        return (ct * g,)
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
+@eqx.filter_jit
+def _lbfgs_step(problem: TuningProblem, x, state, mu, scale, memory: int, linesearch_steps: int):
+    import optax
+
+    f = _forward_mode_value(problem, mu, scale)
+    opt = _optimizer(memory, linesearch_steps)
+    v, g = optax.value_and_grad_from_state(f)(x, state=state)
+    updates, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
+    return optax.apply_updates(x, updates), state, v, g
+
+
+def _optimizer(memory, linesearch_steps):
+    import optax
+
+    return optax.lbfgs(memory_size=memory,
+                       linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=linesearch_steps))
+
+
+@dataclasses.dataclass
+class DeployedTuning:
+    """The result of `tune_deployable`.
+
+    `values`: the tuned parameters by name; `statistic`: the cost statistic over the
+    tuning plants there (and `start_statistic` at the start); `margins`: per constraint,
+    the smallest margin $1 - \\text{peak}/\\text{limit}$ over the plants on the loop as it
+    runs (on the rig: with its sensors' rounding), all ≥ 0;
+    `history`: per iteration the barrier weight, the statistic and the values;
+    `evaluations`: value-and-gradient passes of the batch; `compile_seconds`: the first
+    iteration's wall time, compilation included; `seconds`: the rest."""
+
+    values: dict
+    statistic: float
+    start_statistic: float
+    margins: dict
+    history: list
+    evaluations: int
+    seconds: float
+    compile_seconds: float
+    problem: TuningProblem = dataclasses.field(repr=False)
+
+
+def tuning_problem(scenario: Scenario = Scenario(), *, model: Tube | None = None, controller: Callable = idapbc_gains,
+                   names: Sequence[str] = ("C_Q", "delta"), plants: PlantSet | None = None,
+                   limits: Limits | None = None, loop: str = "rig", observer: str | None = "luenberger",
+                   noise: bool = True, statistic: str = "mean", seed: int = 0) -> TuningProblem:
+    """The robust, constrained tuning problem (module docstring); `seed` fixes the rig's
+    sensor noise."""
+    if loop not in LOOPS:
+        raise ParameterError(f"unknown loop {loop!r}; choose from {LOOPS}")
+    if observer not in OBSERVERS:
+        raise ParameterError(f"unknown observer {observer!r}; choose 'luenberger', 'ekf' or None")
+    if loop == "continuous" and observer not in (None, "luenberger"):
+        raise ParameterError("the continuous loop has no observer (the controller sees the true state)")
+    _check_statistic(statistic)
+    limits = Limits() if limits is None else limits
+    plants = PlantSet.nominal() if plants is None else plants
+    return TuningProblem(tuple(names), controller, Tube() if model is None else model,
+                         jnp.asarray(plants.factors, jnp.float64), tuple(plants.params), plants.label, scenario, limits,
+                         loop,
+                         None if loop == "continuous" else observer, bool(noise), statistic, int(seed))
+
+
+def evaluate_gains(problem: TuningProblem, values: dict, plants: PlantSet | None = None) -> dict:
+    """The metrics of every plant's loop at `values` (NumPy arrays): cost, steady-state
+    error, overshoot, peak field and voltage, tripped, stable; and `margins`, the smallest
+    true margin of each constraint. On the rig its sensors round to their resolution here,
+    as the rig's do (the tuning leaves the rounding out: it makes the objective piecewise
+    constant, with a gradient of zero between the steps)."""
+    problem = dataclasses.replace(problem, rounding=True)
+    if plants is not None:
+        problem = problem.with_plants(plants)
+    x = jnp.log(jnp.asarray([values[k] for k in problem.names], jnp.float64))
+    _, _, peak, _, metrics = _terms_jit(problem, x)
+    out = {k: np.asarray(v) for k, v in metrics.items()}
+    out["margins"] = {c: float(1 - np.max(np.asarray(peak)[:, j])) for j, c in enumerate(problem.limits.names)}
+    return out
+
+
+def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol: float = 1e-7, memory: int = 10,
+                    linesearch_steps: int = 15, progress: Callable[[str], None] | None = None) -> DeployedTuning:
+    """Minimise the problem's cost statistic over its plants under its limits, from a
+    feasible `start` (dict of the tuned parameters, all > 0; tuned in log space): the
+    barrier method of the module docstring, at most `steps` L-BFGS iterations per barrier
+    weight, each weight's run stopped when $F_\\mu$ changes by less than `tol` relative."""
+    import optax
+
+    if set(start) != set(problem.names):
+        raise ParameterError(f"start {sorted(start)} must give exactly the tuned parameters {list(problem.names)}")
+    bad = {k: v for k, v in start.items() if not (np.isfinite(v) and v > 0)}
+    if bad:
+        raise ParameterError(f"start values {bad} must be finite and > 0 (they are tuned in log space)")
+    x = jnp.log(jnp.asarray([start[k] for k in problem.names], jnp.float64))
+    t0 = time.perf_counter()
+    cost, soft, peak, tripped, _ = _terms_jit(problem, x)
+    _infeasible(problem, start, np.asarray(cost), np.asarray(soft), np.asarray(tripped))
+    scale = float(statistic(cost, problem.statistic))
+    compile_s = 0.0
+    history, evals = [], 1
+
+    def values(z):
+        return {k: float(np.exp(v)) for k, v in zip(problem.names, np.asarray(z))}
+
+    stat0 = scale
+    for mu in BARRIER_WEIGHTS:
+        state = _optimizer(memory, linesearch_steps).init(x)
+        prev, x_ok = np.inf, x
+        for k in range(steps):
+            tc = time.perf_counter()
+            x_new, state_new, v, g = _lbfgs_step(problem, x, state, jnp.asarray(mu), jnp.asarray(scale), memory,
+                                                 linesearch_steps)
+            v = float(v)
+            if not history:
+                compile_s = time.perf_counter() - tc
+            if not np.isfinite(v):  # the line search left the feasible set: keep the last feasible point
+                x = x_ok
+                break
+            evals += 1 + int(optax.tree_utils.tree_get(state_new, "num_linesearch_steps"))
+            history.append({"barrier_weight": mu, "iteration": k, "objective": v, **values(x)})
+            if progress:
+                progress(f"barrier {mu:g}, L-BFGS step {k}: objective {v:.8g}, "
+                         + ", ".join(f"{n} {val:.4g}" for n, val in values(x).items()))
+            if not np.all(np.isfinite(np.asarray(x_new))) or abs(prev - v) < tol * abs(v):
+                break
+            x_ok, x, state, prev = x, x_new, state_new, v
+    cost, soft, peak, tripped, _ = _terms_jit(problem, x)
+    _infeasible(problem, values(x), np.asarray(cost), np.asarray(soft), np.asarray(tripped))
+    # the rig rounds its sensors, which the tuning leaves out: an optimum on a limit may cross
+    # it there by the rounding's effect. Then the last iterate within every limit on the rig as
+    # it runs is the result (the start is one: the barrier method only ever lowers the cost)
+    best = values(x)
+    for v in [best] + [{n: h[n] for n in problem.names} for h in reversed(history)] + [dict(start)]:
+        m = evaluate_gains(problem, v)
+        if min(m["margins"].values()) >= 0 and not np.any(m["tripped"]):
+            best = v
+            break
+    else:
+        raise ParameterError(f"no iterate, the start included, stays within the limits on the rig with its sensors' "
+                             f"rounding (margins at the start: {m['margins']}); start from slower gains")
+    x = jnp.log(jnp.asarray([best[k] for k in problem.names], jnp.float64))
+    cost = _terms_jit(problem, x)[0]
+    return DeployedTuning(best, float(statistic(cost, problem.statistic)), stat0, m["margins"], history, evals,
+                          time.perf_counter() - t0 - compile_s, compile_s, problem)
+
+
+def _infeasible(problem: TuningProblem, values: dict, cost, soft, tripped):
+    """Refuse a point where some plant violates a (soft) limit, trips or blows up."""
+    at = ", ".join(f"{k} = {v:.5g}" for k, v in values.items())
+    for j, c in enumerate(problem.limits.names):
+        i = int(np.argmax(soft[:, j]))
+        if not soft[i, j] < 1:
+            raise ParameterError(f"at {at}: plant {i} of {len(problem.plants)} reaches {soft[i, j]:.4g}x its "
+                                 f"{c} limit; the tuning must start (and stays) where every plant is within its "
+                                 "limits: start from slower gains (e.g. the paper's)")
+    if np.any(tripped) or not np.all(np.isfinite(cost)):
+        i = int(np.argmax(tripped | ~np.isfinite(cost)))
+        raise ParameterError(f"at {at}: plant {i} of {len(problem.plants)} trips the breakdown guard or its loop "
+                             "blows up; start from slower gains (e.g. the paper's)")
+
+
+def value_and_gradient(problem: TuningProblem, values: dict, *, barrier_weight: float = 0.0, scale: float = 1.0):
+    """The barrier objective $F_\\mu$ at `values` (in log space), its exact gradient in
+    the log values, and the cost statistic — the one compiled program the tuning runs.
+    With `barrier_weight=0` and `scale=1`, $F$ is the statistic itself."""
+    x = jnp.log(jnp.asarray([values[k] for k in problem.names], jnp.float64))
+    mu, scale = jnp.asarray(barrier_weight, jnp.float64), jnp.asarray(scale, jnp.float64)
+    v, g, stat = _value_and_grad_jit(problem, x, mu, scale)
+    return float(v), np.asarray(g), float(stat)
+
+
+def objective(problem: TuningProblem, values: dict, *, barrier_weight: float = 0.0, scale: float = 1.0) -> float:
+    """$F_\\mu$ at `values` alone (one batched forward run)."""
+    x = jnp.log(jnp.asarray([values[k] for k in problem.names], jnp.float64))
+    return float(_value_jit(problem, x, jnp.asarray(barrier_weight, jnp.float64), jnp.asarray(scale, jnp.float64))[0])
