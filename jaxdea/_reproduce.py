@@ -37,6 +37,7 @@ from ._control import (
     simulate_closed_loop,
     step_metrics,
 )
+from ._deploy import PlantSet, evaluate_gains, tune_deployable, tuning_problem
 from ._errors import OverwriteError
 from ._heart import heartbeat_study, plot_heartbeat
 from ._identify import (
@@ -100,6 +101,12 @@ class Settings:
     loop_duration: float = 3.0  # Figs. 10, 11
     tune_duration: float = 3.0
     tune_steps: int = 50
+    # tuning within the rig's limits on the rig loop: horizon, L-BFGS steps per barrier weight,
+    # Monte Carlo plants of the robust tuning (0: nominal only) and of the fresh check
+    deploy_duration: float = 3.0
+    deploy_steps: int = 30
+    deploy_batch: int = 16
+    deploy_check: int = 1000
     pid_grid: tuple[tuple[float, float], ...] = tuple((kp, r) for kp in (3e6, 1e7, 3e7, 1e8)
                                                       for r in (0.0, 1e-3, 3e-3))
     rig_duration: float = 2.0  # Fig. 13
@@ -114,7 +121,8 @@ class Settings:
     @staticmethod
     def quick() -> Settings:
         return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=15, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
-                        tune_steps=30, pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
+                        tune_steps=30, deploy_duration=1.0, deploy_steps=8, deploy_batch=0, deploy_check=100,
+                        pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
                         rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
                         pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
 
@@ -345,6 +353,44 @@ def _tuning(model, s, say):
     best = g if g.cost <= nm.cost else nm
     summary["lowest_cost"] = {"method": best.method, "C_Q": best.C_Q, "delta": best.delta}
     return summary
+
+
+def _deployable(model, s, seed, say):
+    """`jaxdea tune`'s default on the identified model (the rig loop with the paper's
+    observer, within 72 V/µm), from the paper's point: its gains at both targets against the
+    paper's, and with `deploy_batch` a robust tuning too; all checked on fresh plants."""
+    sc = {R: Scenario(prestretch=PRESTRETCH, target=R, duration=s.deploy_duration) for R in TARGETS[::-1]}
+    paper = {"C_Q": PAPER_CQ, "delta": PAPER_DELTA}
+    say(f"tuning C_Q, δ within the rig's limits on the rig loop ({s.deploy_duration:g} s horizon)")
+    nominal = tuning_problem(sc[TARGETS[1]], model=model, seed=seed)
+    runs = {"tuned": tune_deployable(nominal, paper, steps=s.deploy_steps)}
+    gains = {"paper": paper, "nominal tuning": runs["tuned"].values}
+    if s.deploy_batch:
+        say(f"the same, robust over {s.deploy_batch} Monte Carlo plants (±10 %)")
+        robust = tuning_problem(sc[TARGETS[1]], model=model, seed=seed,
+                                plants=PlantSet.monte_carlo(s.deploy_batch, seed, 0.1))
+        runs["robust"] = tune_deployable(robust, runs["tuned"].values, steps=s.deploy_steps)
+        gains["robust tuning"] = runs["robust"].values
+    targets = {}
+    for R, scenario in sc.items():
+        p = dataclasses.replace(nominal, scenario=scenario)
+        targets[f"{R * 100:.2f}cm"] = {k: {m: np.asarray(v)[0].item() for m, v in evaluate_gains(p, g).items()
+                                            if m != "margins"} for k, g in gains.items()}
+    check = PlantSet.monte_carlo(s.deploy_check, seed + 1, 0.1)
+    say(f"checking the gains on {check.label}")
+    checks = {}
+    for k, g in gains.items():
+        m = evaluate_gains(nominal, g, check)
+        c = np.asarray(m["cost"])
+        checks[k] = {"cost_p50": float(np.median(c)), "cost_p95": float(np.quantile(c, 0.95)),
+                     "worst_steady_state_error_m": float(np.max(m["steady_state_error_m"])),
+                     "fraction_tripped": float(np.mean(m["tripped"] | (m["peak_field_V_per_m"] > BREAKDOWN_FIELD))),
+                     "fraction_unstable": float(np.mean(~m["stable"])),
+                     "max_peak_field_V_per_m": float(np.max(m["peak_field_V_per_m"]))}
+    return {"scenario": dataclasses.asdict(sc[TARGETS[1]]), "max_field_V_per_m": float(nominal.limits.max_field),
+            "gains": gains, "margins": {k: r.margins for k, r in runs.items()},
+            "seconds": {k: r.seconds + r.compile_seconds for k, r in runs.items()},
+            "targets": targets, "check_plants": check.label, "check": checks}
 
 
 def _pid(model, rig, P, C_Q, delta, s, key, tuned: dict):
@@ -687,6 +733,21 @@ def _report(res: dict) -> str:
                 [[m, v["C_Q"], v["delta"], v["first_sample_voltage_V"] / 1e3, v["peak_voltage_V"] / 1e3, v["stable"],
                   v["tripped"]] for m, v in pid["tuned_gains_on_rig_1.95cm"].items()])
     L += ["", f"![Fig. 12]({FIGURES['fig12']})", ""]
+    dep = res["deployable_tuning"]
+    L += ["## Tuning that can be deployed", "",
+          f"`jaxdea tune`'s default on the identified model: cost (30) on the rig loop (1 kHz, the paper's "
+          f"Luenberger observer, sensor noise from the seed) within {dep['max_field_V_per_m'] / 1e6:g} V/µm and the "
+          f"amplifier's 10 kV on every plant, {dep['scenario']['duration']:g} s horizon, from the paper's point "
+          "(a log barrier and L-BFGS; `docs/tuning-robustness.md`).", ""]
+    L += _table(["gains", "C_Q [F]", "δ [Ω]"] + [f"{t}: {c}" for t in dep["targets"] for c in ("cost", "tripped")],
+                [[k, g["C_Q"], g["delta"]] + [v for t in dep["targets"].values() for v in (t[k]["cost"], t[k]["tripped"])]
+                 for k, g in dep["gains"].items()])
+    L += ["", f"On a fresh {dep['check_plants']} at 1.95 cm:", ""]
+    L += _table(["gains", "cost p50", "cost p95", "worst steady-state error [µm]", "tripped [%]", "unstable [%]",
+                 "peak field [V/µm]"],
+                [[k, c["cost_p50"], c["cost_p95"], c["worst_steady_state_error_m"] * 1e6, c["fraction_tripped"] * 100,
+                  c["fraction_unstable"] * 100, c["max_peak_field_V_per_m"] / 1e6] for k, c in dep["check"].items()])
+    L += [""]
     # PID
     best = pid["best_pid_at_1.88"]
     L += ["## PID vs IDA-PBC on the rig (Fig. 13)", "",
@@ -845,7 +906,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     mark_incomplete(out_dir, "jaxdea reproduce")
     t_start = time.perf_counter()
     timing = {}
-    steps = 11
+    steps = 12
     state = {"i": 0, "t": t_start}
 
     def say(msg):
@@ -888,6 +949,8 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     step("tuning C_Q, δ")
     tuning = _tuning(model, s, say)
     _tuning_figure(os.path.join(out_dir, FIGURES["fig12"]), tuning)
+    step("tuning within the rig's limits")
+    deploy = _deployable(model, s, seed, say)
     step("PID vs IDA-PBC on the rig")
     P_rig = float(prestretch_pressure(truth, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
@@ -915,7 +978,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
         "command": _command(quick, seed, settings),
         "machine": f"{os.cpu_count()} CPU core(s), JAX {jax.__version__} on {jax.default_backend()}",
         "settings": dataclasses.asdict(s), "truth": params_to_dict(truth.params),
-        "identification": idn, "table2": table2, "idapbc": ida, "cq_delta": cq, "tuning": tuning, "pid": pid,
+        "identification": idn, "table2": table2, "idapbc": ida, "cq_delta": cq, "tuning": tuning, "deployable_tuning": deploy, "pid": pid,
         "sweep": sweep, "observer": obs, "pressure_step": pstep, "heartbeat": heart["summary"], "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA, "table2_radius_m": PAPER_TABLE2,
                                                     "table2_current_A": PAPER_TABLE2_CURRENT},
         "timing_s": timing,

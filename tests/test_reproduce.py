@@ -115,6 +115,20 @@ def test_tuning_lowers_the_cost_and_the_gradient_reaches_nelder_mead(run):
         assert isinstance(v["tripped"], bool) and v["peak_voltage_V"] > 0
 
 
+def test_tuning_within_the_rig_limits_runs_at_both_targets_without_a_trip(run):
+    out, res = run
+    d = res["deployable_tuning"]
+    for target in ("1.95cm", "1.88cm"):
+        tuned, paper = d["targets"][target]["nominal tuning"], d["targets"][target]["paper"]
+        assert tuned["tripped"] is False and tuned["stable"] is True
+        assert tuned["peak_field_V_per_m"] <= d["max_field_V_per_m"]
+    # from the paper's point, by the tuned measure: never worse than where it started
+    assert d["targets"]["1.95cm"]["nominal tuning"]["cost"] <= d["targets"]["1.95cm"]["paper"]["cost"]
+    assert all(m >= 0 for m in d["margins"]["tuned"].values())
+    assert d["check"]["nominal tuning"]["fraction_tripped"] == 0.0
+    assert "## Tuning that can be deployed" in (out / "report.md").read_text()
+
+
 def test_sweep_and_observer(run):
     _, res = run
     sw = res["sweep"]
