@@ -26,7 +26,8 @@ from _common import outputs, parser
 
 import jaxdea  # noqa: F401
 from jaxdea._control import PAPER_CQ, PAPER_DELTA
-from jaxdea._deploy import PlantSet, _value_and_grad_jit, _value_jit, evaluate_gains, tune_deployable, tuning_problem
+from jaxdea._deploy import (PlantSet, _value_and_grad_jit, _value_jit, check_summary, evaluate_gains, tune_deployable,
+                            tuning_problem)
 from jaxdea._rig import ELASTOSIL_BREAKDOWN_FIELD
 from jaxdea._tuning import Scenario, pid_gains
 
@@ -43,16 +44,6 @@ T0 = time.perf_counter()
 
 def say(msg):
     print(f"[{time.perf_counter() - T0:7.1f} s] {msg}", flush=True)
-
-
-def summary(m):
-    c = np.asarray(m["cost"])
-    tripped = np.asarray(m["tripped"]) | (np.asarray(m["peak_field_V_per_m"]) > ELASTOSIL_BREAKDOWN_FIELD)
-    return {"cost_p50": float(np.median(c)), "cost_p95": float(np.quantile(c, 0.95)),
-            "cost_max": float(np.max(c)),
-            "worst_steady_state_error_m": float(np.max(np.asarray(m["steady_state_error_m"]))),
-            "fraction_tripped": float(np.mean(tripped)), "fraction_unstable": float(np.mean(~np.asarray(m["stable"]))),
-            "max_peak_field_V_per_m": float(np.max(np.asarray(m["peak_field_V_per_m"])))}
 
 
 sc = {R: Scenario(target=R, duration=args.duration) for R in (0.0195, 0.0188)}
@@ -98,7 +89,7 @@ checks = {}
 for name, v in (("nominal tuning", r_nom.values), ("robust tuning", r_rob.values), ("paper", paper)):
     say(f"checking {name} on {check.label}")
     checks[name] = evaluate_gains(nominal, v, check)
-out["check"] = {k: summary(m) for k, m in checks.items()}
+out["check"] = {k: check_summary(m) for k, m in checks.items()}
 say(json.dumps(out["check"], indent=1))
 
 # 4. the gradient of the robust objective, and its cost
@@ -138,7 +129,7 @@ pid = tuning_problem(sc[0.0188], controller=pid_gains, names=tuple(pid_start), p
 say("robust PID tuning at 1.88 cm")
 r_pid = tune_deployable(pid, pid_start, steps=args.steps)
 say(f"PID: {r_pid.values}, {args.statistic} {r_pid.statistic:.6g}")
-pid_checks = {R: summary(evaluate_gains(dataclasses.replace(pid, scenario=s), r_pid.values, check))
+pid_checks = {R: check_summary(evaluate_gains(dataclasses.replace(pid, scenario=s), r_pid.values, check))
               for R, s in sc.items()}
 out["pid"] = {"values": r_pid.values, "statistic": r_pid.statistic, "margins": r_pid.margins,
               "check": {f"{R * 100:.2f}cm": v for R, v in pid_checks.items()}}

@@ -294,16 +294,19 @@ def _value_jit(problem: TuningProblem, log_values, mu, scale):
     return problem.barrier(log_values, mu, scale)
 
 
-@eqx.filter_jit
-def _value_and_grad_jit(problem: TuningProblem, log_values, mu, scale):
+def _value_and_gradient(problem: TuningProblem, log_values, mu, scale):
     """$F_\\mu$, its exact gradient (forward mode, one pass for all parameters) and the
     statistic."""
+
     def f(x):
         v, stat = problem.barrier(x, mu, scale)
         return v, (v, stat)
 
     g, (v, stat) = jax.jacfwd(f, has_aux=True)(log_values)
     return v, g, stat
+
+
+_value_and_grad_jit = eqx.filter_jit(_value_and_gradient)
 
 
 def _forward_mode_value(problem, mu, scale):
@@ -315,7 +318,7 @@ def _forward_mode_value(problem, mu, scale):
         return problem.barrier(x, mu, scale)[0]
 
     def fwd(x):
-        g, v = jax.jacfwd(lambda y: (problem.barrier(y, mu, scale)[0],) * 2, has_aux=True)(x)
+        v, g, _ = _value_and_gradient(problem, x, mu, scale)
         return v, g
 
     def bwd(g, ct):
@@ -403,6 +406,22 @@ def evaluate_gains(problem: TuningProblem, values: dict, plants: PlantSet | None
     return out
 
 
+def check_summary(metrics: dict) -> dict:
+    """What a check set says of one gain set (`evaluate_gains`' metrics): the median, 95th
+    percentile and largest cost (a loop that blew up counts as an infinite cost), the
+    worst steady-state error, the fractions that trip (the guard, or a field above the
+    film's breakdown field) and that are unstable, and the largest peak field."""
+    c = np.asarray(metrics["cost"])
+    c = np.where(np.isfinite(c), c, np.inf)
+    field = np.asarray(metrics["peak_field_V_per_m"])
+    return {"n": int(c.size), "cost_p50": float(np.median(c)), "cost_p95": float(np.quantile(c, 0.95)),
+            "cost_max": float(np.max(c)),
+            "worst_steady_state_error_m": float(np.max(np.asarray(metrics["steady_state_error_m"]))),
+            "fraction_tripped": float(np.mean(np.asarray(metrics["tripped"]) | (field > BREAKDOWN_FIELD))),
+            "fraction_unstable": float(np.mean(~np.asarray(metrics["stable"]))),
+            "max_peak_field_V_per_m": float(np.max(field))}
+
+
 def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol: float = 1e-7, memory: int = 10,
                     linesearch_steps: int = 15, progress: Callable[[str], None] | None = None) -> DeployedTuning:
     """Minimise the problem's cost statistic over its plants under its limits, from a
@@ -427,7 +446,6 @@ def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol
     def values(z):
         return {k: float(np.exp(v)) for k, v in zip(problem.names, np.asarray(z))}
 
-    stat0 = scale
     for mu in BARRIER_WEIGHTS:
         state = _optimizer(memory, linesearch_steps).init(x)
         prev, x_ok = np.inf, x
@@ -465,7 +483,7 @@ def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol
                              f"rounding (margins at the start: {m['margins']}); start from slower gains")
     x = jnp.log(jnp.asarray([best[k] for k in problem.names], jnp.float64))
     cost = _terms_jit(problem, x)[0]
-    return DeployedTuning(best, float(statistic(cost, problem.statistic)), stat0, m["margins"], history, evals,
+    return DeployedTuning(best, float(statistic(cost, problem.statistic)), scale, m["margins"], history, evals,
                           time.perf_counter() - t0 - compile_s, compile_s, problem)
 
 

@@ -37,7 +37,7 @@ from ._control import (
     simulate_closed_loop,
     step_metrics,
 )
-from ._deploy import PlantSet, evaluate_gains, tune_deployable, tuning_problem
+from ._deploy import PlantSet, check_summary, evaluate_gains, tune_deployable, tuning_problem
 from ._errors import OverwriteError
 from ._heart import heartbeat_study, plot_heartbeat
 from ._identify import (
@@ -380,13 +380,7 @@ def _deployable(model, s, seed, say):
     say(f"checking the gains on {check.label}")
     checks = {}
     for k, g in gains.items():
-        m = evaluate_gains(nominal, g, check)
-        c = np.asarray(m["cost"])
-        checks[k] = {"cost_p50": float(np.median(c)), "cost_p95": float(np.quantile(c, 0.95)),
-                     "worst_steady_state_error_m": float(np.max(m["steady_state_error_m"])),
-                     "fraction_tripped": float(np.mean(m["tripped"] | (m["peak_field_V_per_m"] > BREAKDOWN_FIELD))),
-                     "fraction_unstable": float(np.mean(~m["stable"])),
-                     "max_peak_field_V_per_m": float(np.max(m["peak_field_V_per_m"]))}
+        checks[k] = check_summary(evaluate_gains(nominal, g, check))
     return {"scenario": dataclasses.asdict(sc[TARGETS[1]]), "max_field_V_per_m": float(nominal.limits.max_field),
             "gains": gains, "margins": {k: r.margins for k, r in runs.items()},
             "seconds": {k: r.seconds + r.compile_seconds for k, r in runs.items()},

@@ -576,7 +576,8 @@ def _tune_deployable(args, sc, js, png) -> int:
     import numpy as np
 
     from ._control import PAPER_CQ, PAPER_DELTA
-    from ._deploy import Limits, PlantSet, evaluate_gains, tune_deployable, tuning_problem
+    from ._deploy import (Limits, PlantSet, check_summary, evaluate_gains, statistic, tune_deployable,
+                          tuning_problem)
     from ._plot import plot_deployable_tuning
     from ._rig import ELASTOSIL_BREAKDOWN_FIELD
     from ._tuning import idapbc_gains, pid_gains
@@ -615,9 +616,9 @@ def _tune_deployable(args, sc, js, png) -> int:
     on_tuning = {}
     for name, v in gains.items():
         m = evaluate_gains(problem, v)
-        on_tuning[name] = {"statistic": float(_stat(m["cost"], args.statistic)), "margins": m["margins"],
+        on_tuning[name] = {"statistic": float(statistic(m["cost"], args.statistic)), "margins": m["margins"],
                            "tripped": int(np.sum(m["tripped"])), "values": v}
-    checks, check_summary = {}, {}
+    checks, summaries = {}, {}
     if args.check_samples:
         spread = args.robust or args.check_spread
         check = PlantSet.monte_carlo(args.check_samples, args.seed + 1, spread)
@@ -625,8 +626,8 @@ def _tune_deployable(args, sc, js, png) -> int:
             _progress(f"checking the {name} gains on {check.label}")
             m = evaluate_gains(problem, v, check)
             checks[name] = m
-            check_summary[name] = _check_summary(m, ELASTOSIL_BREAKDOWN_FIELD)
-            s = check_summary[name]
+            summaries[name] = check_summary(m)
+            s = summaries[name]
             print(f"check, {name}: cost p50 {s['cost_p50']:.4g}, p95 {s['cost_p95']:.4g}; worst steady-state error "
                   f"{s['worst_steady_state_error_m'] * 1e6:.3g} um; tripped {s['fraction_tripped']:.2%}, unstable "
                   f"{s['fraction_unstable']:.2%}; peak field {s['max_peak_field_V_per_m'] / 1e6:.3g} V/um")
@@ -643,30 +644,10 @@ def _tune_deployable(args, sc, js, png) -> int:
                                    "margins": r.margins, "evaluations": r.evaluations, "seconds": r.seconds,
                                    "compile_seconds": r.compile_seconds, "history": r.history},
                          "on_tuning_plants": on_tuning,
-                         "check": {"plants": checks and check.label, "summary": check_summary,
+                         "check": {"plants": checks and check.label, "summary": summaries,
                                    "cost": {k: m["cost"].tolist() for k, m in checks.items()}}}, args.force)
     print(f"wrote {js} and {png}")
     return 0
-
-
-def _stat(costs, kind):
-    from ._deploy import statistic
-
-    return statistic(costs, kind)
-
-
-def _check_summary(m: dict, breakdown: float) -> dict:
-    import numpy as np
-
-    c = np.asarray(m["cost"])
-    finite = np.isfinite(c)
-    return {"n": int(c.size), "cost_p50": float(np.median(c[finite])) if finite.any() else float("nan"),
-            "cost_p95": float(np.quantile(np.where(finite, c, np.inf), 0.95)),
-            "worst_steady_state_error_m": float(np.max(np.asarray(m["steady_state_error_m"]))),
-            "fraction_tripped": float(np.mean(np.asarray(m["tripped"]) | (np.asarray(m["peak_field_V_per_m"])
-                                                                          > breakdown))),
-            "fraction_unstable": float(np.mean(~np.asarray(m["stable"]))),
-            "max_peak_field_V_per_m": float(np.max(np.asarray(m["peak_field_V_per_m"])))}
 
 
 def _tune_paper(args, sc, js, png) -> int:
