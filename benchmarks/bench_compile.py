@@ -21,8 +21,8 @@ import numpy as np
 
 import jaxdea
 import jaxdea._integrate as integrate
-from jaxdea._control import PAPER_CQ, PAPER_DELTA
 from jaxdea._tuning import Scenario, controller_cost, idapbc_gains
+from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 P = 107.4 * jaxdea.units.MMHG
 STEP = jaxdea.RateLimitedStep(5e3, 0.0, 20e-3)

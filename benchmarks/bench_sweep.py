@@ -21,7 +21,8 @@ from numpy_model import elements, vector_field
 from scipy.integrate import solve_ivp
 
 import jaxdea
-from jaxdea._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, _closed_loop
+from jaxdea import IDAPBC, SmoothStep
+from jaxdea._control import _closed_loop
 from jaxdea._tuning import (
     SWEEP_PARAMS,
     SWEEP_RTOL,
@@ -32,6 +33,7 @@ from jaxdea._tuning import (
     batch_mode,
     monte_carlo,
 )
+from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 
 def scipy_loop(plant, model, P_plant, P_ctl, sc, ts, x0):

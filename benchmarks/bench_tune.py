@@ -15,8 +15,8 @@ import platform
 
 import jax
 
-from jaxdea._control import PAPER_CQ, PAPER_DELTA
 from jaxdea._tuning import Scenario, tune
+from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 
 def main():

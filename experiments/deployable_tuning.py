@@ -25,11 +25,17 @@ import numpy as np
 from _common import outputs, parser
 
 import jaxdea  # noqa: F401
-from jaxdea._control import PAPER_CQ, PAPER_DELTA
-from jaxdea._deploy import (PlantSet, _value_and_grad_jit, _value_jit, check_summary, evaluate_gains, tune_deployable,
-                            tuning_problem)
-from jaxdea._rig import ELASTOSIL_BREAKDOWN_FIELD
+from jaxdea._deploy import (
+    PlantSet,
+    _value_and_grad_jit,
+    _value_jit,
+    check_summary,
+    evaluate_gains,
+    tune_deployable,
+    tuning_problem,
+)
 from jaxdea._tuning import Scenario, pid_gains
+from jaxdea.constants import BREAKDOWN_FIELD, PAPER_CQ, PAPER_DELTA
 
 ap = parser(__doc__)
 ap.add_argument("--batch", type=int, default=64, help="Monte Carlo plants of the robust tuning")
@@ -140,6 +146,6 @@ with open(js, "w") as f:
     json.dump(out, f, indent=2)
 from jaxdea._plot import plot_deployable_tuning  # noqa: E402
 
-plot_deployable_tuning(png, r_rob.history, checks, {"max_field": 0.9 * ELASTOSIL_BREAKDOWN_FIELD,
-                                                     "breakdown_field": ELASTOSIL_BREAKDOWN_FIELD}, overwrite=True)
+plot_deployable_tuning(png, r_rob.history, checks, {"max_field": 0.9 * BREAKDOWN_FIELD,
+                                                     "breakdown_field": BREAKDOWN_FIELD}, overwrite=True)
 say(f"wrote {js} and {png}")

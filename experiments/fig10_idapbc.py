@@ -10,7 +10,7 @@ import json
 from _common import outputs, parser, plot_runs, save_runs_csv
 
 import jaxdea
-from jaxdea._control import IDAPBC, SmoothStep, simulate_closed_loop, step_metrics
+from jaxdea import IDAPBC, SmoothStep, simulate_closed_loop, step_metrics
 
 args = parser(__doc__).parse_args()
 csv, png, js = outputs(args.out, ["fig10.csv", "fig10.png", "fig10.json"], args.force)

@@ -10,7 +10,8 @@ import json
 from _common import outputs, parser, plot_runs, save_runs_csv
 
 import jaxdea
-from jaxdea._control import IDAPBC, PAPER_CQ, PAPER_DELTA, SmoothStep, simulate_closed_loop, step_metrics
+from jaxdea import IDAPBC, SmoothStep, simulate_closed_loop, step_metrics
+from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 args = parser(__doc__).parse_args()
 csv, png, js = outputs(args.out, ["fig11.csv", "fig11.png", "fig11.json"], args.force)

@@ -14,7 +14,7 @@ import numpy as np
 from _common import outputs, parser, plot_runs, save_runs_csv
 
 import jaxdea
-from jaxdea._control import IDAPBC, PID, Luenberger, SampledController, SmoothStep, run_on_rig, step_metrics
+from jaxdea import IDAPBC, PID, Luenberger, SampledController, SmoothStep, run_on_rig, step_metrics
 from jaxdea._rig import VirtualRig
 
 args = parser(__doc__).parse_args()

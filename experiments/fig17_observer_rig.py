@@ -15,8 +15,8 @@ import numpy as np
 from _common import outputs, parser, plot_runs, save_runs_csv
 
 import jaxdea
+from jaxdea import IDAPBC, Luenberger, SampledController, SmoothStep, run_on_rig, step_metrics
 from jaxdea._campaigns import perturbed_tube
-from jaxdea._control import IDAPBC, Luenberger, SampledController, SmoothStep, run_on_rig, step_metrics
 from jaxdea._rig import VirtualRig
 
 args = parser(__doc__).parse_args()

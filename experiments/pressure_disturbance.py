@@ -15,7 +15,7 @@ import numpy as np
 from _common import outputs, parser, plot_runs, save_runs_csv
 
 import jaxdea
-from jaxdea._control import IDAPBC, SampledController, SmoothStep, run_on_rig, simulate_closed_loop
+from jaxdea import IDAPBC, SampledController, SmoothStep, run_on_rig, simulate_closed_loop
 from jaxdea._observe import EKF
 from jaxdea._rig import VirtualRig
 

@@ -23,21 +23,27 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from . import units as units  # noqa: E402
+from . import constants as constants  # noqa: E402
+from . import units as units
 from ._cache import enable_compilation_cache as enable_compilation_cache  # noqa: E402
 from ._campaigns import perturbed_tube as perturbed_tube  # noqa: E402
 from ._campaigns import run_campaigns as run_campaigns
 from ._control import IDAPBC as IDAPBC  # noqa: E402
 from ._control import PID as PID
-from ._control import ControlError as ControlError
-from ._control import Luenberger as Luenberger
 from ._control import SampledController as SampledController
 from ._control import SmoothStep as SmoothStep
 from ._control import run_on_rig as run_on_rig
 from ._control import simulate_closed_loop as simulate_closed_loop
 from ._control import step_metrics as step_metrics
 from ._control import target_charge as target_charge
-from ._errors import FitError as FitError  # noqa: E402
+from ._deploy import Limits as Limits  # noqa: E402
+from ._deploy import PlantSet as PlantSet
+from ._deploy import evaluate_gains as evaluate_gains
+from ._deploy import tune_deployable as tune_deployable
+from ._deploy import tuning_problem as tuning_problem
+from ._errors import ControlError as ControlError  # noqa: E402
+from ._errors import FitError as FitError
+from ._errors import HeartError as HeartError
 from ._errors import JaxdeaError as JaxdeaError
 from ._errors import OutputError as OutputError
 from ._errors import OverwriteError as OverwriteError
@@ -45,6 +51,8 @@ from ._errors import ParameterError as ParameterError
 from ._errors import RecordError as RecordError
 from ._errors import SimulationError as SimulationError
 from ._errors import StaticsError as StaticsError
+from ._errors import UnitError as UnitError
+from ._feedforward import FeedforwardP as FeedforwardP  # noqa: E402
 from ._heart import Activation as Activation  # noqa: E402
 from ._heart import Heart as Heart
 from ._heart import Windkessel as Windkessel
@@ -63,9 +71,12 @@ from ._inputs import Ramp as Ramp
 from ._inputs import RateLimitedStep as RateLimitedStep
 from ._inputs import Sum as Sum
 from ._inputs import ZeroOrderHold as ZeroOrderHold
+from ._law import AbstractLaw as AbstractLaw  # noqa: E402
 from ._model import Kinematics as Kinematics  # noqa: E402
 from ._model import Tube as Tube
 from ._observe import EKF as EKF
+from ._observe import AbstractObserver as AbstractObserver
+from ._observe import Luenberger as Luenberger
 from ._params import DEFAULT_PARAMS as DEFAULT_PARAMS  # noqa: E402
 from ._params import Geometry as Geometry
 from ._params import LogParams as LogParams
@@ -95,11 +106,6 @@ from ._statics import prestretch_pressure as prestretch_pressure
 from ._statics import pull_in as pull_in
 from ._statics import static_curve as static_curve
 from ._statics import static_voltage as static_voltage
-from ._deploy import Limits as Limits  # noqa: E402
-from ._deploy import PlantSet as PlantSet
-from ._deploy import evaluate_gains as evaluate_gains
-from ._deploy import tune_deployable as tune_deployable
-from ._deploy import tuning_problem as tuning_problem
 from ._tuning import Scenario as Scenario  # noqa: E402
 from ._tuning import cost30 as cost30
 from ._tuning import fig14_sweep as fig14_sweep
@@ -109,6 +115,8 @@ from ._tuning import tune as tune
 __all__ = [
     "abc_to_yeoh",
     "AbstractInput",
+    "AbstractLaw",
+    "AbstractObserver",
     "Activation",
     "Amplifier",
     "beat_metrics",
@@ -118,6 +126,7 @@ __all__ = [
     "DEFAULT_PARAMS",
     "default_start",
     "EKF",
+    "FeedforwardP",
     "enable_compilation_cache",
     "equilibrium",
     "equilibrium_charge",
@@ -127,6 +136,7 @@ __all__ = [
     "from_log",
     "Geometry",
     "Heart",
+    "HeartError",
     "IDAPBC",
     "identify",
     "FitError",
@@ -173,6 +183,7 @@ __all__ = [
     "Sum",
     "target_charge",
     "to_log",
+    "UnitError",
     "Trajectory",
     "Tube",
     "TubeParams",
@@ -182,6 +193,7 @@ __all__ = [
     "evaluate_gains",
     "Limits",
     "PlantSet",
+    "constants",
     "units",
     "validation_rmse",
     "VirtualRig",

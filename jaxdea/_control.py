@@ -23,30 +23,27 @@ cannot speed up their 4 s time constants, which is the creep residue of Remark 6
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._errors import ParameterError
+from ._errors import ControlError
 from ._inputs import AbstractInput, as_input
-from ._integrate import rosenbrock_integrate, rosenbrock_step
+from ._integrate import rosenbrock_integrate
+from ._law import AbstractLaw
 from ._misc import is_traced
 from ._model import Tube
-from ._observe import EKF
+from ._observe import AbstractObserver
 from ._rig import AbstractController, Measurement, VirtualRig
 from ._rodas import rodas_solve
-from ._statics import equilibrium, static_voltage
+from ._statics import equilibrium, static_voltage, target_charge
+from .constants import PAPER_CQ, PAPER_DELTA
 
 # the paper's tuned values (section 4)
-PAPER_CQ = 2.9973e-7  # F
-PAPER_DELTA = 9.3064e4  # Ω
-
-
-class ControlError(ParameterError):
-    """A target or a controller setting that cannot work (e.g. an unreachable radius)."""
 
 
 # --- references -----------------------------------------------------------------
@@ -84,40 +81,7 @@ class SmoothStep(AbstractInput):
 # --- IDA-PBC ---------------------------------------------------------------------
 
 
-def _excess_force(tube: Tube, r, P):
-    return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
-
-
-def target_charge(tube: Tube, radius, pressure, *, check: bool = True, clamp: bool = False):
-    """$Q^*(r^*, P)$ [C] for the target radius $R^*$ [m] (SPEC §5, with the pressure
-    term). Raises `ControlError` for a target no voltage can reach; under jit the
-    value is NaN there and `check` turns it into an `eqx.error_if`. With `clamp` an
-    unreachable point gives Q* ≈ 0 instead (the best any voltage can do: none), which
-    the controller uses along a reference that starts at the pre-stretch of a plant
-    whose pressure differs slightly from its model's."""
-    r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
-    excess = _excess_force(tube, r, pressure)
-    dC = jax.grad(tube.capacitance)(r)
-    # the pressure-only equilibrium itself (Q* = 0) is reachable: allow round-off there
-    tol = 1e-9 * (jnp.abs(tube.surface(r) * pressure) + 1.0)
-    reachable = excess > -tol
-    if check and not is_traced((excess, dC)):
-        if not bool(reachable):
-            R_eq = float(equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0)
-            raise ControlError(
-                f"target radius {float(radius) * 100:.4g} cm is unreachable at P = "
-                f"{float(pressure) / 133.322387415:.4g} mmHg: the pressure alone holds the tube at "
-                f"{R_eq * 100:.4g} cm and the electrostatic force only expands it; choose a target "
-                f"above {R_eq * 100:.4g} cm (and below pull-in)")
-    # a floor of 1e-9 N keeps d/dr finite at the pressure-only equilibrium (Q* ~ 1e-9 C there)
-    Q = tube.capacitance(r) * jnp.sqrt(2 * jnp.maximum(excess, 1e-9) / dC)
-    Q = jnp.where(reachable | clamp, Q, jnp.nan)
-    if check and is_traced(Q):
-        Q = eqx.error_if(Q, ~(reachable | clamp), "target radius unreachable: at or below the pressure-only equilibrium")
-    return Q
-
-
-class IDAPBC(eqx.Module):
+class IDAPBC(AbstractLaw):
     """The energy-shaping controller of Proposition 5 on a model `tube`.
 
     **Arguments:**
@@ -136,6 +100,7 @@ class IDAPBC(eqx.Module):
     k_i: Float[Array, ""]
     integral: bool = eqx.field(static=True)
     compensate_creep: bool = eqx.field(static=True)
+    measured_pressure: ClassVar[bool] = True
 
     def __init__(self, tube: Tube, reference, pressure, C_Q=PAPER_CQ, delta=PAPER_DELTA, k_i=None,
                  compensate_creep: bool = False):
@@ -174,10 +139,28 @@ class IDAPBC(eqx.Module):
         output at the voltage port, which the integral action integrates."""
         return (x[-1] - self.charge_target(x, t, pressure)) / (self.C_Q * self.tube.series_resistance(x[0]))
 
-    def aux_rhs(self, x, aux, t, pressure=None):
+    def aux_rate(self, x, radius, aux, t, pressure=None):
+        """$\\dot\\xi = y_d$ (`passive_output`) with integral action; else nothing."""
         if not self.integral:
             return jnp.zeros((0,))
         return self.passive_output(x, t, pressure)[None]
+
+    def __call__(self, x, radius, aux, t, pressure=None):
+        """`voltage` (the law acts on the state; the measured radius is not used)."""
+        return self.voltage(x, t, pressure=pressure, aux=aux)
+
+    def pressure_rate_voltage(self, x, t, pressure, pressure_rate):
+        """$R_s(r)\\,\\partial Q^*/\\partial P\\,\\dot P$: the current that moves the charge
+        with the target charge as the pressure changes."""
+        _, dQs = jax.jvp(lambda P: self.charge_target(x, t, P), (pressure,), (pressure_rate,))
+        return self.tube.series_resistance(x[0]) * dQs
+
+    def closed_loop_energy(self, x, t, plant):
+        """$H_d$, when the controller's model has the plant's state (as many creep
+        branches); NaN otherwise."""
+        if self.tube.n_state != plant.n_state:
+            return jnp.full((), jnp.nan)
+        return self.closed_loop_hamiltonian(x, t)
 
     def check_reachable(self, ts) -> None:
         """Raise `ControlError` if the reference's targets on `ts` (its end, and its
@@ -293,7 +276,7 @@ class IDAPBC(eqx.Module):
 # --- PID --------------------------------------------------------------------------
 
 
-class PID(eqx.Module):
+class PID(AbstractLaw):
     """PID on the radius error $e = R^* - R$, output $u$ [V], with output limits,
     back-calculation anti-windup, a filtered derivative (on the measurement) and an
     optional static feed-forward $u_{ff}(R^*)$ from the model `tube` at `pressure`.
@@ -351,147 +334,19 @@ class PID(eqx.Module):
             u = u + jnp.nan_to_num(static_voltage(self.tube, self.pressure(t), self.reference(t)))
         return jnp.clip(u, self.u_min, self.u_max), u
 
-    def aux_rhs(self, R, aux, t):
+    def __call__(self, x, radius, aux, t, pressure=None):
+        """The saturated output at the measured `radius` (the state is not used)."""
+        return self.output(radius, aux, t)[0]
+
+    def aux_rate(self, x, radius, aux, t, pressure=None):
+        """The integral of the error (with back-calculation anti-windup) and the
+        derivative filter."""
+        R = radius
         u_sat, u = self.output(R, aux, t)
         e = self.reference(t) - R
         ki = jnp.where(self.ki != 0, self.ki, 1.0)
         windup = jnp.where(self.ki != 0, (u_sat - u) / (ki * self.t_aw), 0.0)
         return jnp.stack([e + windup, (R - aux[1]) / self.tau_d])
-
-
-# --- Luenberger observer --------------------------------------------------------
-
-
-def _dare_filter(A, C, W, V, iters: int = 40):
-    """Steady-state prediction covariance of $x_{k+1} = A x_k + w$, $y = C x + v$
-    (structure-preserving doubling on the dual control Riccati equation)."""
-    n = A.shape[0]
-    Ak, Gk, Hk = A.T, C.T @ jnp.linalg.solve(V, C), W
-
-    def body(_, carry):
-        Ak, Gk, Hk = carry
-        Wm = jnp.eye(n) + Gk @ Hk
-        AW = jnp.linalg.solve(Wm.T, Ak.T).T  # Ak Wm^{-1}
-        return AW @ Ak, Gk + AW @ Gk @ Ak.T, Hk + Ak.T @ Hk @ jnp.linalg.solve(Wm, Ak)
-
-    _, _, P = jax.lax.fori_loop(0, iters, body, (Ak, Gk, Hk))
-    return 0.5 * (P + P.T)
-
-
-class Luenberger(eqx.Module):
-    """A discrete Luenberger observer at the rig's rate, on the model linearised at an
-    operating point $(x_{op}, u_{op}, P_{op})$ — the paper's section 5 observer.
-
-    The model is discretised exactly for a zero-order-hold voltage ($e^{A\\,dt}$); the
-    gain is the steady-state Kalman gain for process noise `process_noise` (std per
-    scaled state per sample) and the sensors' noise (documented design choice: it
-    places the poles by the noise levels instead of by hand, and always gives a stable
-    observer when the pair is detectable). It estimates $p$, $d_j$ and $Q$ from the
-    measured radius, and optionally the amplifier current too.
-
-    `nonlinear_prediction=True` keeps the gain but predicts with one RODAS4 step of the
-    nonlinear model (an "extended" Luenberger observer). The linear prediction is the
-    paper's; far from the operating point (the loop starts at the pre-stretch with Q = 0,
-    where the linearised electrostatic force has the wrong sign) it misleads the
-    controller for the first tenth of a second, and the radius runs ahead of the
-    reference; with the nonlinear prediction it does not (tests/test_control.py).
-    """
-
-    x_op: Float[Array, " n"]
-    u_op: Float[Array, ""]
-    P_op: Float[Array, ""]
-    Ad: Float[Array, "n n"]
-    Bd: Float[Array, " n"]
-    Cm: Float[Array, "m n"]
-    Dm: Float[Array, " m"]
-    y_op: Float[Array, " m"]
-    L: Float[Array, "n m"]
-    scale: Float[Array, " n"]
-    r0: Float[Array, ""]
-    use_current: bool = eqx.field(static=True)
-    model: Tube | None = None
-    dt: float = eqx.field(static=True, default=1e-3)
-
-    @staticmethod
-    def design(tube: Tube, radius, pressure, dt: float = 1e-3, *, use_current: bool = False,
-               radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3,
-               nonlinear_prediction: bool = False):
-        """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
-        (held by the static voltage) and build the observer."""
-        r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
-        Qs = target_charge(tube, radius, pressure)
-        x_op = tube.state(r, 0.0, None, Qs)
-        u_op = Qs / tube.capacitance(r) * (1 + tube.series_resistance(r) / tube.parallel_resistance(r))
-        P_op = jnp.asarray(pressure, jnp.float64)
-        s = tube.state_scale()
-        f = lambda z, u: tube.vector_field(x_op + z * s, P_op, u) / s  # noqa: E731
-        z0 = jnp.zeros_like(s)
-        A = jax.jacfwd(f)(z0, u_op)
-        B = jax.jacfwd(f, argnums=1)(z0, u_op)
-        n = A.shape[0]
-        M = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(A).at[:n, n].set(B)
-        E = jsl.expm(M * dt)
-        Ad, Bd = E[:n, :n], E[:n, n]
-        outputs = [lambda z, u: tube.radius(x_op + z * s)]
-        noise = [radius_noise]
-        if use_current:
-            outputs.append(lambda z, u: tube.current(x_op + z * s, u))
-            noise.append(current_noise)
-        Cm = jnp.stack([jax.grad(h)(z0, u_op) for h in outputs])
-        Dm = jnp.stack([jax.grad(h, argnums=1)(z0, u_op) for h in outputs])
-        y_op = jnp.stack([h(z0, u_op) for h in outputs])
-        V = jnp.diag(jnp.asarray(noise) ** 2)
-        W = jnp.eye(n) * process_noise**2
-        Pp = _dare_filter(Ad, Cm, W, V)
-        L = Pp @ Cm.T @ jnp.linalg.inv(Cm @ Pp @ Cm.T + V)
-        return Luenberger(x_op, u_op, P_op, Ad, Bd, Cm, Dm, y_op, L, s, tube.geometry.r0, use_current,
-                          tube if nonlinear_prediction else None, float(dt))
-
-    def poles(self):
-        """Eigenvalues of the error dynamics $(I - LC) A_d$ (inside the unit circle)."""
-        n = self.Ad.shape[0]
-        return np.linalg.eigvals(np.asarray((jnp.eye(n) - self.L @ self.Cm) @ self.Ad))
-
-    def correct(self, z_pred, y: Measurement):
-        meas = [y.radius]
-        if self.use_current:
-            meas.append(y.current)
-        ymeas = jnp.stack(meas)
-        ypred = self.y_op + self.Cm @ z_pred + self.Dm * (y.voltage_prev - self.u_op)
-        return z_pred + self.L @ (ymeas - ypred)
-
-    def predict(self, z, u):
-        if self.model is None:
-            return self.Ad @ z + self.Bd * (u - self.u_op)
-        model, s, P = self.model, self.scale, self.P_op
-        x = self.state(z)
-        x_next = rosenbrock_step(lambda t, w, uu: model.vector_field(w * s, P, uu) / s, 0.0, x / s, self.dt, u) * s
-        return self.deviation(x_next)
-
-    def state(self, z):
-        return self.x_op + z * self.scale
-
-    def deviation(self, x):
-        return (x - self.x_op) / self.scale
-
-    # --- the observer protocol of SampledController (shared with `EKF`) -------------
-    def start(self, y0: Measurement):
-        """The loop starts at rest with the voltage off: p = d = Q = 0, r from the laser."""
-        return self.deviation(jnp.zeros_like(self.x_op).at[0].set(y0.radius - self.r0))
-
-    def update(self, z, y: Measurement):
-        return self.correct(z, y)
-
-    def estimate(self, z):
-        return self.state(z)
-
-    def pressure_offset(self, z):
-        """No disturbance estimate: 0 Pa."""
-        return jnp.zeros(())
-
-    def advance(self, z, u, pressure):
-        """Predict (at the design pressure: the linearisation's operating point)."""
-        return self.predict(z, u)
 
 
 # --- the loops ----------------------------------------------------------------------
@@ -515,23 +370,13 @@ class ClosedLoopRun(eqx.Module):
     tripped: Array | None = None
 
 
-def _same_state(controller, plant: Tube) -> bool:
-    """H_d is defined on the controller model's state space: only when it is an IDA-PBC
-    whose model has as many creep branches as the plant (else H_d is reported as NaN)."""
-    return isinstance(controller, IDAPBC) and controller.tube.n_state == plant.n_state
+def _check_law(controller) -> None:
+    if not isinstance(controller, AbstractLaw):
+        raise ControlError(f"the controller must be a control law (an AbstractLaw such as IDAPBC or PID), got "
+                           f"{type(controller).__name__}")
 
 
-def _voltage_and_aux(controller, x, aux, t, tube_plant):
-    if isinstance(controller, IDAPBC):
-        return controller.voltage(x, t, aux=aux), controller.aux_rhs(x, aux, t)
-    if isinstance(controller, PID):
-        R = tube_plant.radius(x)
-        u, _ = controller.output(R, aux, t)
-        return u, controller.aux_rhs(R, aux, t)
-    raise ControlError(f"continuous mode needs an IDAPBC or PID controller, got {type(controller).__name__}")
-
-
-def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, rate: float = 1000.0,
+def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duration: float, *, rate: float = 1000.0,
                          substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4",
                          voltage_disturbance=None, rtol: float | None = None) -> ClosedLoopRun:
     """Continuous-time closed loop (the controller inside the vector field; the paper's
@@ -549,7 +394,8 @@ def simulate_closed_loop(plant: Tube, controller, pressure, duration: float, *, 
     """
     pressure = as_input(pressure)
     n = int(round(duration * rate)) + 1
-    if isinstance(controller, IDAPBC) and not is_traced(controller):
+    _check_law(controller)
+    if not is_traced(controller):
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
     dist = None if voltage_disturbance is None else as_input(voltage_disturbance)
     return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist,
@@ -566,7 +412,8 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
     aux0 = controller.aux0(plant.radius(x0))
 
     def volt(x, aux, t):
-        u, daux = _voltage_and_aux(controller, x, aux, t, plant)
+        R = plant.radius(x)
+        u, daux = controller(x, R, aux, t), controller.aux_rate(x, R, aux, t)
         if u_limits is not None:
             u = jnp.clip(u, u_limits[0], u_limits[1])
         return (u if dist is None else u + dist(t)), daux
@@ -593,8 +440,7 @@ def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, met
         zs = jnp.where(stats.code == 0, zs, jnp.nan)
     xs = zs[:, :N] * s[None, :]
     us = jax.vmap(lambda z, t: volt(z[:N] * s, z[N:], t)[0])(zs, ts)
-    Hd = (jax.vmap(controller.closed_loop_hamiltonian)(xs, ts) if _same_state(controller, plant)
-          else jnp.full(ts.shape, jnp.nan))
+    Hd = jax.vmap(lambda x, t: controller.closed_loop_energy(x, t, plant))(xs, ts)
     return ClosedLoopRun(ts=ts, states=xs, radius=jax.vmap(plant.radius)(xs),
                          reference=jax.vmap(controller.reference)(ts), voltage=us,
                          current=jax.vmap(plant.current)(xs, us), pressure=jax.vmap(pressure)(ts), H_d=Hd)
@@ -607,7 +453,7 @@ class SampledController(AbstractController):
 
     **Arguments:**
 
-    - `law`: an `IDAPBC` or `PID`.
+    - `law`: any control law (`AbstractLaw`): `IDAPBC`, `PID`, ...
     - `observer`: `Luenberger`, `EKF` or None.
     - `pressure_feedforward`: IDA-PBC only — use the *measured* pressure, low-passed
       with time constant `pressure_filter` [s] (default 5 ms: a shorter one follows a
@@ -619,16 +465,18 @@ class SampledController(AbstractController):
       observer's pressure-offset estimate (`EKF`) is always added.
     """
 
-    law: IDAPBC | PID
-    observer: Luenberger | EKF | None
+    law: AbstractLaw
+    observer: AbstractObserver | None
     pressure_feedforward: bool = eqx.field(static=True, default=False)
     pressure_filter: float = eqx.field(static=True, default=0.005)
     pressure_rate: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
-        if self.pressure_feedforward and not isinstance(self.law, IDAPBC):
-            raise ControlError("pressure feed-forward is implemented for IDA-PBC only (its Q*(r*, P)); "
-                               "the PID's feed-forward is its static voltage (PID(feedforward=True))")
+        _check_law(self.law)
+        if self.pressure_feedforward and not self.law.measured_pressure:
+            raise ControlError(f"pressure feed-forward needs a law that uses a measured pressure (IDA-PBC, through "
+                               f"its Q*(r*, P)); {type(self.law).__name__} does not (the PID's feed-forward is its "
+                               "static voltage: PID(feedforward=True))")
         if not self.pressure_filter > 0:
             raise ControlError(f"pressure_filter = {self.pressure_filter} s must be > 0")
 
@@ -655,16 +503,10 @@ class SampledController(AbstractController):
             P_ctrl = P_assumed + self.observer.pressure_offset(ostate)
         else:
             x_hat, P_ctrl = y.true_state, P_assumed
-        if isinstance(self.law, IDAPBC):
-            u = self.law.voltage(x_hat, y.t, pressure=P_ctrl, aux=aux)
-            if self.pressure_feedforward and self.pressure_rate:
-                # the charge Q*(P(t)) moves with the pressure: supply its rate through R_s
-                _, dQs = jax.jvp(lambda P: self.law.charge_target(x_hat, y.t, P), (P_ctrl,), (dP_dt,))
-                u = u + self.law.tube.series_resistance(x_hat[0]) * dQs
-            aux = aux + rig.dt * self.law.aux_rhs(x_hat, aux, y.t, P_ctrl)
-        else:
-            u, _ = self.law.output(y.radius, aux, y.t)
-            aux = aux + rig.dt * self.law.aux_rhs(y.radius, aux, y.t)
+        u = self.law(x_hat, y.radius, aux, y.t, P_ctrl)
+        if self.pressure_feedforward and self.pressure_rate:
+            u = u + self.law.pressure_rate_voltage(x_hat, y.t, P_ctrl, dP_dt)
+        aux = aux + rig.dt * self.law.aux_rate(x_hat, y.radius, aux, y.t, P_ctrl)
         command = u / rig.amplifier.gain
         if self.observer is not None:
             u_applied = rig.amplifier(command, y.voltage_prev, rig.dt)
@@ -681,8 +523,7 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
     run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0)
     law = controller.law
     xs_hat = run.controller_states[2]
-    Hd = (jax.vmap(law.closed_loop_hamiltonian)(run.states, run.ts) if _same_state(law, rig.tube)
-          else jnp.full(run.ts.shape, jnp.nan))
+    Hd = jax.vmap(lambda x, t: law.closed_loop_energy(x, t, rig.tube))(run.states, run.ts)
     return ClosedLoopRun(ts=run.ts, states=run.states, radius=run.true_radius,
                          reference=jax.vmap(law.reference)(run.ts), voltage=run.voltage,
                          current=run.current, pressure=run.true_pressure, H_d=Hd,

@@ -50,14 +50,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import Luenberger, SampledController, SmoothStep, _closed_loop
+from ._control import SampledController, SmoothStep, _closed_loop
 from ._errors import ParameterError
 from ._inputs import Constant
 from ._model import Tube
-from ._observe import EKF
+from ._observe import EKF, Luenberger
 from ._rig import VirtualRig
 from ._statics import equilibrium, prestretch_pressure
-from ._tuning import BREAKDOWN_FIELD, SWEEP_PARAMS, Scenario, _members, _scale_params, cost30, idapbc_gains
+from ._tuning import SWEEP_PARAMS, Scenario, _members, _scale_params, cost30, idapbc_gains
+from .constants import BREAKDOWN_FIELD
 
 # the barrier's weights, in units of the start's cost statistic, one L-BFGS run each
 BARRIER_WEIGHTS = (1e-2, 1e-3, 1e-4)

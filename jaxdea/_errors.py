@@ -32,3 +32,15 @@ class OutputError(JaxdeaError, OSError):
 
 class FitError(JaxdeaError, RuntimeError):
     """A fit that cannot start: its start's residuals are not finite on some record."""
+
+
+class ControlError(ParameterError):
+    """A target or a controller setting that cannot work (e.g. an unreachable radius)."""
+
+
+class HeartError(ParameterError):
+    """A circulation or an actuation that cannot work (e.g. a pulse longer than a beat)."""
+
+
+class UnitError(JaxdeaError, ValueError):
+    """A value with a missing, unknown or wrong-dimension unit."""

@@ -50,14 +50,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._errors import ParameterError
+from ._errors import HeartError
 from ._integrate import rosenbrock_integrate
 from ._misc import is_traced
 from ._model import Tube
 from ._rig import VirtualRig
 from ._statics import equilibrium
+from .constants import MMHG
 
-MMHG = 133.322387415
 ML = 1e-6
 
 # published figures the report sets beside ours
@@ -68,10 +68,6 @@ PUBLISHED = {
     "in_vivo_lv_pressure_change_percent": -1.0,
     "in_vivo_early_diastolic_change_percent": 2.0,
 }
-
-
-class HeartError(ParameterError):
-    """A circulation or an actuation that cannot work (e.g. a pulse longer than a beat)."""
 
 
 def _f64(x):

@@ -37,7 +37,7 @@ from ._model import Tube
 from ._params import TubeParams, abc_to_yeoh, yeoh_to_abc
 from ._records import Record
 from ._statics import equilibrium
-from .units import MMHG
+from .constants import MMHG, P_ATM
 
 STAGES = ("theta1", "theta2", "rho", "joint")
 STAGE_PARAMS = {
@@ -83,7 +83,6 @@ class Experiment(eqx.Module):
     samples: jax.Array | None = None
 
 
-P_ATM = 101_325.0  # [Pa], as the rig's default
 
 
 def syringe_pressure(record: Record, geometry=None, *, atmospheric_pressure: float = P_ATM) -> np.ndarray:

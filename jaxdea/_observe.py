@@ -27,19 +27,55 @@ to $t_{k+1}$ with the applied voltage $u_k$ held and the pressure the controller
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import ParameterError
 from ._integrate import rosenbrock_step
 from ._misc import is_traced
 from ._model import Tube
+from ._rig import Measurement
+from ._statics import target_charge
 
 
-class EKF(eqx.Module):
+class AbstractObserver(eqx.Module):
+    """What a sampled controller (`SampledController`) asks of an observer, once per
+    sample: `update` with the sample's measurement, `estimate` the state for the law,
+    then `advance` to the next sample with the voltage the amplifier applies.
+
+    Implement `start`, `update`, `estimate` and `advance`; `pressure_offset` (default
+    0 Pa) for an observer that also estimates a disturbance on the mechanical port.
+    """
+
+    @abc.abstractmethod
+    def start(self, y0: Measurement):
+        """The observer's state at the first sample, from its measurement `y0`."""
+
+    @abc.abstractmethod
+    def update(self, state, y: Measurement):
+        """The state corrected with the measurement `y` of this sample."""
+
+    @abc.abstractmethod
+    def estimate(self, state) -> Float[Array, " n"]:
+        """The estimate of the tube's state (in the observer's model's state space)."""
+
+    @abc.abstractmethod
+    def advance(self, state, u, pressure):
+        """The state predicted to the next sample, with the voltage `u` [V] held and the
+        assumed `pressure` [Pa]."""
+
+    def pressure_offset(self, state) -> Float[Array, ""]:
+        """The estimated pressure offset on the mechanical port [Pa] (default: none)."""
+        return jnp.zeros(())
+
+
+class EKF(AbstractObserver):
     """Extended Kalman filter on `model` with a pressure-offset state (see the module
     docstring). Build it with `EKF.design`.
 
@@ -151,3 +187,138 @@ class EKF(eqx.Module):
     def __check_init__(self):
         if not is_traced(self.W) and not bool(jnp.all(self.W >= 0)):
             raise ParameterError("EKF process noise variances must be >= 0")
+
+
+# --- Luenberger observer --------------------------------------------------------
+
+
+def _dare_filter(A, C, W, V, iters: int = 40):
+    """Steady-state prediction covariance of $x_{k+1} = A x_k + w$, $y = C x + v$
+    (structure-preserving doubling on the dual control Riccati equation)."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A.T, C.T @ jnp.linalg.solve(V, C), W
+
+    def body(_, carry):
+        Ak, Gk, Hk = carry
+        Wm = jnp.eye(n) + Gk @ Hk
+        AW = jnp.linalg.solve(Wm.T, Ak.T).T  # Ak Wm^{-1}
+        return AW @ Ak, Gk + AW @ Gk @ Ak.T, Hk + Ak.T @ Hk @ jnp.linalg.solve(Wm, Ak)
+
+    _, _, P = jax.lax.fori_loop(0, iters, body, (Ak, Gk, Hk))
+    return 0.5 * (P + P.T)
+
+
+class Luenberger(AbstractObserver):
+    """A discrete Luenberger observer at the rig's rate, on the model linearised at an
+    operating point $(x_{op}, u_{op}, P_{op})$ — the paper's section 5 observer.
+
+    The model is discretised exactly for a zero-order-hold voltage ($e^{A\\,dt}$); the
+    gain is the steady-state Kalman gain for process noise `process_noise` (std per
+    scaled state per sample) and the sensors' noise (documented design choice: it
+    places the poles by the noise levels instead of by hand, and always gives a stable
+    observer when the pair is detectable). It estimates $p$, $d_j$ and $Q$ from the
+    measured radius, and optionally the amplifier current too.
+
+    `nonlinear_prediction=True` keeps the gain but predicts with one RODAS4 step of the
+    nonlinear model (an "extended" Luenberger observer). The linear prediction is the
+    paper's; far from the operating point (the loop starts at the pre-stretch with Q = 0,
+    where the linearised electrostatic force has the wrong sign) it misleads the
+    controller for the first tenth of a second, and the radius runs ahead of the
+    reference; with the nonlinear prediction it does not (tests/test_control.py).
+    """
+
+    x_op: Float[Array, " n"]
+    u_op: Float[Array, ""]
+    P_op: Float[Array, ""]
+    Ad: Float[Array, "n n"]
+    Bd: Float[Array, " n"]
+    Cm: Float[Array, "m n"]
+    Dm: Float[Array, " m"]
+    y_op: Float[Array, " m"]
+    L: Float[Array, "n m"]
+    scale: Float[Array, " n"]
+    r0: Float[Array, ""]
+    use_current: bool = eqx.field(static=True)
+    model: Tube | None = None
+    dt: float = eqx.field(static=True, default=1e-3)
+
+    @staticmethod
+    def design(tube: Tube, radius, pressure, dt: float = 1e-3, *, use_current: bool = False,
+               radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3,
+               nonlinear_prediction: bool = False):
+        """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
+        (held by the static voltage) and build the observer."""
+        r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+        Qs = target_charge(tube, radius, pressure)
+        x_op = tube.state(r, 0.0, None, Qs)
+        u_op = Qs / tube.capacitance(r) * (1 + tube.series_resistance(r) / tube.parallel_resistance(r))
+        P_op = jnp.asarray(pressure, jnp.float64)
+        s = tube.state_scale()
+        f = lambda z, u: tube.vector_field(x_op + z * s, P_op, u) / s  # noqa: E731
+        z0 = jnp.zeros_like(s)
+        A = jax.jacfwd(f)(z0, u_op)
+        B = jax.jacfwd(f, argnums=1)(z0, u_op)
+        n = A.shape[0]
+        M = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(A).at[:n, n].set(B)
+        E = jsl.expm(M * dt)
+        Ad, Bd = E[:n, :n], E[:n, n]
+        outputs = [lambda z, u: tube.radius(x_op + z * s)]
+        noise = [radius_noise]
+        if use_current:
+            outputs.append(lambda z, u: tube.current(x_op + z * s, u))
+            noise.append(current_noise)
+        Cm = jnp.stack([jax.grad(h)(z0, u_op) for h in outputs])
+        Dm = jnp.stack([jax.grad(h, argnums=1)(z0, u_op) for h in outputs])
+        y_op = jnp.stack([h(z0, u_op) for h in outputs])
+        V = jnp.diag(jnp.asarray(noise) ** 2)
+        W = jnp.eye(n) * process_noise**2
+        Pp = _dare_filter(Ad, Cm, W, V)
+        L = Pp @ Cm.T @ jnp.linalg.inv(Cm @ Pp @ Cm.T + V)
+        return Luenberger(x_op, u_op, P_op, Ad, Bd, Cm, Dm, y_op, L, s, tube.geometry.r0, use_current,
+                          tube if nonlinear_prediction else None, float(dt))
+
+    def poles(self):
+        """Eigenvalues of the error dynamics $(I - LC) A_d$ (inside the unit circle)."""
+        n = self.Ad.shape[0]
+        return np.linalg.eigvals(np.asarray((jnp.eye(n) - self.L @ self.Cm) @ self.Ad))
+
+    def correct(self, z_pred, y: Measurement):
+        meas = [y.radius]
+        if self.use_current:
+            meas.append(y.current)
+        ymeas = jnp.stack(meas)
+        ypred = self.y_op + self.Cm @ z_pred + self.Dm * (y.voltage_prev - self.u_op)
+        return z_pred + self.L @ (ymeas - ypred)
+
+    def predict(self, z, u):
+        if self.model is None:
+            return self.Ad @ z + self.Bd * (u - self.u_op)
+        model, s, P = self.model, self.scale, self.P_op
+        x = self.state(z)
+        x_next = rosenbrock_step(lambda t, w, uu: model.vector_field(w * s, P, uu) / s, 0.0, x / s, self.dt, u) * s
+        return self.deviation(x_next)
+
+    def state(self, z):
+        return self.x_op + z * self.scale
+
+    def deviation(self, x):
+        return (x - self.x_op) / self.scale
+
+    # --- the observer protocol of SampledController (shared with `EKF`) -------------
+    def start(self, y0: Measurement):
+        """The loop starts at rest with the voltage off: p = d = Q = 0, r from the laser."""
+        return self.deviation(jnp.zeros_like(self.x_op).at[0].set(y0.radius - self.r0))
+
+    def update(self, z, y: Measurement):
+        return self.correct(z, y)
+
+    def estimate(self, z):
+        return self.state(z)
+
+    def pressure_offset(self, z):
+        """No disturbance estimate: 0 Pa."""
+        return jnp.zeros(())
+
+    def advance(self, z, u, pressure):
+        """Predict (at the design pressure: the linearisation's operating point)."""
+        return self.predict(z, u)

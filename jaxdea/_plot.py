@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ._misc import check_overwrite, save_figure
+from .constants import MMHG
 
 
 def _plt():
@@ -35,7 +36,7 @@ def plot_record(record, path: str, title: str | None = None, *, overwrite: bool 
     if has_current:
         axes[2].plot(t, record.current * 1e6, color="C2")
         axes[2].set_ylabel("current i [µA]")
-    axes[-1].plot(t, np.asarray(record.pressure) / 133.322387415, color="C3")
+    axes[-1].plot(t, np.asarray(record.pressure) / MMHG, color="C3")
     axes[-1].set_ylabel("pressure P [mmHg]")
     axes[-1].set_xlabel("time t [s]")
     for a in axes:

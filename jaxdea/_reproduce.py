@@ -27,10 +27,7 @@ import numpy as np
 from ._campaigns import conditions, perturbed_tube, run_campaigns, write_campaigns
 from ._control import (
     IDAPBC,
-    PAPER_CQ,
-    PAPER_DELTA,
     PID,
-    Luenberger,
     SampledController,
     SmoothStep,
     run_on_rig,
@@ -53,12 +50,13 @@ from ._identify import (
 )
 from ._misc import check_output_folder, is_incomplete, mark_complete, mark_incomplete, save_figure, write_text
 from ._model import Tube
-from ._observe import EKF
+from ._observe import EKF, Luenberger
 from ._params import TubeParams, params_to_dict, save_params
 from ._plot import plot_runs
 from ._rig import VirtualRig
 from ._statics import prestretch_pressure
-from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, tune
+from ._tuning import Scenario, fig14_sweep, tune
+from .constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
 
 PRESTRETCH = 0.0185
 TARGETS = (0.0188, 0.0195)
@@ -495,7 +493,7 @@ def _pressure_step(model, rig, C_Q, delta, s, key):
     without feed-forward, with the measured pressure fed into Q*(r*, P), and the whole
     nonlinear loop (EKF + creep compensation + feed-forward)."""
     P0 = float(prestretch_pressure(rig.tube, PRESTRETCH))
-    t_step, dP = 1.5, 10 * 133.322387415
+    t_step, dP = 1.5, 10 * MMHG
     P = SmoothStep(P0, P0 + dP, t_step, 0.02)
     ref = SmoothStep(PRESTRETCH, TARGETS[1], 0.0, 0.3)
     variants = {"true state, no feed-forward": (IDAPBC(model, ref, P0, C_Q=C_Q, delta=delta), None, False),
@@ -769,7 +767,7 @@ def _report(res: dict) -> str:
     # observer
     L += ["## Observer-based loop on a second tube (Fig. 17)", "",
           f"A second tube (every parameter within ±10 % of Table 1, seed {res['seed']} + 17), pre-stretched to "
-          f"{ob['prestretch_m'] * 100:.3f} cm at {ob['pressure_Pa'] / 133.322:.1f} mmHg; IDA-PBC and the Luenberger observer "
+          f"{ob['prestretch_m'] * 100:.3f} cm at {ob['pressure_Pa'] / MMHG:.1f} mmHg; IDA-PBC and the Luenberger observer "
           "on the identified model, 1 s references.", ""]
     L += _table(["step", "static error, observer [µm]", "static error, true state [µm]", "peak [kV]", "stable",
                  "breakdown guard"],
@@ -793,7 +791,7 @@ def _report(res: dict) -> str:
           f"every step: {_fmt(ob['nonlinear_all_stable'])}.", "", f"![Fig. 17b]({FIGURES['fig17b']})", ""]
     ps = res["pressure_step"]
     L += ["## Beyond the paper: pressure feed-forward", "",
-          f"The pressure rises by {ps['step_Pa'] / 133.322:.0f} mmHg in {ps['rise_s'] * 1e3:.0f} ms at {ps['at_s']:g} s "
+          f"The pressure rises by {ps['step_Pa'] / MMHG:.0f} mmHg in {ps['rise_s'] * 1e3:.0f} ms at {ps['at_s']:g} s "
           f"while IDA-PBC (identified model) holds {ps['target_m'] * 100:.2f} cm on the rig. Feed-forward: the "
           "measured pressure (low-passed, 5 ms) in Q*(r*, P(t)) and its rate through R_s ∂Q*/∂P Ṗ.", ""]
     L += _table(["loop", "radius shift [µm]", "peak move [µm]", "breakdown guard"],
@@ -809,8 +807,8 @@ def _report(res: dict) -> str:
           f"R_p {w['R_p_mmHg_s_per_mL']:.3g} mmHg·s/mL, C {w['compliance_mL_per_mmHg']:.3g} mL/mmHg), ventricle at "
           f"{h['rate_bpm']:.0f} bpm, stroke volume {h['stroke_volume_mL']:.0f} mL, ejection {h['ejection_time_s'] * 1e3:.0f} ms; "
           f"{hb['beats']} beats on the rig (1 kHz, amplifier, breakdown guard), last beat against the inactive tube "
-          f"(heart work {ina['heart_work_J'] * 1e3:.0f} mJ, systolic {ina['systolic_Pa'] / 133.322:.1f}, end-diastolic "
-          f"{ina['end_diastolic_Pa'] / 133.322:.1f} mmHg). "
+          f"(heart work {ina['heart_work_J'] * 1e3:.0f} mJ, systolic {ina['systolic_Pa'] / MMHG:.1f}, end-diastolic "
+          f"{ina['end_diastolic_Pa'] / MMHG:.1f} mmHg). "
           + (f"The optimised activation comes from {len(hb['history'])} Adam steps on heart work saved per joule, "
              "gradients through the coupled model." if hb["history"] else
              "This run has the hand-picked activation only (the full run also optimises the timing by gradient; "

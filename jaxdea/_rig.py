@@ -38,10 +38,7 @@ from ._integrate import TABLEAUS, rosenbrock_integrate
 from ._misc import is_traced
 from ._model import Tube
 from ._statics import equilibrium
-
-P_ATM = 101_325.0  # Pa
-# Wacker Elastosil Film 2030 data sheet: dielectric breakdown strength 80 kV/mm
-ELASTOSIL_BREAKDOWN_FIELD = 80e6  # V/m
+from .constants import BREAKDOWN_FIELD, P_ATM
 
 
 class Sensor(eqx.Module):
@@ -189,7 +186,7 @@ class VirtualRig(eqx.Module):
     air_volume: Float[Array, ""] = eqx.field(default=1e-3, converter=lambda x: jnp.asarray(x, jnp.float64))
     atmospheric_pressure: Float[Array, ""] = eqx.field(default=P_ATM, converter=lambda x: jnp.asarray(x, jnp.float64))
     breakdown_field: Float[Array, ""] = eqx.field(
-        default=ELASTOSIL_BREAKDOWN_FIELD, converter=lambda x: jnp.asarray(x, jnp.float64))
+        default=BREAKDOWN_FIELD, converter=lambda x: jnp.asarray(x, jnp.float64))
     sample_rate: float = eqx.field(static=True, default=1000.0)
     substeps: int = eqx.field(static=True, default=1)
     method: str = eqx.field(static=True, default="rodas4")

@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import ParameterError, StaticsError
+from ._errors import ControlError, ParameterError, StaticsError
 from ._misc import is_traced
 from ._model import Tube
+from .constants import MMHG
 
 _GRID = 1024
 _NEWTON = 30
@@ -141,6 +142,39 @@ def static_voltage(tube: Tube, pressure, radius):
 class StaticCurve(NamedTuple):
     radius: jax.Array  # [m]
     voltage: jax.Array  # [V]
+
+
+def _excess_force(tube: Tube, r, P):
+    return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
+
+
+def target_charge(tube: Tube, radius, pressure, *, check: bool = True, clamp: bool = False):
+    """$Q^*(r^*, P)$ [C] for the target radius $R^*$ [m] (SPEC §5, with the pressure
+    term). Raises `ControlError` for a target no voltage can reach; under jit the
+    value is NaN there and `check` turns it into an `eqx.error_if`. With `clamp` an
+    unreachable point gives Q* ≈ 0 instead (the best any voltage can do: none), which
+    the controller uses along a reference that starts at the pre-stretch of a plant
+    whose pressure differs slightly from its model's."""
+    r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
+    excess = _excess_force(tube, r, pressure)
+    dC = jax.grad(tube.capacitance)(r)
+    # the pressure-only equilibrium itself (Q* = 0) is reachable: allow round-off there
+    tol = 1e-9 * (jnp.abs(tube.surface(r) * pressure) + 1.0)
+    reachable = excess > -tol
+    if check and not is_traced((excess, dC)):
+        if not bool(reachable):
+            R_eq = float(equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0)
+            raise ControlError(
+                f"target radius {float(radius) * 100:.4g} cm is unreachable at P = "
+                f"{float(pressure) / MMHG:.4g} mmHg: the pressure alone holds the tube at "
+                f"{R_eq * 100:.4g} cm and the electrostatic force only expands it; choose a target "
+                f"above {R_eq * 100:.4g} cm (and below pull-in)")
+    # a floor of 1e-9 N keeps d/dr finite at the pressure-only equilibrium (Q* ~ 1e-9 C there)
+    Q = tube.capacitance(r) * jnp.sqrt(2 * jnp.maximum(excess, 1e-9) / dC)
+    Q = jnp.where(reachable | clamp, Q, jnp.nan)
+    if check and is_traced(Q):
+        Q = eqx.error_if(Q, ~(reachable | clamp), "target radius unreachable: at or below the pressure-only equilibrium")
+    return Q
 
 
 def static_curve(tube: Tube, pressure, num: int = 400, radius_max=None) -> StaticCurve:

@@ -21,18 +21,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import IDAPBC, PAPER_CQ, PAPER_DELTA, PID, SmoothStep, _closed_loop
+from ._control import IDAPBC, PID, SmoothStep, _closed_loop
 from ._errors import ParameterError
 from ._inputs import Constant
 from ._model import Tube
 from ._params import TubeParams
 from ._statics import equilibrium, prestretch_pressure
+from .constants import PAPER_CQ, PAPER_DELTA
 
 SWEEP_PARAMS = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p")
 # the sweeps' loops: adaptive RODAS4 at this tolerance on the scaled states (its metrics
 # agree with the fixed 0.5 ms steps' well below a nanometre; `benchmarks/bench_sweep.py`)
 SWEEP_RTOL = 1e-7
-BREAKDOWN_FIELD = 80e6
 
 
 def cost30(ts, radius, reference, voltage, *, eps: float = 1e-9):

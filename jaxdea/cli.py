@@ -13,6 +13,7 @@ from . import units
 from ._cache import enable_compilation_cache
 from ._errors import JaxdeaError
 from ._misc import all_or_nothing, check_output_folder, check_outputs, save_figure
+from .constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
 
 EPILOG_MAIN = """\
 examples:
@@ -284,7 +285,6 @@ def cmd_control(args) -> int:
     from ._control import (
         IDAPBC,
         PID,
-        Luenberger,
         SampledController,
         SmoothStep,
         run_on_rig,
@@ -293,7 +293,7 @@ def cmd_control(args) -> int:
     )
     from ._inputs import Constant
     from ._model import Tube
-    from ._observe import EKF
+    from ._observe import EKF, Luenberger
     from ._params import TubeParams, load_params
     from ._plot import plot_record
     from ._records import Record, write_record
@@ -315,7 +315,7 @@ def cmd_control(args) -> int:
     pi = pull_in(model, P)
     if not args.target < float(pi.radius):
         raise JaxdeaError(f"--target {args.target * 100:.4g}cm is at or beyond the pull-in radius "
-                          f"{float(pi.radius) * 100:.4g} cm at {P / units.MMHG:.4g} mmHg")
+                          f"{float(pi.radius) * 100:.4g} cm at {P / MMHG:.4g} mmHg")
     ref = SmoothStep(args.prestretch, args.target, args.step_at, args.rise)
     P_plant = P
     if args.pressure_step != 0.0:
@@ -331,7 +331,7 @@ def cmd_control(args) -> int:
         law = PID(args.kp, args.ki, args.kd, ref, u_max=args.u_max, feedforward=args.feedforward,
                   tube=model, pressure=P)
     _progress(f"{args.controller} {args.mode} loop: R {args.prestretch * 100:.4g} -> {args.target * 100:.4g} cm "
-              f"(rise {args.rise:g} s) at P = {P / units.MMHG:.4g} mmHg for {args.duration:g} s")
+              f"(rise {args.rise:g} s) at P = {P / MMHG:.4g} mmHg for {args.duration:g} s")
     t0 = time.perf_counter()
     meta = {"campaign": f"closed-loop-{args.controller}", "mode": args.mode, "sample_rate_hz": "1000",
             "controller": args.controller, "pressure_Pa": repr(P)}
@@ -383,7 +383,7 @@ def cmd_control(args) -> int:
           f"{'stable' if m['stable'] else 'NOT STABLE'}"
           + ("; BREAKDOWN GUARD TRIPPED" if m.get("breakdown_guard_tripped") else ""))
     if "radius_shift_after_pressure_step_m" in m:
-        print(f"pressure change {args.pressure_step / units.MMHG:+.4g} mmHg at {args.pressure_step_at:g} s: radius "
+        print(f"pressure change {args.pressure_step / MMHG:+.4g} mmHg at {args.pressure_step_at:g} s: radius "
               f"moved {m['radius_shift_after_pressure_step_m'] * 1e6:+.1f} µm (peak "
               f"{m['peak_radius_move_after_pressure_step_m'] * 1e6:.1f} µm)")
     print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
@@ -433,8 +433,15 @@ _NOISE_SOURCE = {"given": "from the command line", "metadata": "the records' met
 
 
 def cmd_identify(args) -> int:
-    from ._identify import (NOISE_FREE, SENSOR_NOISE, identify, information_criteria, plot_fit, sensor_noise,
-                            validation_rmse)
+    from ._identify import (
+        NOISE_FREE,
+        SENSOR_NOISE,
+        identify,
+        information_criteria,
+        plot_fit,
+        sensor_noise,
+        validation_rmse,
+    )
     from ._misc import write_text
     from ._model import Tube
     from ._params import load_params, params_to_dict, save_params
@@ -575,11 +582,16 @@ def cmd_tune(args) -> int:
 def _tune_deployable(args, sc, js, png) -> int:
     import numpy as np
 
-    from ._control import PAPER_CQ, PAPER_DELTA
-    from ._deploy import (Limits, PlantSet, check_summary, evaluate_gains, statistic, tune_deployable,
-                          tuning_problem)
+    from ._deploy import (
+        Limits,
+        PlantSet,
+        check_summary,
+        evaluate_gains,
+        statistic,
+        tune_deployable,
+        tuning_problem,
+    )
     from ._plot import plot_deployable_tuning
-    from ._rig import ELASTOSIL_BREAKDOWN_FIELD
     from ._tuning import idapbc_gains, pid_gains
 
     if args.samples > MAX_PLANTS or args.check_samples > MAX_PLANTS:
@@ -633,7 +645,7 @@ def _tune_deployable(args, sc, js, png) -> int:
                   f"{s['fraction_unstable']:.2%}; peak field {s['max_peak_field_V_per_m'] / 1e6:.3g} V/um")
     with all_or_nothing([js, png]):
         plot_deployable_tuning(png, r.history, checks, {"max_field": float(limits.max_field),
-                                                         "breakdown_field": ELASTOSIL_BREAKDOWN_FIELD},
+                                                         "breakdown_field": BREAKDOWN_FIELD},
                                overwrite=args.force)
         _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "loop": args.on,
                          "observer": observer, "noise_seed": args.seed,
@@ -678,7 +690,7 @@ def _tune_paper(args, sc, js, png) -> int:
         axes[0].semilogy(ev, [h["cost"] for h in r.history], label=m)
         axes[1].loglog([h[names[0]] for h in r.history], [h[names[1]] for h in r.history], ".-", label=m)
     if args.controller == "idapbc":
-        axes[1].loglog([2.9973e-7], [9.3064e4], "k*", ms=12, label="paper")
+        axes[1].loglog([PAPER_CQ], [PAPER_DELTA], "k*", ms=12, label="paper")
     axes[0].set_xlabel("forward-run equivalents")
     axes[0].set_ylabel("cost (30)")
     axes[1].set_xlabel(names[0])
@@ -691,7 +703,7 @@ def _tune_paper(args, sc, js, png) -> int:
     with all_or_nothing([js, png]):
         save_figure(fig, png, overwrite=args.force)
         _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
-                         "paper": {"C_Q": 2.9973e-7, "delta": 9.3064e4},
+                         "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA},
                          "results": {m: {**r.values, "values": r.values, "cost": r.cost,
                                          "forward_evaluations": r.forward_evaluations, "seconds": r.seconds,
                                          "gradient_cost_ratio": r.gradient_cost_ratio,
@@ -727,7 +739,7 @@ def _sweep(args, paths, lead) -> int:
     import numpy as np
 
     from ._plot import _plt
-    from ._tuning import BREAKDOWN_FIELD, Scenario, fig14_sweep, monte_carlo, sensitivities
+    from ._tuning import Scenario, fig14_sweep, monte_carlo, sensitivities
 
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
@@ -865,7 +877,6 @@ def cmd_reproduce(args) -> int:
 def cmd_heartbeat(args) -> int:
     from ._heart import (
         ML,
-        MMHG,
         Activation,
         Heart,
         heartbeat_study,
@@ -1050,8 +1061,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rise", type=_positive("time"), default=units.parse("0.3s"), help="rise of the reference")
     p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the reference (default 0s)")
     p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="length of the run (default 3s)")
-    p.add_argument("--cq", type=_si_or_unit("capacitance"), default=2.9973e-7, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
-    p.add_argument("--delta", type=_si_or_unit("resistance"), default=9.3064e4, help="IDA-PBC delta [Ohm]")
+    p.add_argument("--cq", type=_si_or_unit("capacitance"), default=PAPER_CQ, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
+    p.add_argument("--delta", type=_si_or_unit("resistance"), default=PAPER_DELTA, help="IDA-PBC delta [Ohm]")
     p.add_argument("--kp", type=_number(minimum=0.0), default=3e7, help="PID proportional gain [V/m]")
     p.add_argument("--ki", type=_number(minimum=0.0), default=9e8, help="PID integral gain [V/(m s)]")
     p.add_argument("--kd", type=_number(minimum=0.0), default=9e4, help="PID derivative gain [V s/m]")
@@ -1204,9 +1215,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="t_f of cost (30)")
     p.add_argument("--controller", choices=["idapbc", "pid"], default="idapbc",
                    help="idapbc: tune C_Q and delta (the paper's problem); pid: tune kp, ki, kd")
-    p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * 2.9973e-7,
+    p.add_argument("--start-cq", type=_si_or_unit("capacitance"), default=3 * PAPER_CQ,
                    help="IDA-PBC start, F or e.g. 899nF (default 3x the paper's)")
-    p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * 9.3064e4,
+    p.add_argument("--start-delta", type=_si_or_unit("resistance"), default=3 * PAPER_DELTA,
                    help="IDA-PBC start, Ohm or e.g. 279kOhm (default 3x the paper's)")
     p.add_argument("--start-kp", type=_number(minimum=0.0, strict=True), default=3e6, help="PID start, V/m")
     p.add_argument("--start-ki", type=_number(minimum=0.0, strict=True), default=9e7, help="PID start, V/(m s)")

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 import re
 
-from ._errors import JaxdeaError
+from ._errors import UnitError
+from .constants import MMHG
 
-MMHG = 133.322387415
 """One millimetre of mercury in pascals (exact by definition)."""
 
 # unit -> (dimension, factor to SI)
@@ -94,10 +94,6 @@ _DISPLAY = {
 
 _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 _PATTERN = re.compile(rf"^\s*({_NUMBER})\s*([^\s\d.+-][^\s]*)?\s*$")
-
-
-class UnitError(JaxdeaError, ValueError):
-    """A value with a missing, unknown or wrong-dimension unit."""
 
 
 def known_units(dimension: str | None = None) -> list[str]:

@@ -9,7 +9,7 @@ import pytest
 from helpers import TUBE
 
 import jaxdea
-from jaxdea._control import (
+from jaxdea import (
     IDAPBC,
     PID,
     ControlError,

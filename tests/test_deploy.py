@@ -9,12 +9,21 @@ import numpy as np
 import pytest
 
 import jaxdea  # noqa: F401
-from jaxdea._control import PAPER_CQ, PAPER_DELTA
-from jaxdea._deploy import (Limits, PlantSet, _soft_max, _value_and_grad_jit, _value_jit, evaluate_gains, statistic,
-                            tune_deployable, tuning_problem)
+from jaxdea._deploy import (
+    Limits,
+    PlantSet,
+    _soft_max,
+    _value_and_grad_jit,
+    _value_jit,
+    evaluate_gains,
+    statistic,
+    tune_deployable,
+    tuning_problem,
+)
 from jaxdea._errors import ParameterError
 from jaxdea._tuning import Scenario
 from jaxdea.cli import main
+from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 # the CLI test below builds the very same problem: one compilation for the module
 SCENARIO = Scenario(duration=0.2)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxdea
-from jaxdea._control import (
+from jaxdea import (
     IDAPBC,
     ControlError,
     SampledController,
@@ -58,7 +58,7 @@ def test_ekf_recovers_a_known_pressure_offset_and_the_state():
 
 def test_feedforward_needs_idapbc():
     pid = jaxdea.PID(1e7, 0.0, 0.0, 0.0188)
-    with pytest.raises(ControlError, match="IDA-PBC only"):
+    with pytest.raises(ControlError, match="uses a measured pressure"):
         SampledController(pid, None, pressure_feedforward=True)
 
 

@@ -53,7 +53,7 @@ def test_the_api_reference_lists_every_public_name_with_its_docstring(site):
 def test_all_names_the_public_api():
     public = {n for n, v in vars(jaxdea).items()
               if not n.startswith("_") and getattr(v, "__module__", "jaxdea").startswith("jaxdea")
-              and not (type(v).__name__ == "module" and n != "units")}
+              and not (type(v).__name__ == "module" and n not in ("units", "constants"))}
     public -= {"importlib", "jax"}
     assert set(jaxdea.__all__) == public, (set(jaxdea.__all__) ^ public)
 
