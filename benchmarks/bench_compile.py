@@ -25,7 +25,7 @@ from jaxdea._tuning import Scenario, controller_cost, idapbc_gains
 from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 
 P = 107.4 * jaxdea.units.MMHG
-STEP = jaxdea.RateLimitedStep(5e3, 0.0, 20e-3)
+STEP = jaxdea.rate_limited_step(5e3, 0.0, 20e-3)
 TS = np.linspace(0.0, 10.0, 10001)
 TUBE = jaxdea.Tube()
 SCENARIO = Scenario(duration=0.3)

@@ -46,7 +46,7 @@ def main():
           f"{jaxdea.XLA_OPTION}")
     rig = jaxdea.VirtualRig()
     tube = rig.tube
-    step = jaxdea.OpenLoop(jaxdea.RateLimitedStep(5e3, 0.0, 20e-3))
+    step = jaxdea.OpenLoop(jaxdea.rate_limited_step(5e3, 0.0, 20e-3))
     n = int(round(args.seconds * rig.sample_rate))
 
     def run():

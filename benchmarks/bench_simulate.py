@@ -38,7 +38,7 @@ import jaxdea  # noqa: E402
 from jaxdea._tuning import _sharded_vmap  # noqa: E402
 
 P = 107.4 * jaxdea.units.MMHG
-STEP = jaxdea.RateLimitedStep(5e3, 0.0, 20e-3)
+STEP = jaxdea.rate_limited_step(5e3, 0.0, 20e-3)
 TS = np.linspace(0.0, 10.0, 10001)
 
 

@@ -26,9 +26,9 @@ jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(coordinator_address=os.environ["COORD"], num_processes=int(os.environ["NPROC"]),
                            process_id=int(os.environ["PID"]))
 import numpy as np
-from jaxdea._tuning import Scenario, fig14_sweep
+from jaxdea._tuning import Scenario, one_at_a_time_sweep
 sc = Scenario(duration=float(os.environ["DURATION"]))
-out = fig14_sweep(scenario=sc, params=("C1", "eps_r", "rho_s"), shard=True)["metrics"]
+out = one_at_a_time_sweep(scenario=sc, params=("C1", "eps_r", "rho_s"), shard=True)["metrics"]
 print("RESULT " + json.dumps({"process": jax.process_index(), "devices": len(jax.devices()),
                              "local": len(jax.local_devices()),
                              "sse": np.asarray(out["steady_state_error_m"]).tolist()}), flush=True)
@@ -56,9 +56,9 @@ def main():
             sys.exit(f"a worker failed:\n{err[-3000:]}")
         results.append(json.loads(next(ln for ln in out.splitlines() if ln.startswith("RESULT "))[7:]))
     # the same sweep in this one process, one device, for comparison
-    from jaxdea._tuning import Scenario, fig14_sweep
+    from jaxdea._tuning import Scenario, one_at_a_time_sweep
 
-    ref = fig14_sweep(scenario=Scenario(duration=args.duration), params=("C1", "eps_r", "rho_s"),
+    ref = one_at_a_time_sweep(scenario=Scenario(duration=args.duration), params=("C1", "eps_r", "rho_s"),
                       shard=False)["metrics"]["steady_state_error_m"]
     for r in results:
         diff = max(abs(a - b) for a, b in zip(r["sse"], ref))

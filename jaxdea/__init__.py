@@ -68,9 +68,9 @@ from ._inputs import AbstractInput as AbstractInput  # noqa: E402
 from ._inputs import Constant as Constant
 from ._inputs import PiecewiseLinear as PiecewiseLinear
 from ._inputs import Ramp as Ramp
-from ._inputs import RateLimitedStep as RateLimitedStep
 from ._inputs import Sum as Sum
 from ._inputs import ZeroOrderHold as ZeroOrderHold
+from ._inputs import rate_limited_step as rate_limited_step
 from ._law import AbstractLaw as AbstractLaw  # noqa: E402
 from ._model import Kinematics as Kinematics  # noqa: E402
 from ._model import Tube as Tube
@@ -107,9 +107,9 @@ from ._statics import pull_in as pull_in
 from ._statics import static_curve as static_curve
 from ._statics import static_voltage as static_voltage
 from ._tuning import Scenario as Scenario  # noqa: E402
-from ._tuning import cost30 as cost30
-from ._tuning import fig14_sweep as fig14_sweep
 from ._tuning import monte_carlo as monte_carlo
+from ._tuning import one_at_a_time_sweep as one_at_a_time_sweep
+from ._tuning import tracking_cost as tracking_cost
 from ._tuning import tune as tune
 
 __all__ = [
@@ -122,7 +122,7 @@ __all__ = [
     "beat_metrics",
     "Constant",
     "ControlError",
-    "cost30",
+    "tracking_cost",
     "DEFAULT_PARAMS",
     "default_start",
     "EKF",
@@ -130,7 +130,7 @@ __all__ = [
     "enable_compilation_cache",
     "equilibrium",
     "equilibrium_charge",
-    "fig14_sweep",
+    "one_at_a_time_sweep",
     "fit_creep_order",
     "fit_stage",
     "from_log",
@@ -157,7 +157,7 @@ __all__ = [
     "prestretch_pressure",
     "pull_in",
     "Ramp",
-    "RateLimitedStep",
+    "rate_limited_step",
     "read_record",
     "Record",
     "record_from_trajectory",
@@ -208,3 +208,17 @@ try:
     __version__ = importlib.metadata.version("jaxdea")
 except importlib.metadata.PackageNotFoundError:  # pragma: no cover
     __version__ = "0+unknown"
+
+# names kept for one release, each with a DeprecationWarning that names its replacement
+_DEPRECATED = {"cost30": "tracking_cost", "fig14_sweep": "one_at_a_time_sweep", "RateLimitedStep": "rate_limited_step"}
+
+
+def __getattr__(name):
+    if name in _DEPRECATED:
+        import warnings
+
+        new = _DEPRECATED[name]
+        warnings.warn(f"jaxdea.{name} is deprecated and will be removed; use jaxdea.{new}", DeprecationWarning,
+                      stacklevel=2)
+        return globals()[new]
+    raise AttributeError(f"module 'jaxdea' has no attribute {name!r}")

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import JaxdeaError, OverwriteError, ParameterError
-from ._inputs import Constant, Ramp, RateLimitedStep
+from ._inputs import Constant, Ramp, rate_limited_step
 from ._misc import check_output_folder, is_incomplete, mark_complete, mark_incomplete, write_text
 from ._model import Tube
 from ._params import TubeParams, params_to_dict
@@ -119,7 +119,7 @@ def run_condition(rig: VirtualRig, cond: Condition, key, *, tube_name: str = "vi
             P = float(prestretch_pressure(rig.tube, PRESTRETCH_RADIUS))
             cond = dataclasses.replace(cond, pressure_Pa=P)
         pressure = Constant(P)
-        controller = OpenLoop(RateLimitedStep(cond.voltage_V, cond.t_on_s, cond.rise_s))
+        controller = OpenLoop(rate_limited_step(cond.voltage_V, cond.t_on_s, cond.rise_s))
     run = rig.run(n, controller, pressure, blocked=cond.blocked, key=key)
     run = jax.tree_util.tree_map(np.asarray, run)
     summary = summarise(rig, run)

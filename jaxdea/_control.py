@@ -378,7 +378,8 @@ def _check_law(controller) -> None:
 
 def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duration: float, *, rate: float = 1000.0,
                          substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4",
-                         voltage_disturbance=None, rtol: float | None = None) -> ClosedLoopRun:
+                         voltage_disturbance=None, rtol: float | None = None,
+                         freeze_jacobian: bool = False) -> ClosedLoopRun:
     """Continuous-time closed loop (the controller inside the vector field; the paper's
     simulations, Figs. 10–14), integrated by fixed-step RODAS4 (`substeps` per output
     sample at `rate`), differentiable and vmappable. With `rtol` (e.g. 1e-7) it is
@@ -390,7 +391,8 @@ def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duratio
     optionally clips the voltage, e.g. `(0, 10e3)`. `voltage_disturbance` [V] (number
     or input) is added to the controller's voltage before the plant — a matched
     disturbance such as an amplifier offset (Remark 8); `voltage` reports what the
-    plant receives.
+    plant receives. `freeze_jacobian`: the fixed-step scheme's cheap, biased tangent
+    (`rosenbrock_step`).
     """
     pressure = as_input(pressure)
     n = int(round(duration * rate)) + 1
@@ -399,7 +401,7 @@ def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duratio
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
     dist = None if voltage_disturbance is None else as_input(voltage_disturbance)
     return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist,
-                        rtol=rtol)
+                        freeze_jacobian=freeze_jacobian, rtol=rtol)
 
 
 @eqx.filter_jit

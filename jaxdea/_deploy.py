@@ -50,14 +50,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import SampledController, SmoothStep, _closed_loop
+from ._control import SampledController, SmoothStep, simulate_closed_loop
 from ._errors import ParameterError
 from ._inputs import Constant
 from ._model import Tube
 from ._observe import EKF, Luenberger
 from ._rig import VirtualRig
 from ._statics import equilibrium, prestretch_pressure
-from ._tuning import SWEEP_PARAMS, Scenario, _members, _scale_params, cost30, idapbc_gains
+from ._tuning import SWEEP_PARAMS, Scenario, _members, _scale_params, idapbc_gains, tracking_cost
 from .constants import BREAKDOWN_FIELD
 
 # the barrier's weights, in units of the start's cost statistic, one L-BFGS run each
@@ -168,7 +168,8 @@ def _run_member(factor, log_values, names, make_controller, model, params, scena
     n = int(round(scenario.duration * scenario.rate)) + 1
     x0 = equilibrium(plant, P, 0.0, check=False)
     if loop == "continuous":
-        run = _closed_loop(plant, law, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4")
+        run = simulate_closed_loop(plant, law, Constant(P), scenario.duration, rate=scenario.rate,
+                                   substeps=scenario.substeps, x0=x0)
         ts, R, u, xs = run.ts, run.radius, run.voltage, run.states
         u_cmd, tripped = u, jnp.zeros((), bool)
     else:
@@ -201,7 +202,7 @@ def _member_terms(factor, log_values, names, make_controller, model, params, sce
         ratios["overshoot"] = (R - scenario.target) / limits.max_overshoot
     soft = jnp.stack([_soft_max(ratios[c], limits.sharpness) for c in limits.names])
     peak = jnp.stack([jnp.max(ratios[c]) for c in limits.names])
-    cost = cost30(ts, R, ref, u)
+    cost = tracking_cost(ts, R, ref, u)
     k = max(2, ts.shape[0] // 10)
     tail = R[-k:] - scenario.target
     step = abs(scenario.target - scenario.prestretch)

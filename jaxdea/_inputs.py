@@ -84,7 +84,7 @@ class Ramp(AbstractInput):
         return jnp.stack([self.t_start, self.t_end])
 
 
-def RateLimitedStep(amplitude, t_on=0.0, rise=20e-3, base=0.0) -> Ramp:
+def rate_limited_step(amplitude, t_on=0.0, rise=20e-3, base=0.0) -> Ramp:
     """A step from `base` to `amplitude` at `t_on`, rate-limited to rise in `rise` seconds
     (the paper's 20 ms voltage "step")."""
     if isinstance(rise, (int, float)) and rise <= 0:

@@ -55,7 +55,7 @@ from ._params import TubeParams, params_to_dict, save_params
 from ._plot import plot_runs
 from ._rig import VirtualRig
 from ._statics import prestretch_pressure
-from ._tuning import Scenario, fig14_sweep, tune
+from ._tuning import Scenario, one_at_a_time_sweep, tune
 from .constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
 
 PRESTRETCH = 0.0185
@@ -435,7 +435,7 @@ def _pid(model, rig, P, C_Q, delta, s, key, tuned: dict):
 
 def _sweep(model, C_Q, delta, s):
     sc = Scenario(prestretch=PRESTRETCH, target=TARGETS[1], duration=s.sweep_duration)
-    out = fig14_sweep(model, sc, C_Q=C_Q, delta=delta)
+    out = one_at_a_time_sweep(model, sc, C_Q=C_Q, delta=delta)
     m = out["metrics"]
     err = m["steady_state_error_m"]
     params = [lab.split()[0] for lab in out["labels"][::2]]

@@ -240,7 +240,7 @@ class VirtualRig(eqx.Module):
 
         **Arguments:**
 
-        - `controller`: an `AbstractController`, e.g. `OpenLoop(RateLimitedStep(5e3, 0.5))`.
+        - `controller`: an `AbstractController`, e.g. `OpenLoop(rate_limited_step(5e3, 0.5))`.
         - `pressure`: the syringe's pressure profile [Pa]; with `blocked=True` the
           syringe is blocked at `t0` at `pressure(t0)` and the air sets it from then on.
         - `key`: JAX random key of the sensor noise (None: `jax.random.key(0)`).

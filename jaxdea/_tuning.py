@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import IDAPBC, PID, SmoothStep, _closed_loop
+from ._control import IDAPBC, PID, SmoothStep, simulate_closed_loop
 from ._errors import ParameterError
 from ._inputs import Constant
 from ._model import Tube
@@ -35,7 +35,7 @@ SWEEP_PARAMS = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p")
 SWEEP_RTOL = 1e-7
 
 
-def cost30(ts, radius, reference, voltage, *, eps: float = 1e-9):
+def tracking_cost(ts, radius, reference, voltage, *, eps: float = 1e-9):
     """Cost (30): ITAE of the radius (in units of 0.1 mm) plus the voltage-rate energy
     (in units of 1e8 V²/s²), trapezoidal, |e| smoothed by `eps` [m]."""
     dt = ts[1:] - ts[:-1]
@@ -81,10 +81,9 @@ def controller_cost(log_values, names: tuple, make_controller: Callable, plant: 
     P = prestretch_pressure(plant, scenario.prestretch) if pressure is None else pressure
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = make_controller(dict(zip(names, jnp.exp(log_values))), model, ref, P)
-    n = int(round(scenario.duration * scenario.rate)) + 1
-    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, None, None, "rodas4",
-                       freeze_jacobian=freeze_jacobian)
-    return cost30(run.ts, run.radius, run.reference, run.voltage)
+    run = simulate_closed_loop(plant, ctl, Constant(P), scenario.duration, rate=scenario.rate,
+                               substeps=scenario.substeps, freeze_jacobian=freeze_jacobian)
+    return tracking_cost(run.ts, run.radius, run.reference, run.voltage)
 
 
 def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None, *,
@@ -413,10 +412,10 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     P = jnp.where(keep_pressure, P_ctl, prestretch_pressure(plant, scenario.prestretch))
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = IDAPBC(model, ref, P_ctl, C_Q=C_Q, delta=delta)
-    n = int(round(scenario.duration * scenario.rate)) + 1
     x0 = equilibrium(plant, P, 0.0, check=False)
-    run = _closed_loop(plant, ctl, Constant(P), n, 1.0 / scenario.rate, scenario.substeps, x0, None, "rodas4",
-                       rtol=rtol)
+    run = simulate_closed_loop(plant, ctl, Constant(P), scenario.duration, rate=scenario.rate,
+                               substeps=scenario.substeps, x0=x0, rtol=rtol)
+    n = run.ts.shape[0]
     k = max(2, n // 10)
     err = run.radius - scenario.target
     tail = err[-k:]
@@ -430,7 +429,7 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
         "peak_field_V_per_m": jnp.max(jnp.abs(field)),
         "stable": finite & (jnp.max(tail) - jnp.min(tail) < 0.1 * step),
         "start_radius_m": run.radius[0],
-        "cost": cost30(run.ts, run.radius, run.reference, run.voltage),
+        "cost": tracking_cost(run.ts, run.radius, run.reference, run.voltage),
     }
 
 
@@ -496,7 +495,7 @@ def _scaled_member(factors, model, params, scenario, C_Q, delta, keep, P_nom, rt
     return loop_metrics(plant, model, scenario, C_Q, delta, keep_pressure=keep, nominal_pressure=P_nom, rtol=rtol)
 
 
-def fig14_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
+def one_at_a_time_sweep(model: Tube | None = None, scenario: Scenario = Scenario(), *, spread: float = 0.1,
                 C_Q=PAPER_CQ, delta=PAPER_DELTA, keep_pressure: bool = False, params: Sequence[str] = SWEEP_PARAMS,
                 shard: bool = True, rtol: float | None = SWEEP_RTOL) -> dict:
     """Fig. 14: each of `params` of the plant at −spread and +spread (the controller

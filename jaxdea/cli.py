@@ -177,7 +177,7 @@ def cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
-    from ._inputs import Constant, PiecewiseLinear, RateLimitedStep
+    from ._inputs import Constant, PiecewiseLinear, rate_limited_step
     from ._model import Tube
     from ._params import TubeParams, load_params
     from ._plot import plot_record
@@ -209,7 +209,7 @@ def cmd_simulate(args) -> int:
                     "the tube has no equilibrium there and expands without bound (electromechanical "
                     f"instability). Allowed: below {units.format(pi.voltage, 'voltage')}, or add "
                     "--allow-pull-in to simulate the runaway anyway")
-        voltage = RateLimitedStep(args.voltage, args.step_at, args.rise) if args.voltage else Constant(0.0)
+        voltage = rate_limited_step(args.voltage, args.step_at, args.rise) if args.voltage else Constant(0.0)
         source = (f"P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')} "
                   f"step at {args.step_at:g}s with {units.format(args.rise, 'time', 'ms')} rise")
     options = SolverOptions(method=args.method, rtol=args.rtol, atol=args.rtol)
@@ -739,12 +739,12 @@ def _sweep(args, paths, lead) -> int:
     import numpy as np
 
     from ._plot import _plt
-    from ._tuning import Scenario, fig14_sweep, monte_carlo, sensitivities
+    from ._tuning import Scenario, monte_carlo, one_at_a_time_sweep, sensitivities
 
     sc = Scenario(target=args.target, duration=args.duration)
     t0 = time.perf_counter()
     _progress(f"Fig. 14 sweep: 7 parameters at ±{args.spread * 100:g} % on {len(jax.devices())} device(s)")
-    out = fig14_sweep(scenario=sc, spread=args.spread, keep_pressure=args.keep_pressure)
+    out = one_at_a_time_sweep(scenario=sc, spread=args.spread, keep_pressure=args.keep_pressure)
     m = out["metrics"]
     order = np.argsort(-m["steady_state_error_m"])
     for j in order:

@@ -85,3 +85,12 @@ def test_no_development_history_in_readme_docs_or_docstrings():
     hits = [(where, m.group(0)) for where, text in texts for pat in HISTORY
             for m in re.finditer(pat, text, flags=re.IGNORECASE)]
     assert not hits, hits
+
+
+@pytest.mark.parametrize("old, new", [("cost30", "tracking_cost"), ("fig14_sweep", "one_at_a_time_sweep"),
+                                      ("RateLimitedStep", "rate_limited_step")])
+def test_renamed_names_still_work_with_a_deprecation_warning(old, new):
+    with pytest.warns(DeprecationWarning, match=new):
+        assert getattr(jaxdea, old) is getattr(jaxdea, new)
+    with pytest.raises(AttributeError, match="no_such_name"):
+        jaxdea.no_such_name  # noqa: B018

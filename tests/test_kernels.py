@@ -146,7 +146,7 @@ def test_hot_loops_compile_to_one_kernel():
     """The rig's sample loop, the continuous closed loop and the adaptive solve: every
     while loop of each compiled program is one XLA:CPU kernel (no custom call inside)."""
     rig = jaxdea.VirtualRig()
-    step = jaxdea.OpenLoop(jaxdea.RateLimitedStep(4e3, 0.01, 0.02))
+    step = jaxdea.OpenLoop(jaxdea.rate_limited_step(4e3, 0.01, 0.02))
     n, bad = _loops(lambda key: rig.run(50, step, P_PRESTRETCH, key=key).radius, jax.random.key(0))
     assert n >= 1 and bad == 0, (n, bad)
 
@@ -158,7 +158,7 @@ def test_hot_loops_compile_to_one_kernel():
                         jaxdea.equilibrium(TUBE, P_PRESTRETCH, 0.0))
         assert n >= 1 and bad == 0, (rtol, n, bad)
 
-    n, bad = _loops(lambda x0: jaxdea.simulate(TUBE, P_PRESTRETCH, jaxdea.RateLimitedStep(4e3, 0.0, 0.02),
+    n, bad = _loops(lambda x0: jaxdea.simulate(TUBE, P_PRESTRETCH, jaxdea.rate_limited_step(4e3, 0.0, 0.02),
                                                jnp.linspace(0.0, 0.1, 11), x0=x0).radius,
                     jaxdea.equilibrium(TUBE, P_PRESTRETCH, 0.0))
     assert n >= 1 and bad == 0, (n, bad)

@@ -15,7 +15,7 @@ from jaxdea._campaigns import perturbed_tube
 from jaxdea._rig import OpenLoop, Sensor, VirtualRig
 
 N = 1500  # samples of every run here (one compilation for the module)
-STEP = OpenLoop(jaxdea.RateLimitedStep(5e3, t_on=0.2, rise=20e-3))
+STEP = OpenLoop(jaxdea.rate_limited_step(5e3, t_on=0.2, rise=20e-3))
 RIG = VirtualRig()
 
 

@@ -10,7 +10,7 @@ from helpers import P_PRESTRETCH, TUBE
 import jaxdea
 from jaxdea import SimulationError, SolverOptions
 
-STEP = jaxdea.RateLimitedStep(5e3, t_on=0.0, rise=20e-3)
+STEP = jaxdea.rate_limited_step(5e3, t_on=0.0, rise=20e-3)
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +149,7 @@ def test_bad_inputs():
 def test_inputs():
     ramp = jaxdea.Ramp(0.1, 0.3, 1.0, 3.0)
     np.testing.assert_allclose(jax.vmap(ramp)(jnp.array([0.0, 0.2, 0.5])), [1.0, 2.0, 3.0])
-    s = jaxdea.Constant(2.0) + jaxdea.RateLimitedStep(4.0, 1.0, 0.5)
+    s = jaxdea.Constant(2.0) + jaxdea.rate_limited_step(4.0, 1.0, 0.5)
     np.testing.assert_allclose(jax.vmap(s)(jnp.array([0.0, 1.25, 2.0])), [2.0, 4.0, 6.0])
     np.testing.assert_allclose(s.breakpoints(), [1.0, 1.5])
     pl = jaxdea.PiecewiseLinear([0.0, 1.0, 2.0], [0.0, 10.0, 0.0])

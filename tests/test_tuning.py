@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdea._tuning import Scenario, cost30, fig14_sweep
+from jaxdea._tuning import Scenario, tracking_cost, one_at_a_time_sweep
 
 SHORT = Scenario(duration=0.4)
 
@@ -21,13 +21,13 @@ def test_cost30_matches_its_definition():
     e = 2e-4 * jnp.ones_like(ts)  # |r - r*| = 2 units of 0.1 mm
     u = 1e4 * ts  # du/dt = 1e4 V/s
     # ∫ t·2 dt = 1 and ∫ (1e4)²/1e8 dt = 1
-    assert float(cost30(ts, e, 0 * e, u)) == pytest.approx(2.0, rel=1e-6)
+    assert float(tracking_cost(ts, e, 0 * e, u)) == pytest.approx(2.0, rel=1e-6)
 
 
 @pytest.fixture(scope="module")
 def sweeps():
     sc = Scenario(duration=1.0)
-    return fig14_sweep(scenario=sc, shard=False), fig14_sweep(scenario=sc, keep_pressure=True, shard=False)
+    return one_at_a_time_sweep(scenario=sc, shard=False), one_at_a_time_sweep(scenario=sc, keep_pressure=True, shard=False)
 
 
 def test_fig14_eps_r_dominates_with_reset_prestretch(sweeps):
@@ -49,11 +49,11 @@ def test_sharded_sweep_equals_unsharded():
     batch of 6 differently)."""
     code = (
         "import numpy as np, jaxdea, jax\n"
-        "from jaxdea._tuning import Scenario, fig14_sweep\n"
+        "from jaxdea._tuning import Scenario, one_at_a_time_sweep\n"
         "assert len(jax.devices()) == 4\n"
         "sc = Scenario(duration=0.2)\n"
-        "a = fig14_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=True)['metrics']\n"
-        "b = fig14_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=False)['metrics']\n"
+        "a = one_at_a_time_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=True)['metrics']\n"
+        "b = one_at_a_time_sweep(scenario=sc, params=('C1', 'eps_r', 'rho_s'), shard=False)['metrics']\n"
         "for k in a: np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-18)\n"
         "print('identical')\n")
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")

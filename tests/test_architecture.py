@@ -1,0 +1,41 @@
+"""The layers of docs/architecture.md: a module imports only from its own layer or the
+layers above it."""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "jaxdea"
+
+# the layers, from the model down to the front ends; `_misc` and `_plot` (files and
+# figures) are leaves that import nothing of the physics, so every layer may use them
+LAYERS = [
+    {"constants", "_errors", "_misc", "_plot", "_params", "_model", "_statics", "_inputs", "units"},
+    {"_linalg", "_integrate", "_rodas", "_simulate", "_xla", "_cache"},
+    {"_rig", "_law", "_control", "_feedforward", "_observe", "_identify", "_heart", "_records", "_matfile"},
+    {"_tuning", "_deploy", "_campaigns"},
+    {"cli", "_reproduce", "__init__", "__main__"},
+]
+LEAVES = {"_misc", "_plot", "constants", "_errors"}
+
+
+def _imports(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            yield from ([node.module] if node.module else [a.name for a in node.names])
+
+
+def test_every_module_has_a_layer():
+    layer = {m for ms in LAYERS for m in ms}
+    assert {p.stem for p in PACKAGE.glob("*.py")} == layer
+
+
+def test_modules_import_only_upwards():
+    layer = {m: i for i, ms in enumerate(LAYERS) for m in ms}
+    wrong = [f"{p.stem} imports {t}" for p in sorted(PACKAGE.glob("*.py")) for t in _imports(p)
+             if t in layer and layer[t] > layer[p.stem]]
+    assert not wrong, wrong
+
+
+def test_leaves_import_no_physics():
+    wrong = [f"{m} imports {t}" for m in sorted(LEAVES) for t in _imports(PACKAGE / f"{m}.py") if t not in LEAVES]
+    assert not wrong, wrong
