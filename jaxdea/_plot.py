@@ -115,3 +115,65 @@ def plot_deployable_tuning(path: str, history: list, checks: dict, limits: dict,
         a.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path, overwrite=overwrite, dpi=110)
+
+
+def plot_tuning_history(path: str, results: dict, names: list, paper: dict | None = None, *,
+                        overwrite: bool = False) -> None:
+    """Each tuning method's cost against its forward-run equivalents, and its path in the
+    plane of the two tuned parameters (the paper's Fig. 12), with the paper's point."""
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for m, r in results.items():
+        axes[0].semilogy([h["evaluations"] for h in r.history], [h["cost"] for h in r.history], label=m)
+        axes[1].loglog([h[names[0]] for h in r.history], [h[names[1]] for h in r.history], ".-", label=m)
+    if paper is not None:
+        axes[1].loglog([paper[names[0]]], [paper[names[1]]], "k*", ms=12, label="paper")
+    axes[0].set_xlabel("forward-run equivalents")
+    axes[0].set_ylabel("cost (30)")
+    axes[1].set_xlabel(names[0])
+    axes[1].set_ylabel(names[1])
+    axes[1].xaxis.set_minor_formatter(plt.NullFormatter())  # the decades only: minor labels overlap
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend()
+    axes[0].set_title("tuning history (cf. Fig. 12)")
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite)
+
+
+def plot_sweep(path: str, labels: list, steady_state_error, nominal_error: float, spread: float, *,
+               overwrite: bool = False) -> None:
+    """The one-at-a-time sweep (the paper's Fig. 14): each perturbed plant's steady-state
+    error against the nominal one."""
+    import numpy as np
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.bar(labels, np.asarray(steady_state_error) * 1e6, color=["C0", "C1"] * (len(labels) // 2 + 1))
+    ax.axhline(nominal_error * 1e6, color="k", ls="--", lw=1, label="nominal")
+    ax.set_ylabel("steady-state error [µm]")
+    ax.set_title(f"Fig. 14: plant ±{spread * 100:g} %, controller nominal")
+    ax.tick_params(axis="x", rotation=60)
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite)
+
+
+def plot_monte_carlo(path: str, metrics: dict, spread: float, *, overwrite: bool = False) -> None:
+    """Histograms of a Monte Carlo study's steady-state error, overshoot and peak voltage."""
+    import numpy as np
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.4))
+    for a, (k, unit, factor) in zip(axes, (("steady_state_error_m", "µm", 1e6), ("overshoot_m", "µm", 1e6),
+                                           ("peak_voltage_V", "kV", 1e-3))):
+        v = np.asarray(metrics[k])
+        a.hist(v[np.isfinite(v)] * factor, bins=50)
+        a.set_xlabel(f"{k.rsplit('_', 1)[0].replace('_', ' ')} [{unit}]")
+    n = len(np.asarray(metrics["steady_state_error_m"]))
+    fig.suptitle(f"Monte Carlo, {n} plants within ±{spread * 100:g} %")
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite)

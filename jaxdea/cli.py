@@ -12,7 +12,7 @@ import time
 from . import units
 from ._cache import enable_compilation_cache
 from ._errors import JaxdeaError
-from ._misc import all_or_nothing, check_output_folder, check_outputs, save_figure
+from ._misc import all_or_nothing, check_output_folder, check_outputs
 from .constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
 
 EPILOG_MAIN = """\
@@ -663,7 +663,7 @@ def _tune_deployable(args, sc, js, png) -> int:
 
 
 def _tune_paper(args, sc, js, png) -> int:
-    from ._plot import _plt
+    from ._plot import plot_tuning_history
     from ._tuning import idapbc_gains, pid_gains, tune
 
     if args.controller == "pid":
@@ -681,27 +681,10 @@ def _tune_paper(args, sc, js, png) -> int:
               f" after {r.forward_evaluations:.0f} forward-run equivalents ({r.seconds:.1f} s; a gradient costs "
               f"{r.gradient_cost_ratio:.2f} forward runs)")
     if args.controller == "idapbc":
-        print("paper: C_Q = 2.9973e-07 F, delta = 9.3064e+04 Ohm")
-    names = list(start)
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for m, r in results.items():
-        ev = [h["evaluations"] for h in r.history]
-        axes[0].semilogy(ev, [h["cost"] for h in r.history], label=m)
-        axes[1].loglog([h[names[0]] for h in r.history], [h[names[1]] for h in r.history], ".-", label=m)
-    if args.controller == "idapbc":
-        axes[1].loglog([PAPER_CQ], [PAPER_DELTA], "k*", ms=12, label="paper")
-    axes[0].set_xlabel("forward-run equivalents")
-    axes[0].set_ylabel("cost (30)")
-    axes[1].set_xlabel(names[0])
-    axes[1].set_ylabel(names[1])
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend()
-    axes[0].set_title("tuning history (cf. Fig. 12)")
-    fig.tight_layout()
+        print(f"paper: C_Q = {PAPER_CQ:.5g} F, delta = {PAPER_DELTA:.5g} Ohm")
+    paper = {"C_Q": PAPER_CQ, "delta": PAPER_DELTA} if args.controller == "idapbc" else None
     with all_or_nothing([js, png]):
-        save_figure(fig, png, overwrite=args.force)
+        plot_tuning_history(png, results, list(start), paper, overwrite=args.force)
         _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
                          "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA},
                          "results": {m: {**r.values, "values": r.values, "cost": r.cost,
@@ -738,7 +721,7 @@ def _sweep(args, paths, lead) -> int:
     import jax
     import numpy as np
 
-    from ._plot import _plt
+    from ._plot import plot_monte_carlo, plot_sweep
     from ._tuning import Scenario, monte_carlo, one_at_a_time_sweep, sensitivities
 
     sc = Scenario(target=args.target, duration=args.duration)
@@ -755,18 +738,9 @@ def _sweep(args, paths, lead) -> int:
     result = {"scenario": sc.__dict__, "spread": args.spread, "keep_pressure": args.keep_pressure,
               "fig14": {"labels": out["labels"], **{k: v.tolist() for k, v in m.items()}},
               "nominal": {k: v.tolist() for k, v in out["nominal"].items()}}
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.bar(out["labels"], m["steady_state_error_m"] * 1e6, color=["C0", "C1"] * 7)
-    ax.axhline(float(out["nominal"]["steady_state_error_m"]) * 1e6, color="k", ls="--", lw=1, label="nominal")
-    ax.set_ylabel("steady-state error [µm]")
-    ax.set_title(f"Fig. 14: plant ±{args.spread * 100:g} %, controller nominal")
-    ax.tick_params(axis="x", rotation=60)
-    ax.legend()
-    fig.tight_layout()
     if lead:
-        save_figure(fig, paths[1], overwrite=args.force)
-    plt.close(fig)
+        plot_sweep(paths[1], out["labels"], m["steady_state_error_m"], float(out["nominal"]["steady_state_error_m"]),
+                   args.spread, overwrite=args.force)
     if args.samples:
         _progress(f"Monte Carlo: {args.samples} joint perturbations (seed {args.seed})")
         t1 = time.perf_counter()
@@ -782,16 +756,8 @@ def _sweep(args, paths, lead) -> int:
         print(f"Monte Carlo: {args.samples} loops in {dt:.1f} s ({dt / args.samples * 1e3:.2f} ms per loop); "
               f"{np.mean(ok) * 100:.2f} % stable and below the breakdown field; steady-state error "
               f"p5-p95 {summary['steady_state_error_m']['p5'] * 1e6:.1f}-{summary['steady_state_error_m']['p95'] * 1e6:.1f} µm")
-        fig, axes = plt.subplots(1, 3, figsize=(11, 3.4))
-        for a, (k, unit, sc_) in zip(axes, (("steady_state_error_m", "µm", 1e6), ("overshoot_m", "µm", 1e6),
-                                            ("peak_voltage_V", "kV", 1e-3))):
-            a.hist(mc[k][np.isfinite(mc[k])] * sc_, bins=50)
-            a.set_xlabel(f"{k.rsplit('_', 1)[0].replace('_', ' ')} [{unit}]")
-        fig.suptitle(f"Monte Carlo, {args.samples} plants within ±{args.spread * 100:g} %")
-        fig.tight_layout()
         if lead:
-            save_figure(fig, paths[2], overwrite=args.force)
-        plt.close(fig)
+            plot_monte_carlo(paths[2], mc, args.spread, overwrite=args.force)
     if args.sensitivities:
         result["sensitivities"] = sensitivities(scenario=sc)
     if not lead:
