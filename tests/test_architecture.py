@@ -18,21 +18,32 @@ LAYERS = [
 LEAVES = {"_misc", "_plot", "constants", "_errors"}
 
 
+def _modules():
+    """`(name, file)` of every module; a subpackage (`cli`) counts as one module."""
+    for p in sorted(PACKAGE.glob("*.py")):
+        yield p.stem, p
+    for d in sorted(q for q in PACKAGE.iterdir() if (q / "__init__.py").exists()):
+        for p in sorted(d.glob("*.py")):
+            yield d.name, p
+
+
 def _imports(path: Path):
+    """The jaxdea modules a file imports (relative imports out of its own folder)."""
+    depth = 1 if path.parent == PACKAGE else 2
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.level == 1:
-            yield from ([node.module] if node.module else [a.name for a in node.names])
+        if isinstance(node, ast.ImportFrom) and node.level == depth:
+            yield from ([node.module.split(".")[0]] if node.module else [a.name for a in node.names])
 
 
 def test_every_module_has_a_layer():
     layer = {m for ms in LAYERS for m in ms}
-    assert {p.stem for p in PACKAGE.glob("*.py")} == layer
+    assert {m for m, _ in _modules()} == layer
 
 
 def test_modules_import_only_upwards():
     layer = {m: i for i, ms in enumerate(LAYERS) for m in ms}
-    wrong = [f"{p.stem} imports {t}" for p in sorted(PACKAGE.glob("*.py")) for t in _imports(p)
-             if t in layer and layer[t] > layer[p.stem]]
+    wrong = [f"{m} ({p.name}) imports {t}" for m, p in _modules() for t in _imports(p)
+             if t in layer and layer[t] > layer[m]]
     assert not wrong, wrong
 
 

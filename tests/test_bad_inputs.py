@@ -447,12 +447,12 @@ def test_a_negative_parameter_under_jit_is_an_error_not_a_number():
 def test_a_bug_is_not_reported_as_bad_input(monkeypatch):
     """`main` turns jaxdea's errors about the input into one line; any other exception is
     a bug and keeps its traceback."""
-    import jaxdea.cli as cli
+    import jaxdea.cli.statics as statics
 
     def broken(args):
         raise ValueError("an internal inconsistency")
 
-    monkeypatch.setattr(cli, "cmd_statics", broken)  # the parser is built inside main
+    monkeypatch.setattr(statics, "run", broken)  # the parser is built inside main
     with pytest.raises(ValueError, match="internal inconsistency"):
         main(["statics"])
 
