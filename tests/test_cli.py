@@ -196,9 +196,9 @@ def test_an_interrupted_rig_write_is_marked_and_replaced_without_force(tmp_path,
     """The manifest is the rig's last file: a write interrupted before it leaves the
     folder marked, and the next write replaces the records without --force."""
     import jaxdea._campaigns as campaigns
+    from jaxdea import VirtualRig
     from jaxdea._campaigns import CampaignRecord, conditions, write_campaigns
     from jaxdea._misc import is_incomplete
-    from jaxdea._rig import VirtualRig
 
     t = np.arange(50) * 1e-3
     rec = jaxdea.Record({"time_s": t, "pressure_Pa": np.full(50, 1.4e4), "voltage_V": np.full(50, 5e3),

@@ -16,12 +16,12 @@ from jaxdea import (
     Luenberger,
     SampledController,
     SmoothStep,
+    VirtualRig,
     run_on_rig,
     simulate_closed_loop,
     step_metrics,
     target_charge,
 )
-from jaxdea._rig import VirtualRig
 
 P = float(jaxdea.prestretch_pressure(TUBE, 0.0185))  # pre-stretch to R = 1.85 cm
 R_A, R_B = 0.0188, 0.0195  # the paper's targets

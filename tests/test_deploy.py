@@ -9,19 +9,8 @@ import numpy as np
 import pytest
 
 import jaxdea  # noqa: F401
-from jaxdea._deploy import (
-    Limits,
-    PlantSet,
-    _soft_max,
-    _value_and_grad_jit,
-    _value_jit,
-    evaluate_gains,
-    statistic,
-    tune_deployable,
-    tuning_problem,
-)
-from jaxdea._errors import ParameterError
-from jaxdea._tuning import Scenario
+from jaxdea import Limits, ParameterError, PlantSet, Scenario, evaluate_gains, tune_deployable, tuning_problem
+from jaxdea._deploy import _soft_max, _value_and_grad_jit, _value_jit, statistic
 from jaxdea.cli import main
 from jaxdea.constants import PAPER_CQ, PAPER_DELTA
 

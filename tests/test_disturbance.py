@@ -8,14 +8,14 @@ import pytest
 
 import jaxdea
 from jaxdea import (
+    EKF,
     IDAPBC,
     ControlError,
     SampledController,
     SmoothStep,
+    VirtualRig,
     simulate_closed_loop,
 )
-from jaxdea._observe import EKF
-from jaxdea._rig import VirtualRig
 
 MODEL = jaxdea.Tube()
 R_SECOND = 0.01626  # the paper's second tube, section 5

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 import jaxdea
+from jaxdea import Record, default_start, validation_rmse
 from jaxdea._identify import (
     STOP_DECREMENT,
     _lm,
     _scipy_lsq,
     block_means,
     creep_lag_force,
-    default_start,
     experiment_from_record,
     guess_campaign,
     replay,
@@ -26,10 +26,8 @@ from jaxdea._identify import (
     sensor_noise,
     settled_blocks,
     static_start,
-    validation_rmse,
     with_campaigns,
 )
-from jaxdea._records import Record
 from jaxdea.units import MMHG
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))

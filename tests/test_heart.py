@@ -6,17 +6,17 @@ import numpy as np
 import pytest
 
 import jaxdea
-from jaxdea._heart import (
+from jaxdea import (
     Activation,
     Heart,
     HeartError,
+    VirtualRig,
     Windkessel,
     beat_metrics,
-    coupled_vector_field,
     optimise_timing,
     simulate_heartbeat,
 )
-from jaxdea._rig import VirtualRig
+from jaxdea._heart import coupled_vector_field
 
 RIG = VirtualRig()
 HAND = Activation(amplitude=4.5e3, lead=0.03, lag=0.0, rise=0.02, fall=0.02)

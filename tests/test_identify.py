@@ -9,19 +9,17 @@ import numpy as np
 import pytest
 
 import jaxdea
-from jaxdea._campaigns import Condition, perturbed_tube, run_condition
+from jaxdea import Record, VirtualRig, fit_stage, perturbed_tube
+from jaxdea._campaigns import Condition, run_condition
 from jaxdea._identify import (
     P_ATM,
     _smoothed_pressure,
     experiment_from_record,
-    fit_stage,
     replay,
     smoothed_pressure,
     static_start,
     substeps_for,
 )
-from jaxdea._records import Record
-from jaxdea._rig import VirtualRig
 from jaxdea.cli import main
 
 # a true tube with two creep branches (Table 1's 0.21 s and 0.67 ms ones), ±10 % off

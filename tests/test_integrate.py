@@ -40,7 +40,8 @@ def test_convergence_order(method, order, rhs):
 
 # --- the adaptive RODAS4 (jaxdea._rodas) -------------------------------------------------
 
-from jaxdea._rodas import MAX_STEPS, SUCCESS, Rodas4, rodas_solve  # noqa: E402
+from jaxdea import Rodas4
+from jaxdea._rodas import MAX_STEPS, SUCCESS, rodas_solve  # noqa: E402
 
 TS = np.linspace(0.0, 1.0, 11)
 

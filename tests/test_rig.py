@@ -11,8 +11,7 @@ import pytest
 from helpers import MMHG, P_PRESTRETCH, TUBE
 
 import jaxdea
-from jaxdea._campaigns import perturbed_tube
-from jaxdea._rig import OpenLoop, Sensor, VirtualRig
+from jaxdea import OpenLoop, Sensor, VirtualRig, perturbed_tube
 
 N = 1500  # samples of every run here (one compilation for the module)
 STEP = OpenLoop(jaxdea.rate_limited_step(5e3, t_on=0.2, rise=20e-3))

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdea._tuning import Scenario, one_at_a_time_sweep, tracking_cost
+from jaxdea import Scenario, one_at_a_time_sweep, tracking_cost
 
 SHORT = Scenario(duration=0.4)
 
