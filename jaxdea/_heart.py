@@ -263,9 +263,7 @@ def _heartbeat(rig, activation, heart, wk, n, substeps, x0):
         t = k * dt
         x = z[:N] * s
         u = rig.amplifier(activation(t, heart) / rig.amplifier.gain, 0.0, dt)
-        field = u / tube.kinematics(x[0]).ha
-        tripped = tripped | (field > rig.breakdown_field)
-        u = jnp.where(tripped, 0.0, u)
+        u, field, tripped = rig.guard(u, x, tripped)
         # LAPACK: the timing optimisation differentiates this loop in reverse mode
         z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, u, linalg="lapack")
         return (z_next, tripped), (z, u, field, tripped)

@@ -215,6 +215,15 @@ class VirtualRig(eqx.Module):
         return eqx.tree_at(lambda r: r.tube, self, tube)
 
     # --- the syringe ------------------------------------------------------------
+    def guard(self, u, x, tripped):
+        """The dielectric-breakdown guard at one sample: the field $u/h_a$ of the voltage
+        `u` [V] at the tube's state `x`; once it has exceeded `breakdown_field`
+        (`tripped`), the voltage is zero for the rest of the run. Returns the voltage
+        applied, the field and whether the guard has tripped."""
+        field = u / self.tube.kinematics(x[0]).ha
+        tripped = tripped | (field > self.breakdown_field)
+        return jnp.where(tripped, 0.0, u), field, tripped
+
     def blocked_pressure(self, r, r_block, P_block):
         """Pressure of the blocked syringe when the tube is at `r`, blocked at
         `(r_block, P_block)`: isothermal air, $(P + P_{atm})(V_a + \\Delta V) =
@@ -291,9 +300,7 @@ def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, 
                         i_before, x)
         c_state, command = controller(c_state, y, rig)
         u = rig.amplifier(command, u_prev, dt)
-        field = u / tube.kinematics(x[0]).ha
-        tripped = tripped | (field > rig.breakdown_field)
-        u = jnp.where(tripped, 0.0, u)
+        u, field, tripped = rig.guard(u, x, tripped)
         i_true = tube.current(x, u)
         i_meas = rig.current_sensor(i_true, z[2])
         z_next = rosenbrock_integrate(rhs, t, x / scale, h, rig.substeps, u, rig.method)
