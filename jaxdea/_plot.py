@@ -117,22 +117,28 @@ def plot_deployable_tuning(path: str, history: list, checks: dict, limits: dict,
     save_figure(fig, path, overwrite=overwrite, dpi=110)
 
 
-def plot_tuning_history(path: str, results: dict, names: list, paper: dict | None = None, *,
+# axis labels of tuned parameters
+UNITS = {"C_Q": "C_Q [F]", "delta": "δ [Ω]", "kp": "k_p [V/m]", "ki": "k_i [V/(m s)]", "kd": "k_d [V s/m]"}
+
+
+def plot_tuning_history(path: str, histories: dict, names: list, paper: dict | None = None, *,
                         overwrite: bool = False) -> None:
     """Each tuning method's cost against its forward-run equivalents, and its path in the
-    plane of the two tuned parameters (the paper's Fig. 12), with the paper's point."""
+    plane of the two tuned parameters (the paper's Fig. 12), with the paper's point.
+    `histories`: per method, its iterations (dicts with `evaluations`, `cost` and the
+    tuned values by name)."""
     check_overwrite(path, overwrite)
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for m, r in results.items():
-        axes[0].semilogy([h["evaluations"] for h in r.history], [h["cost"] for h in r.history], label=m)
-        axes[1].loglog([h[names[0]] for h in r.history], [h[names[1]] for h in r.history], ".-", label=m)
+    for m, history in histories.items():
+        axes[0].semilogy([h["evaluations"] for h in history], [h["cost"] for h in history], ".-", ms=3, label=m)
+        axes[1].loglog([h[names[0]] for h in history], [h[names[1]] for h in history], ".-", ms=3, label=m)
     if paper is not None:
         axes[1].loglog([paper[names[0]]], [paper[names[1]]], "k*", ms=12, label="paper")
     axes[0].set_xlabel("forward-run equivalents")
     axes[0].set_ylabel("cost (30)")
-    axes[1].set_xlabel(names[0])
-    axes[1].set_ylabel(names[1])
+    axes[1].set_xlabel(UNITS.get(names[0], names[0]))
+    axes[1].set_ylabel(UNITS.get(names[1], names[1]))
     axes[1].xaxis.set_minor_formatter(plt.NullFormatter())  # the decades only: minor labels overlap
     for a in axes:
         a.grid(alpha=0.3)
@@ -143,7 +149,7 @@ def plot_tuning_history(path: str, results: dict, names: list, paper: dict | Non
 
 
 def plot_sweep(path: str, labels: list, steady_state_error, nominal_error: float, spread: float, *,
-               overwrite: bool = False) -> None:
+               duration: float | None = None, overwrite: bool = False) -> None:
     """The one-at-a-time sweep (the paper's Fig. 14): each perturbed plant's steady-state
     error against the nominal one."""
     import numpy as np
@@ -152,9 +158,10 @@ def plot_sweep(path: str, labels: list, steady_state_error, nominal_error: float
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.bar(labels, np.asarray(steady_state_error) * 1e6, color=["C0", "C1"] * (len(labels) // 2 + 1))
-    ax.axhline(nominal_error * 1e6, color="k", ls="--", lw=1, label="nominal")
+    ax.axhline(nominal_error * 1e6, color="k", ls="--", lw=1, label="nominal plant")
     ax.set_ylabel("steady-state error [µm]")
-    ax.set_title(f"Fig. 14: plant ±{spread * 100:g} %, controller nominal")
+    horizon = "" if duration is None else f", {duration:g} s"
+    ax.set_title(f"plant parameters ±{spread * 100:g} %, controller nominal{horizon} (cf. Fig. 14)")
     ax.tick_params(axis="x", rotation=60)
     ax.legend()
     fig.tight_layout()

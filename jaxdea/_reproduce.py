@@ -52,7 +52,7 @@ from ._misc import check_output_folder, is_incomplete, mark_complete, mark_incom
 from ._model import Tube
 from ._observe import EKF, Luenberger
 from ._params import TubeParams, params_to_dict, save_params
-from ._plot import plot_runs
+from ._plot import plot_runs, plot_sweep, plot_tuning_history
 from ._rig import VirtualRig
 from ._statics import prestretch_pressure
 from ._tuning import Scenario, one_at_a_time_sweep, tune
@@ -547,40 +547,6 @@ def _fit_figure(path, tube, recs, title, current=False, window=None):
     save_figure(fig, path, overwrite=True, dpi=110)
 
 
-def _tuning_figure(path, tuning):
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for m in ("gradient", "nelder-mead"):
-        h = tuning[m]["history"]
-        axes[0].semilogy([x["evaluations"] for x in h], [x["cost"] for x in h], ".-", ms=3, label=m)
-        axes[1].loglog([x["C_Q"] for x in h], [x["delta"] for x in h], ".-", ms=3, label=m)
-    axes[1].loglog([PAPER_CQ], [PAPER_DELTA], "k*", ms=12, label="paper")
-    axes[0].set_xlabel("forward-run equivalents")
-    axes[0].set_ylabel("cost (30)")
-    axes[1].set_xlabel("C_Q [F]")
-    axes[1].set_ylabel("δ [Ω]")
-    axes[0].set_title("tuning history (cf. Fig. 12)", fontsize=10)
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path, overwrite=True, dpi=110)
-
-
-def _sweep_figure(path, sweep):
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 3.8))
-    ax.bar(sweep["labels"], np.asarray(sweep["steady_state_error_m"]) * 1e6, color=["C0", "C1"] * 7)
-    ax.axhline(sweep["nominal"]["steady_state_error_m"] * 1e6, color="k", ls="--", lw=1, label="nominal plant")
-    ax.set_ylabel("steady-state error [µm]")
-    ax.set_title(f"plant parameters ±10 %, controller nominal, {sweep['scenario']['duration']:g} s (cf. Fig. 14)",
-                 fontsize=10)
-    ax.tick_params(axis="x", rotation=60)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path, overwrite=True, dpi=110)
-
-
 # --- the report -----------------------------------------------------------------------------
 
 
@@ -940,7 +906,9 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     plot_runs(os.path.join(out_dir, FIGURES["fig11"]), cq_runs, "C_Q and δ at 1.95 cm (cf. Fig. 11)")
     step("tuning C_Q, δ")
     tuning = _tuning(model, s, say)
-    _tuning_figure(os.path.join(out_dir, FIGURES["fig12"]), tuning)
+    plot_tuning_history(os.path.join(out_dir, FIGURES["fig12"]),
+                        {m: tuning[m]["history"] for m in ("gradient", "nelder-mead")}, ["C_Q", "delta"],
+                        {"C_Q": PAPER_CQ, "delta": PAPER_DELTA}, overwrite=True)
     step("tuning within the rig's limits")
     deploy = _deployable(model, s, seed, say)
     step("PID vs IDA-PBC on the rig")
@@ -951,7 +919,8 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     plot_runs(os.path.join(out_dir, FIGURES["fig13"]), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
     step("robustness sweep (Fig. 14)")
     sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
-    _sweep_figure(os.path.join(out_dir, FIGURES["fig14"]), sweep)
+    plot_sweep(os.path.join(out_dir, FIGURES["fig14"]), sweep["labels"], sweep["steady_state_error_m"],
+               sweep["nominal"]["steady_state_error_m"], 0.1, duration=sweep["scenario"]["duration"], overwrite=True)
     step("observer loop on a second tube (Fig. 17), linear and nonlinear")
     obs, (obs_curves, nl_curves) = _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(os.path.join(out_dir, FIGURES["fig17"]), obs_curves,

@@ -88,7 +88,7 @@ def _sweep(args, paths, lead) -> int:
               "nominal": {k: v.tolist() for k, v in out["nominal"].items()}}
     if lead:
         plot_sweep(paths[1], out["labels"], m["steady_state_error_m"], float(out["nominal"]["steady_state_error_m"]),
-                   args.spread, overwrite=args.force)
+                   args.spread, duration=args.duration, overwrite=args.force)
     if args.samples:
         _progress(f"Monte Carlo: {args.samples} joint perturbations (seed {args.seed})")
         t1 = time.perf_counter()

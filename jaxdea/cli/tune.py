@@ -213,7 +213,8 @@ def _tune_paper(args, sc, js, png) -> int:
         print(f"paper: C_Q = {PAPER_CQ:.5g} F, delta = {PAPER_DELTA:.5g} Ohm")
     paper = {"C_Q": PAPER_CQ, "delta": PAPER_DELTA} if args.controller == "idapbc" else None
     with all_or_nothing([js, png]):
-        plot_tuning_history(png, results, list(start), paper, overwrite=args.force)
+        plot_tuning_history(png, {m: r.history for m, r in results.items()}, list(start), paper,
+                            overwrite=args.force)
         _write_json(js, {"scenario": sc.__dict__, "controller": args.controller, "start": start,
                          "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA},
                          "results": {m: {**r.values, "values": r.values, "cost": r.cost,
