@@ -129,11 +129,16 @@ def prestretch_pressure(tube: Tube, radius):
     return jax.grad(tube.elastic_energy)(r) / tube.surface(r)
 
 
+def _excess_force(tube: Tube, r, P):
+    """The elastic force beyond what the pressure balances, at displacement `r` [N]."""
+    return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
+
+
 def static_voltage(tube: Tube, pressure, radius):
     """The constant voltage [V] that holds radius $R$ [m] at pressure $P$ [Pa]
     (NaN where no voltage can: below the pressure-only equilibrium)."""
     r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
-    excess = jax.grad(tube.elastic_energy)(r) - tube.surface(r) * pressure
+    excess = _excess_force(tube, r, pressure)
     v2 = 2 * excess / jax.grad(tube.capacitance)(r)
     Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
     return jnp.where(v2 >= 0, jnp.sqrt(jnp.where(v2 >= 0, v2, 0.0)), jnp.nan) * (Rs + Rp) / Rp
@@ -142,10 +147,6 @@ def static_voltage(tube: Tube, pressure, radius):
 class StaticCurve(NamedTuple):
     radius: jax.Array  # [m]
     voltage: jax.Array  # [V]
-
-
-def _excess_force(tube: Tube, r, P):
-    return jax.grad(tube.elastic_energy)(r) - tube.surface(r) * P
 
 
 def target_charge(tube: Tube, radius, pressure, *, check: bool = True, clamp: bool = False):
