@@ -60,6 +60,7 @@ nav:
       - Control: control.md
       - Tuning and robustness: tuning-robustness.md
       - Beyond the paper: beyond-the-paper.md
+      - Experiment design: experiment-design.md
       - Numerics: numerics.md
   - Notebooks:
       - Identification: notebooks/identification.ipynb
@@ -76,6 +77,7 @@ nav:
       - Identification: api/identification.md
       - Control and observers: api/control.md
       - Tuning and robustness: api/tuning.md
+      - Experiment design: api/design.md
       - Heartbeat: api/heart.md
       - Workflow, runtime and errors: api/runtime.md
   - Changelog: changelog.md

@@ -41,6 +41,19 @@ from ._deploy import PlantSet as PlantSet
 from ._deploy import evaluate_gains as evaluate_gains
 from ._deploy import tune_deployable as tune_deployable
 from ._deploy import tuning_problem as tuning_problem
+from ._design import DesignedExperiment as DesignedExperiment  # noqa: E402
+from ._design import DesignLimits as DesignLimits
+from ._design import DesignResult as DesignResult
+from ._design import Information as Information
+from ._design import Sensors as Sensors
+from ._design import design_campaign as design_campaign
+from ._design import design_layout as design_layout
+from ._design import fisher_information as fisher_information
+from ._design import limit_point as limit_point
+from ._design import paper_campaign as paper_campaign
+from ._design import read_campaign as read_campaign
+from ._design import run_design_on_rig as run_design_on_rig
+from ._design import write_campaign as write_campaign
 from ._errors import ControlError as ControlError  # noqa: E402
 from ._errors import FitError as FitError
 from ._errors import HeartError as HeartError
@@ -68,6 +81,7 @@ from ._inputs import AbstractInput as AbstractInput  # noqa: E402
 from ._inputs import Constant as Constant
 from ._inputs import PiecewiseLinear as PiecewiseLinear
 from ._inputs import Ramp as Ramp
+from ._inputs import SmoothKnots as SmoothKnots
 from ._inputs import Sum as Sum
 from ._inputs import ZeroOrderHold as ZeroOrderHold
 from ._inputs import rate_limited_step as rate_limited_step
@@ -202,6 +216,20 @@ __all__ = [
     "XLA_OPTION",
     "yeoh_to_abc",
     "ZeroOrderHold",
+    "DesignedExperiment",
+    "DesignLimits",
+    "DesignResult",
+    "Information",
+    "Sensors",
+    "SmoothKnots",
+    "design_campaign",
+    "design_layout",
+    "fisher_information",
+    "limit_point",
+    "paper_campaign",
+    "read_campaign",
+    "run_design_on_rig",
+    "write_campaign",
 ]
 
 try:

@@ -121,6 +121,12 @@ def run_condition(rig: VirtualRig, cond: Condition, key, *, tube_name: str = "vi
         pressure = Constant(P)
         controller = OpenLoop(rate_limited_step(cond.voltage_V, cond.t_on_s, cond.rise_s))
     run = rig.run(n, controller, pressure, blocked=cond.blocked, key=key)
+    return record_of_run(rig, cond, run, tube_name=tube_name, seed=seed)
+
+
+def record_of_run(rig: VirtualRig, cond: Condition, run: RigRun, *, tube_name: str = "virtual",
+                  seed: int | None = None) -> CampaignRecord:
+    """A rig's run of `cond` as a record (SPEC §7), with its summary for the manifest."""
     run = jax.tree_util.tree_map(np.asarray, run)
     summary = summarise(rig, run)
     if summary["non_finite"]:

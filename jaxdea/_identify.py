@@ -363,8 +363,16 @@ def substeps_for(ts, max_step: float = 1e-3) -> int:
 
 def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4", freeze_jacobian: bool = False,
            pressure_offset=0.0, pressure_slope=0.0):
-    """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval:
-    (radius, current) at the record's sample times. `freeze_jacobian`: the cheap
+    """Simulate `exp` on `tube` (see `replay_states`): (radius, current) at the record's
+    sample times."""
+    xs = replay_states(tube, exp, substeps, method, freeze_jacobian, pressure_offset, pressure_slope)
+    return jax.vmap(tube.radius)(xs), jax.vmap(tube.current)(xs, exp.voltage)
+
+
+def replay_states(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4",
+                  freeze_jacobian: bool = False, pressure_offset=0.0, pressure_slope=0.0):
+    """Simulate `exp` on `tube` with `substeps` RODAS4 steps per sample interval: the
+    states at the record's sample times. `freeze_jacobian`: the cheap
     forward-mode tangent of `rosenbrock_step` (the same values). `pressure_offset` [Pa]:
     added to a closed syringe's gas law (the level the fits estimate per record);
     `pressure_slope`: the law's slope b scaled by 1 + this, about the record's mean swept
@@ -408,8 +416,7 @@ def replay(tube: Tube, exp: Experiment, substeps: int = 1, method: str = "rodas4
         return z1, z1
 
     _, zs = jax.lax.scan(step, x0 / s, jnp.arange(n - 1))
-    xs = jnp.concatenate([x0[None, :], zs * s[None, :]])
-    return jax.vmap(tube.radius)(xs), jax.vmap(tube.current)(xs, exp.voltage)
+    return jnp.concatenate([x0[None, :], zs * s[None, :]])
 
 
 # --- parameter vectors ------------------------------------------------------------

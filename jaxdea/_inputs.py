@@ -128,6 +128,26 @@ class PiecewiseLinear(AbstractInput):
         return self.times
 
 
+class SmoothKnots(PiecewiseLinear):
+    """Through knots `(times, values)` with a smoothstep $3w^2 - 2w^3$ from each knot to
+    the next ($w$ the fraction of the interval), held constant outside: continuously
+    differentiable, and between two knots it stays between their values, so bounds on
+    the knots bound the signal. A designed experiment's pressure and voltage."""
+
+    def __call__(self, t):
+        k = self.times.shape[0]
+        if k == 1:
+            return self.values[0] + 0.0 * t
+        i = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, k - 2)
+        t0, t1 = self.times[i], self.times[i + 1]
+        w = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+        v0, v1 = self.values[i], self.values[i + 1]
+        return v0 + (v1 - v0) * w * w * (3.0 - 2.0 * w)
+
+    def breakpoints(self):
+        return jnp.zeros((0,))  # no kinks
+
+
 class ZeroOrderHold(AbstractInput):
     """Samples `(times, values)` held constant from each sample time to the next: the
     voltage of a sampled rig (the record metadata `voltage_hold: zoh`)."""

@@ -184,3 +184,49 @@ def plot_monte_carlo(path: str, metrics: dict, spread: float, *, overwrite: bool
     fig.suptitle(f"Monte Carlo, {n} plants within ±{spread * 100:g} %")
     fig.tight_layout()
     save_figure(fig, path, overwrite=overwrite)
+
+
+def plot_design(path: str, inputs: list, errors: dict, targets: list, threshold: float, *,
+                overwrite: bool = False) -> None:
+    """A designed campaign: its pressure and voltage against time, experiment after
+    experiment (`inputs`: name, t, P [Pa], u [V], blocked), and the predicted relative
+    standard error of every parameter for each campaign of `errors` ({name: {param:
+    error}}), the targets marked and the threshold drawn."""
+    import numpy as np
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig = plt.figure(figsize=(13, 5.2))
+    ax_p = fig.add_subplot(2, 2, 1)
+    ax_u = fig.add_subplot(2, 2, 3, sharex=ax_p)
+    ax_e = fig.add_subplot(1, 2, 2)
+    t0 = 0.0
+    for name, t, P, u, blocked in inputs:
+        label = name + (" (syringe blocked)" if blocked else "")
+        ax_p.plot(t0 + t, np.asarray(P) / MMHG, label=label)
+        ax_u.plot(t0 + t, np.asarray(u) / 1e3, label=label)
+        for a in (ax_p, ax_u):
+            a.axvline(t0, color="0.7", lw=0.8)
+        t0 += float(t[-1])
+    ax_p.set_ylabel("pressure P [mmHg]\n(blocked: the pre-load)")
+    ax_u.set_ylabel("voltage u [kV]")
+    ax_u.set_xlabel("time along the campaign [s]")
+    ax_p.legend(fontsize=7, loc="best")
+    ax_p.set_title("designed inputs", fontsize=10)
+    names = list(next(iter(errors.values())))
+    x = np.arange(len(names))
+    width = 0.8 / len(errors)
+    for j, (campaign, err) in enumerate(errors.items()):
+        vals = np.array([err[n] for n in names]) * 100
+        ax_e.bar(x + (j - (len(errors) - 1) / 2) * width, np.clip(vals, 1e-6, 1e6), width, label=campaign)
+    ax_e.axhline(threshold * 100, color="k", ls="--", lw=1, label=f"{threshold:.0%}")
+    ax_e.set_yscale("log")
+    ax_e.set_xticks(x)
+    ax_e.set_xticklabels([f"[{n}]" if n in targets else n for n in names], rotation=60, fontsize=8)
+    ax_e.set_ylabel("predicted relative standard error [%]")
+    ax_e.set_title("every fitted parameter ([targets])", fontsize=10)
+    ax_e.legend(fontsize=7)
+    for a in (ax_p, ax_u, ax_e):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite, dpi=110)

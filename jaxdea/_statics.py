@@ -61,9 +61,16 @@ def _first_root(f, lo, hi, what: str, check: bool = True):
 
     init = jax.lax.stop_gradient((a, b, fa, 0.5 * (a + b)))
     _, _, _, x = jax.lax.fori_loop(0, _NEWTON, lambda _, s: jax.lax.stop_gradient(body(s)), init)
-    # one implicit-function step carries the derivative: dr/dθ = -(∂f/∂θ)/(∂f/∂r)
-    dfdr = jax.lax.stop_gradient(jax.grad(f)(x))
-    root = x - (f(x) - jax.lax.stop_gradient(f(x))) / dfdr
+    # two Newton steps from the root carry the derivatives, and their value (the root's, to
+    # rounding) is dropped: the first gives the implicit function's dr/dθ = -(∂f/∂θ)/(∂f/∂r),
+    # the second its second derivatives too (the Newton map is stationary at the root), which
+    # derivatives of sensitivities (the experiment design's) need
+    def newton(y):
+        fy, dfy = jax.value_and_grad(f)(y)
+        return y - fy / dfy
+
+    y = newton(newton(x))
+    root = x + (y - jax.lax.stop_gradient(y))
     root = jnp.where(found, root, jnp.nan)
     if not check:
         return root

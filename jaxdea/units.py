@@ -59,6 +59,11 @@ _UNITS: dict[str, tuple[str, float]] = {
     "Ω": ("resistance", 1.0),
     "kΩ": ("resistance", 1e3),
     "MΩ": ("resistance", 1e6),
+    # force
+    "N": ("force", 1.0),
+    "mN": ("force", 1e-3),
+    "uN": ("force", 1e-6),
+    "µN": ("force", 1e-6),
     # fraction
     "%": ("fraction", 1e-2),
     # volume
@@ -88,6 +93,7 @@ _DISPLAY = {
     "resistance": "kOhm",
     "fraction": "%",
     "volume": "mL",
+    "force": "mN",
     "field": "V/um",
     "slew rate": "kV/s",
 }

@@ -12,7 +12,7 @@ LAYERS = [
     {"constants", "_errors", "_misc", "_plot", "_params", "_model", "_statics", "_inputs", "units"},
     {"_linalg", "_integrate", "_rodas", "_simulate", "_xla", "_cache"},
     {"_rig", "_law", "_control", "_feedforward", "_observe", "_identify", "_heart", "_records", "_matfile"},
-    {"_tuning", "_deploy", "_campaigns"},
+    {"_tuning", "_deploy", "_campaigns", "_design"},
     {"cli", "_reproduce", "__init__", "__main__"},
 ]
 LEAVES = {"_misc", "_plot", "constants", "_errors"}

@@ -10,7 +10,7 @@ import time
 
 from .._cache import enable_compilation_cache
 from .._errors import JaxdeaError
-from . import control, heartbeat, identify, reproduce, rig, simulate, statics, sweep, tune
+from . import control, design, heartbeat, identify, reproduce, rig, simulate, statics, sweep, tune
 from ._args import _STARTED
 
 EPILOG_MAIN = """\
@@ -22,6 +22,7 @@ examples:
   jaxdea rig all --out rig-data --seed 0
   jaxdea control --controller idapbc --target 1.95cm --prestretch 1.85cm --rise 0.3s --out run.csv
   jaxdea heartbeat --rate 75bpm --voltage 4.5kV --lead 30ms --optimize --out heart
+  jaxdea design --params K1,C3 --budget 140s --out D
 
 Run 'jaxdea COMMAND --help' for the options of one command.
 Compiled programs are kept in ~/.cache/jaxdea/jax, so a repeated command starts at once
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"jaxdea {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for command in (reproduce, simulate, statics, rig, control, heartbeat, identify, tune, sweep):
+    for command in (reproduce, simulate, statics, rig, control, heartbeat, identify, tune, sweep, design):
         command.register(sub)
     for choice in sub._choices_actions:  # every command's --help opens with what it does
         sp = sub.choices[choice.dest]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from .._errors import JaxdeaError
 from ._args import _percent, _progress, add_output, add_seed
 
 
@@ -15,15 +16,18 @@ def register(sub) -> None:
         description="Run the campaigns of the paper on the virtual rig (1 kHz, zero-order hold, amplifier, "
         "sensor noise, blocked syringe, breakdown guard): theta1 = slow pressure ramp at u = 0; theta2 = "
         "blocked syringe at the 1.85 cm pre-stretch with 4 kV and 5 kV steps of 20 ms rise; validation = "
-        "the Table 2 conditions. Writes one record and one PNG per experiment and manifest.json (true "
-        "parameters, seeds, conditions, C and R_s ranges).",
+        "the Table 2 conditions; design FILE = a campaign file of 'jaxdea design'. Writes one record and one PNG "
+        "per experiment and manifest.json (true parameters, seeds, conditions, C and R_s ranges).",
         epilog="examples:\n  jaxdea rig all --out rig-data --seed 0\n"
         "  jaxdea rig theta2 --out tube-b --spread 10% --seed 3\n"
-        "  jaxdea rig validation --out mine --tube tube.json --no-noise",
+        "  jaxdea rig validation --out mine --tube tube.json --no-noise\n"
+        "  jaxdea rig design D/campaign.json --out designed --seed 1",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("campaign", choices=["theta1", "theta2", "validation", "all"],
-                   help="theta1: the slow pressure ramp; theta2: the voltage steps; validation: Table 2's runs; all")
+    p.add_argument("campaign", choices=["theta1", "theta2", "validation", "all", "design"],
+                   help="theta1: the slow pressure ramp; theta2: the voltage steps; validation: Table 2's runs; all; "
+                        "design: the campaign file FILE")
+    p.add_argument("file", nargs="?", metavar="FILE", help="with 'design': the campaign file (jaxdea design)")
     add_output(p, "DIR", "folder for the records (created if missing)")
     add_seed(p, "the sensor noise (and of --spread)")
     p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
@@ -40,6 +44,7 @@ def run(args) -> int:
 
     from .._campaigns import (
         CAMPAIGNS,
+        Condition,
         check_outputs,
         conditions,
         perturbed_tube,
@@ -50,9 +55,20 @@ def run(args) -> int:
     from .._params import TubeParams, load_params
     from .._rig import VirtualRig
 
+    designed = None
+    if args.campaign == "design":
+        from .._design import read_campaign
+
+        if not args.file:
+            raise JaxdeaError("'jaxdea rig design' needs the campaign file: jaxdea rig design D/campaign.json --out DIR")
+        designed = read_campaign(args.file)
+        conds = [Condition(e.name, e.campaign, 0.0, 0.0, e.duration, e.blocked, e.sample_rate) for e in designed]
+    elif args.file:
+        raise JaxdeaError(f"a campaign file ({args.file}) goes with 'jaxdea rig design', not with {args.campaign}")
     campaigns = CAMPAIGNS if args.campaign == "all" else (args.campaign,)
-    check_outputs(args.out, [c for name in campaigns for c in conditions(name, quick=args.quick)],
-                  overwrite=args.force)
+    if designed is None:
+        conds = [c for name in campaigns for c in conditions(name, quick=args.quick)]
+    check_outputs(args.out, conds, overwrite=args.force)
     base = Tube(load_params(args.tube) if args.tube else TubeParams())
     source = args.tube or "Table 1"
     if args.spread > 0:
@@ -63,14 +79,19 @@ def run(args) -> int:
         rig = rig.noiseless()
     _progress(f"rig campaigns {', '.join(campaigns)} on the tube of {source}; seed {args.seed}")
     t0 = time.perf_counter()
-    results = run_campaigns(rig, campaigns, args.seed, quick=args.quick, tube_name=source, progress=_progress)
+    if designed is None:
+        results = run_campaigns(rig, campaigns, args.seed, quick=args.quick, tube_name=source, progress=_progress)
+    else:
+        from .._design import run_design_on_rig
+
+        results = run_design_on_rig(rig, designed, args.seed, tube_name=source, progress=_progress)
     manifest = write_campaigns(args.out, results, rig, seed=args.seed, tube_source=source, spread=args.spread,
                                overwrite=args.force)
     for r in results:
         s = r.summary
         line = (f"{r.condition.name}: R {s['radius_cm'][0]:.4f}-{s['radius_cm'][1]:.4f} cm, "
                 f"P {s['pressure_mmHg'][0]:.2f}-{s['pressure_mmHg'][1]:.2f} mmHg")
-        if r.condition.campaign != "theta1":
+        if not r.condition.campaign.startswith("theta1"):
             line += f", C {s['C_nF'][0]:.2f}-{s['C_nF'][1]:.2f} nF, R_s {s['Rs_kOhm'][0]:.1f}-{s['Rs_kOhm'][1]:.1f} kOhm"
         if s["breakdown_trips"]:
             line += f", BREAKDOWN GUARD at {s['breakdown_time_s']:.4g} s"

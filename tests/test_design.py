@@ -1,0 +1,201 @@
+"""Experiment design: the Fisher information of a campaign, its gradient in the campaign's
+knots, the design within the rig's limits, and the campaign file on the rig and the CLI.
+
+The programs compile once per module: the paper's campaigns (a prescribed and a blocked
+syringe), the design's value and gradient, shared by the tests and the CLI run."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdea import Tube, VirtualRig, cli
+from jaxdea._design import (
+    DesignedExperiment,
+    DesignLimits,
+    Sensors,
+    _Design,
+    _fixed_rows,
+    _problem,
+    _pull_in_table,
+    _unconstrained,
+    _value_and_grad,
+    design_campaign,
+    design_layout,
+    fisher_information,
+    limit_point,
+    paper_campaign,
+    read_campaign,
+    run_design_on_rig,
+    write_campaign,
+)
+from jaxdea._identify import STAGE_PARAMS
+from jaxdea._inputs import SmoothKnots
+from jaxdea.constants import MMHG
+
+
+@pytest.fixture(scope="module")
+def tube():
+    return Tube()
+
+
+@pytest.fixture(scope="module")
+def paper(tube):
+    return fisher_information(tube, paper_campaign(tube))
+
+
+def test_smooth_knots_pass_through_the_knots_and_stay_between_them():
+    t = jnp.array([0.0, 1.0, 3.0, 4.0])
+    v = jnp.array([0.0, 2.0, -1.0, -1.0])
+    s = SmoothKnots(t, v)
+    assert np.allclose(jax.vmap(s)(t), v)
+    ds = jax.vmap(jax.grad(s))
+    assert np.allclose(ds(t[1:3]), 0.0)  # C1, flat at the inner knots
+    ts = jnp.linspace(-1.0, 5.0, 601)
+    vals = jax.vmap(s)(ts)
+    assert float(vals.min()) >= -1.0 - 1e-12 and float(vals.max()) <= 2.0 + 1e-12
+    assert float(s(-1.0)) == 0.0 and float(s(5.0)) == -1.0
+    left, right = float(ds(jnp.array([1.0 - 1e-7]))[0]), float(ds(jnp.array([1.0 + 1e-7]))[0])
+    assert abs(left) < 1e-5 and abs(right) < 1e-5
+
+
+def test_the_paper_campaigns_leave_K1_and_C3_undetermined(paper):
+    """What the identification reports on the paper's campaigns: K1 ~100 %, C3 ~15 %, while
+    C1, eps_r and rho_s are pinned to a fraction of a per cent."""
+    se = paper.relative_std()
+    assert se["K1"] > 0.5 and 0.1 < se["C3"] < 0.5
+    assert se["C1"] < 1e-3 and se["eps_r"] < 1e-3 and se["rho_s"] < 1e-3
+    # the ramp carries the elastic information: without it C3 is far worse
+    assert paper.relative_std("theta1-ramp")["C3"] > 3 * se["C3"]
+    # the matrix is symmetric positive definite, the nuisances included
+    F = paper.matrix()
+    assert np.allclose(F, F.T, rtol=1e-12, atol=0)
+    assert np.linalg.eigvalsh(F / np.sqrt(np.outer(np.diag(F), np.diag(F))))[0] > 0
+
+
+def test_an_axial_force_sensor_determines_K1(tube, paper):
+    with_force = fisher_information(tube, paper_campaign(tube), sensors=Sensors(axial_force=1e-3))
+    se, se0 = with_force.relative_std(), paper.relative_std()
+    assert se["K1"] < 1e-3 < se0["K1"]
+    assert all(se[k] <= se0[k] * (1 + 1e-9) for k in se)  # more data never loses information
+
+
+def test_the_information_is_that_of_the_replayed_radius(tube):
+    """One prescribed experiment, radius only: F equals JᵀJ of the replayed radius by
+    central differences in the fit coordinates, at the row weights the rig's rate gives."""
+    from jaxdea._design import _inputs, _rows
+
+    exp = DesignedExperiment("ramp", "theta1", 30.0, jnp.array([0.0, 30.0]), jnp.array([0.0, 120.0 * MMHG]),
+                             jnp.array([0.0]), jnp.array([0.0]), smooth=False, grid_points=61)
+    prob = _problem(tube, ("K1", "Ca", "Cb", "Cg"), None, None, 2)
+    theta0 = prob.layout.to_theta(tube.params)
+    inp = _inputs(exp)
+    info = fisher_information(tube, [exp], params=("K1", "Ca", "Cb", "Cg"))
+    h = 1e-5
+    rows = jax.jit(lambda th: _rows(th, jnp.zeros(2), inp, prob))
+    J = np.stack([(np.asarray(rows(theta0.at[j].add(h))) - np.asarray(rows(theta0.at[j].add(-h)))) / (2 * h)
+                  for j in range(4)], axis=1)
+    F_fd = J.T @ J
+    F = info.matrix()[:4, :4]
+    assert np.allclose(F, F_fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(F)))
+
+
+@pytest.fixture(scope="module")
+def problem(tube, paper):
+    """The default design problem (the CLI's): the two steps fixed, two experiments free."""
+    layout = design_layout(140.0, tube)
+    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 1)
+    phys = paper.physical
+    fixed = _fixed_rows(fisher_information(tube, layout), (0, 1))
+    _, P_lim = limit_point(tube)
+    P_max = 0.95 * P_lim
+    pP, pu = _pull_in_table(tube, P_max)
+    import dataclasses
+
+    coarse = tuple(dataclasses.replace(e, grid_points=121) for e in layout[:2])
+    d = _Design(prob, fixed, jnp.asarray(paper.to_physical), jnp.asarray([phys.index("K1"), phys.index("C3")]),
+                coarse, (0, 1), "A", jnp.asarray(P_max), jnp.asarray(1e4), pP, pu, DesignLimits())
+    return layout, d, _unconstrained(coarse, P_max, 1e4)
+
+
+def test_the_limit_point_and_the_pull_in_table(tube):
+    R, P = limit_point(tube)
+    from jaxdea._statics import prestretch_pressure
+
+    for dR in (-1e-4, 1e-4):
+        assert float(prestretch_pressure(tube, R + dR)) < P
+    assert 130 * MMHG < P < 150 * MMHG
+    Ps, us = _pull_in_table(tube, 0.95 * P, n=5)
+    assert np.all(np.diff(np.asarray(us)) < 0)  # pressure lowers the pull-in voltage
+
+
+def test_the_design_gradient_matches_central_differences(problem):
+    _, d, z0 = problem
+    rng = np.random.default_rng(0)
+    z = z0 + 0.1 * jnp.asarray(rng.standard_normal(z0.shape))
+    value, g, (crit, peaks) = _value_and_grad(z, d)
+    assert np.isfinite(float(value)) and np.all(np.asarray(peaks) < 1)
+    for j in (0, 5, 9, 15):
+        h = 1e-4
+        fd = (float(_value_and_grad(z.at[j].add(h), d)[0]) - float(_value_and_grad(z.at[j].add(-h), d)[0])) / (2 * h)
+        assert abs(float(g[j]) - fd) <= 1e-5 * max(abs(fd), 0.1 * float(jnp.max(jnp.abs(g)))), (j, float(g[j]), fd)
+
+
+def test_a_design_lowers_the_targets_errors_within_the_limits(tube, paper):
+    layout = design_layout(140.0, tube)
+    res = design_campaign(tube, layout, ["K1", "C3"], steps=6, starts=1)
+    trace = res.history[0]
+    assert trace[-1] < trace[0]
+    assert all(0 <= p < 1 for p in res.peaks)
+    se, se0 = res.information.relative_std(), paper.relative_std()
+    assert se["K1"] < se0["K1"] and se["C3"] < se0["C3"]
+    _, P_lim = limit_point(tube)
+    for e in res.campaign:
+        assert float(jnp.max(e.pressure)) <= 0.95 * P_lim and float(jnp.max(e.voltage)) <= 1e4
+    with pytest.raises(Exception, match="targets"):
+        design_campaign(tube, layout, ["K9"], steps=1, starts=1)
+
+
+def test_a_campaign_file_runs_on_the_rig(tmp_path, tube):
+    exp = DesignedExperiment("short", "theta2-design", 2.0, jnp.array([0.0, 1.0, 2.0]),
+                             jnp.array([80.0, 90.0, 85.0]) * MMHG, jnp.array([0.0, 1.0, 2.0]),
+                             jnp.array([0.0, 2e3, 1e3]), free=("pressure", "voltage"))
+    path = tmp_path / "campaign.json"
+    write_campaign(str(path), [exp])
+    back = read_campaign(str(path))
+    assert back[0].name == "short" and np.allclose(back[0].voltage, exp.voltage)
+    with pytest.raises(Exception, match="overwrite"):
+        write_campaign(str(path), [exp])
+    rec = run_design_on_rig(VirtualRig(tube=tube), back, seed=1)[0]
+    assert rec.record.metadata["campaign"] == "theta2-design"
+    assert rec.record.time.size == 2001
+    u = np.asarray(rec.record.voltage)
+    assert abs(u[1000] - 2e3) < 5.0 and abs(u[-1] - 1e3) < 5.0  # the knots, through the amplifier
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"experiments": [{"name": "x"}]}))
+    with pytest.raises(Exception, match="malformed"):
+        read_campaign(str(bad))
+    out = tmp_path / "records"
+    assert cli.main(["rig", "design", str(path), "--out", str(out), "--seed", "2"]) == 0
+    assert (out / "short.csv").exists() and (out / "manifest.json").exists()
+    assert cli.main(["rig", "design", str(path), "--out", str(out)]) == 2  # refuses to overwrite
+    assert cli.main(["rig", "design", "--out", str(tmp_path / "x")]) == 2  # no file
+
+
+def test_design_cli_writes_the_campaign_errors_and_figure(tmp_path, capsys):
+    out = tmp_path / "D"
+    rc = cli.main(["design", "--params", "K1,C3", "--budget", "140s", "--starts", "1", "--steps", "3",
+                   "--out", str(out)])
+    assert rc == 0
+    res = json.loads((out / "design.json").read_text())
+    for k in ("relative_std_error", "paper_relative_std_error", "with_axial_force_sensor",
+              "information_per_experiment", "constraint_peaks", "undetermined_by_design"):
+        assert k in res, k
+    assert res["with_axial_force_sensor"]["relative_std_error"]["K1"] < res["relative_std_error"]["K1"]
+    assert (out / "design.png").stat().st_size > 0
+    camp = read_campaign(str(out / "campaign.json"))
+    assert abs(sum(e.duration for e in camp) - 140.0) < 1e-9
+    assert "K1:" in capsys.readouterr().out
+    assert cli.main(["design", "--starts", "1", "--steps", "1", "--out", str(out)]) == 2  # refuses to overwrite
