@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 
@@ -169,6 +170,8 @@ def write_campaign(path: str, campaign: Sequence[DesignedExperiment], extra: dic
 
 def read_campaign(path: str) -> tuple[DesignedExperiment, ...]:
     """A campaign file written by `write_campaign` (`jaxdea design`)."""
+    if not os.path.isfile(path):
+        raise JaxdeaError(f"{path}: no such campaign file (`jaxdea design --out DIR` writes DIR/campaign.json)")
     try:
         with open(path) as f:
             doc = json.load(f)

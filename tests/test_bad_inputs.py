@@ -307,6 +307,24 @@ CLI_CASES = [
     (["reproduce", "--quick", "--out", "nodir/run"], "does not exist"),
     (["reproduce", "--quick", "--out", "run-done"], "report.md"),
     (["reproduce", "--seed", "x", "--out", "run"], "'x' is not an integer"),
+    # design, and the rig's designed campaigns
+    (["design", "--budget", "30s", "--out", "D"], "give at least 40 s"),
+    (["design", "--budget", "0s", "--out", "D"], "'0s' must be > 0"),
+    (["design", "--params", "K9", "--out", "D"], "'K9'"),
+    (["design", "--criterion", "Z", "--out", "D"], "invalid choice"),
+    (["design", "--starts", "0", "--out", "D"], "'0' must be >= 1"),
+    (["design", "--steps", "x", "--out", "D"], "'x' is not an integer"),
+    (["design", "--max-field", "100V/um", "--out", "D"], "must be in (0, 80] V/um"),
+    (["design", "--threshold", "200%", "--out", "D"], "'200%' must lie in [0%, 100%)"),
+    (["design", "--axial-noise", "1kV", "--out", "D"], "'1kV'"),
+    (["design", "--tube", "missing.json", "--out", "D"], "missing.json"),
+    (["design", "--seed=-1", "--out", "D"], "'-1' must be >= 0"),
+    (["design", "--out", "nodir/D"], "does not exist"),
+    (["design", "--out", "afile"], "is a file"),
+    (["rig", "design", "--out", "rig"], "needs the campaign file"),
+    (["rig", "theta1", "good.csv", "--out", "rig"], "goes with 'jaxdea rig design'"),
+    (["rig", "design", "missing.json", "--out", "rig"], "missing.json"),
+    (["rig", "design", "list.json", "--out", "rig"], "not a campaign file"),
 ]
 
 

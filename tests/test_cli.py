@@ -26,7 +26,7 @@ def test_every_command_says_what_it_does_with_an_example_and_every_option_has_he
     from jaxdea.cli import build_parser
 
     commands = build_parser()._subparsers._group_actions[0].choices
-    assert len(commands) == 9
+    assert len(commands) == 10
     for name, parser in commands.items():
         assert parser.description and "example" in parser.epilog, name
         assert not [a.option_strings or a.dest for a in parser._actions if not a.help], name
