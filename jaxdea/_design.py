@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._campaigns import PRESTRETCH_RADIUS
 from ._errors import JaxdeaError, ParameterError
 from ._identify import STAGE_PARAMS, Experiment, Layout, replay_states
 from ._inputs import AbstractInput, PiecewiseLinear, SmoothKnots
@@ -58,7 +59,6 @@ from ._rig import VirtualRig
 from ._statics import _first_root, pull_in
 from .constants import BREAKDOWN_FIELD, MMHG, P_ATM
 
-PRESTRETCH_RADIUS = 0.0185  # m, the paper's pre-stretch R = 1.85 cm
 # the physical parameters the standard errors are given for, in this order
 PHYSICAL = ("K1", "C1", "C2", "C3", "eta0", "k", "eta", "eps_r", "rho_s", "rho_p")
 CRITERIA = ("A", "D", "E")
@@ -135,9 +135,6 @@ class DesignedExperiment(eqx.Module):
             "pressure_knots": {"t_s": np.asarray(self.pressure_times).tolist(), "P_Pa": np.asarray(self.pressure).tolist()},
             "voltage_knots": {"t_s": np.asarray(self.voltage_times).tolist(), "u_V": np.asarray(self.voltage).tolist()},
         }
-
-
-Campaign = tuple  # of DesignedExperiment
 
 
 def experiment_from_dict(d: dict) -> DesignedExperiment:
@@ -511,13 +508,17 @@ def _problem(tube, params, sensors, rig, substeps) -> _Problem:
     return _Problem(tube, Layout(tuple(params), tube.n_branches), sensors, rig, substeps)
 
 
+def _to_physical(prob: _Problem, phys: Sequence[str]) -> np.ndarray:
+    """The Jacobian of the logs of the physical parameters `phys` in the fit coordinates."""
+    layout, params = prob.layout, prob.tube.params
+    theta0 = layout.to_theta(params)
+    return np.asarray(jax.jacfwd(lambda th: _physical_logs(layout.from_theta(th, params), phys))(theta0))
+
+
 def _information(prob: _Problem, factors: dict) -> Information:
-    layout, tube = prob.layout, prob.tube
-    phys = _physical_labels(tube.params, layout.names)
-    theta0 = layout.to_theta(tube.params)
-    D = np.asarray(jax.jacfwd(lambda th: _physical_logs(layout.from_theta(th, tube.params), phys))(theta0))
-    labels = layout.labels + [f"{kind} {nm}" for nm in factors for kind in ("P-level", "slope")]
-    return Information(factors, labels, layout.size(), phys, D)
+    phys = _physical_labels(prob.tube.params, prob.layout.names)
+    labels = prob.layout.labels + [f"{kind} {nm}" for nm in factors for kind in ("P-level", "slope")]
+    return Information(factors, labels, prob.layout.size(), phys, _to_physical(prob, phys))
 
 
 # --- the design ------------------------------------------------------------------
@@ -589,12 +590,10 @@ class _Design(eqx.Module):
     limits: DesignLimits = eqx.field(static=True)
 
 
-def _fixed_rows(info: Information, free: Sequence[int]):
-    """The stacked factors of the experiments that are not free, reduced by QR to a
-    square factor over the campaign's columns."""
-    names = list(info.factors)
-    rows = [_placed(jnp.asarray(info.factors[nm]), info.n_params, i, len(names))
-            for i, nm in enumerate(names) if i not in free]
+def _fixed_rows(factors: dict, p: int, n_experiments: int):
+    """The factors of the experiments that are not free (`{slot: R}`), stacked in the
+    campaign's columns and reduced by QR to one square factor."""
+    rows = [_placed(jnp.asarray(R), p, i, n_experiments) for i, R in factors.items()]
     return jnp.linalg.qr(jnp.concatenate(rows), mode="r")
 
 
@@ -616,7 +615,7 @@ def _knots(z, d: _Design):
     return out
 
 
-def _unconstrained(campaign_free, d_P_max: float, u_max: float):
+def _unconstrained(campaign_free, P_max: float, u_max: float):
     def logit(x):
         x = np.clip(x, 1e-6, 1 - 1e-6)
         return np.log(x / (1 - x))
@@ -624,7 +623,7 @@ def _unconstrained(campaign_free, d_P_max: float, u_max: float):
     z = []
     for e in campaign_free:
         if "pressure" in e.free:
-            z.append(logit(np.asarray(e.pressure[:1] if e.blocked else e.pressure) / d_P_max))
+            z.append(logit(np.asarray(e.pressure[:1] if e.blocked else e.pressure) / P_max))
         if "voltage" in e.free:
             z.append(logit(np.asarray(e.voltage[1:]) / u_max))
     return jnp.asarray(np.concatenate(z))
@@ -708,9 +707,8 @@ class DesignResult:
             "constraint_peaks": dict(zip(
                 [f"{kind} {e.name}" for e in self.campaign if e.free for kind in ("field", "pull-in")], self.peaks)),
             "information_per_experiment": {
-                nm: {"targets_relative_std_without_it": {t: self.information.relative_std(nm)[t]
-                                                         for t in self.targets}}
-                for nm in self.information.factors},
+                nm: {"targets_relative_std_without_it": {t: without[t] for t in self.targets}}
+                for nm, without in ((nm, self.information.relative_std(nm)) for nm in self.information.factors)},
             "history": self.history,
         }
         if self.reference is not None:
@@ -747,31 +745,32 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
     _, P_lim = limit_point(tube)
     P_max = limits.pressure_fraction * P_lim
     for e in campaign:
-        if float(np.max(np.asarray(e.pressure))) > P_max or float(np.max(np.asarray(e.voltage))) > limits.max_voltage:
-            raise ParameterError(f"experiment {e.name!r} starts outside the boxes: pressure up to "
-                                 f"{float(np.max(np.asarray(e.pressure))) / MMHG:.1f} mmHg (at most {P_max / MMHG:.1f}), "
-                                 f"voltage up to {float(np.max(np.asarray(e.voltage))):.0f} V "
+        P_top, u_top = float(np.max(np.asarray(e.pressure))), float(np.max(np.asarray(e.voltage)))
+        if P_top > P_max or u_top > limits.max_voltage:
+            raise ParameterError(f"experiment {e.name!r} starts outside the boxes: pressure up to {P_top / MMHG:.1f} "
+                                 f"mmHg (at most {P_max / MMHG:.1f}), voltage up to {u_top:.0f} V "
                                  f"(at most {limits.max_voltage:.0f})")
     say(f"limit point {P_lim / MMHG:.1f} mmHg: pressures up to {P_max / MMHG:.1f} mmHg; information of the fixed "
         f"experiments ({', '.join(campaign[i].name for i in range(len(campaign)) if i not in free_idx) or 'none'})")
-    info0 = fisher_information(tube, campaign, params=params, sensors=prob.sensors, rig=prob.rig, substeps=substeps)
-    fixed = _fixed_rows(info0, free_idx)
+    p = prob.layout.size()
+    fixed = _fixed_rows({i: _block_jit(_inputs(e), prob) for i, e in enumerate(campaign) if i not in free_idx}, p,
+                        len(campaign))
     pull_P, pull_u = _pull_in_table(tube, P_max)
     coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
     coarse_prob = _problem(tube, params, prob.sensors, prob.rig, 1)
-    d = _Design(coarse_prob, fixed, jnp.asarray(info0.to_physical), jnp.asarray([phys.index(t) for t in targets]),
+    d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)), jnp.asarray([phys.index(t) for t in targets]),
                 coarse, tuple(free_idx), criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
                 pull_P, pull_u, limits)
     z0 = _unconstrained(coarse, P_max, limits.max_voltage)
     key = jax.random.key(seed)
-    best, best_value, history = z0, np.inf, []
+    best, best_value, best_peaks, history = z0, np.inf, None, []
     for s in range(starts):
         z = z0 if s == 0 else z0 + 0.5 * jax.random.normal(jax.random.fold_in(key, s), z0.shape)
-        value, g, _ = _value_and_grad(z, d)
+        value, g, (_, peaks) = _value_and_grad(z, d)
         tries = 0
         while not np.isfinite(float(value)) and tries < 8:  # pull a perturbed start back towards the feasible one
             z = 0.5 * (z + z0)
-            value, g, _ = _value_and_grad(z, d)
+            value, g, (_, peaks) = _value_and_grad(z, d)
             tries += 1
         lr = learning_rate
         opt = optax.adam(lr)
@@ -780,9 +779,9 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
         for k in range(steps):
             updates, new_state = opt.update(g, state, z)
             z_new = optax.apply_updates(z, updates)
-            v_new, g_new, _ = _value_and_grad(z_new, d)
+            v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
             if np.isfinite(float(v_new)):
-                z, value, g, state = z_new, v_new, g_new, new_state
+                z, value, g, state, peaks = z_new, v_new, g_new, new_state, p_new
             else:  # outside the feasible set or blown up: refuse the step, halve the step size
                 lr *= 0.5
                 opt = optax.adam(lr)
@@ -792,16 +791,15 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
                 say(f"start {s + 1}/{starts}, step {k + 1}/{steps}: objective {float(value):.4f}")
         history.append(trace)
         if float(value) < best_value:
-            best, best_value = z, float(value)
+            best, best_value, best_peaks = z, float(value), peaks
     knots = _knots(best, d)
     out = list(campaign)
     for i, (P, u) in zip(free_idx, knots):
         out[i] = dataclasses.replace(campaign[i], pressure=P, voltage=u)
     out = tuple(out)
-    _, _, (_, peaks) = _value_and_grad(best, d)
     say("information of the designed campaign on the experiments' own grids")
     info = fisher_information(tube, out, params=params, sensors=prob.sensors, rig=prob.rig, substeps=substeps)
-    return DesignResult(out, info, None, list(targets), criterion, history, [float(x) for x in np.asarray(peaks)],
+    return DesignResult(out, info, None, list(targets), criterion, history, [float(x) for x in np.asarray(best_peaks)],
                         time.perf_counter() - t_start)
 
 

@@ -108,7 +108,8 @@ def problem(tube, paper):
     layout = design_layout(140.0, tube)
     prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 1)
     phys = paper.physical
-    fixed = _fixed_rows(fisher_information(tube, layout), (0, 1))
+    info = fisher_information(tube, layout)
+    fixed = _fixed_rows({i: info.factors[e.name] for i, e in enumerate(layout) if i > 1}, info.n_params, len(layout))
     _, P_lim = limit_point(tube)
     P_max = 0.95 * P_lim
     pP, pu = _pull_in_table(tube, P_max)

@@ -60,6 +60,7 @@ def run(args) -> int:
         design_layout,
         fisher_information,
         paper_campaign,
+        total_duration,
         write_campaign,
     )
     from .._model import Tube
@@ -80,14 +81,15 @@ def run(args) -> int:
     res = design_campaign(tube, layout, args.params, criterion=args.criterion, limits=limits, rig=rig,
                           steps=args.steps, starts=args.starts, seed=args.seed, progress=_progress)
     _progress("information of the paper's campaigns, and of the design with an axial-force sensor")
-    paper = fisher_information(tube, paper_campaign(tube), rig=rig)
+    paper_runs = paper_campaign(tube)
+    paper = fisher_information(tube, paper_runs, rig=rig)
     axial = fisher_information(tube, res.campaign, rig=rig, sensors=Sensors.of_rig(rig, args.axial_noise))
     res.reference = paper
     out = res.summary()
     ours, ref, ax = res.information.relative_std(), paper.relative_std(), axial.relative_std()
     out["threshold"] = args.threshold
     out["budget_s"] = args.budget
-    out["paper_total_duration_s"] = float(sum(e.duration for e in paper_campaign(tube)))
+    out["paper_total_duration_s"] = total_duration(paper_runs)
     out["undetermined_by_design"] = [t for t in args.params if not ours[t] < args.threshold]
     out["with_axial_force_sensor"] = {"noise_N": args.axial_noise, "relative_std_error": ax}
     os.makedirs(args.out, exist_ok=True)
