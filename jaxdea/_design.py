@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._campaigns import PRESTRETCH_RADIUS
+from ._campaigns import PRESTRETCH_RADIUS, Condition
 from ._errors import JaxdeaError, ParameterError
 from ._identify import STAGE_PARAMS, Experiment, Layout, replay_states
 from ._inputs import AbstractInput, PiecewiseLinear, SmoothKnots
@@ -121,6 +121,12 @@ class DesignedExperiment(eqx.Module):
 
     def voltage_input(self) -> AbstractInput:
         return self._input(self.voltage_times, self.voltage)
+
+    def condition(self) -> Condition:
+        """The experiment as a rig `Condition` (its manifest entry): the peak pressure and
+        voltage of its knots."""
+        return Condition(self.name, self.campaign, float(np.max(np.asarray(self.pressure))),
+                         float(np.max(np.asarray(self.voltage))), self.duration, self.blocked, self.sample_rate)
 
     @property
     def n_samples(self) -> int:
@@ -812,14 +818,13 @@ def run_design_on_rig(rig: VirtualRig, campaign: Sequence[DesignedExperiment], s
     with the sensor noise of `fold_in(key(seed), i)` (as `run_campaigns`), labelled with
     its `campaign` so that `identify` knows what it is. A run whose breakdown guard
     tripped says so in its summary and metadata, as the paper's campaigns do."""
-    from ._campaigns import Condition, _rig_for, record_of_run
+    from ._campaigns import _rig_for, record_of_run
     from ._rig import OpenLoop
 
     base = jax.random.key(seed)
     out = []
     for i, e in enumerate(campaign):
-        cond = Condition(e.name, e.campaign, float(np.max(np.asarray(e.pressure))),
-                         float(np.max(np.asarray(e.voltage))), e.duration, e.blocked, e.sample_rate)
+        cond = e.condition()
         if progress:
             progress(f"[{i + 1}/{len(campaign)}] {e.name}: {e.duration:g} s at {e.sample_rate:g} Hz")
         r = _rig_for(rig, cond)

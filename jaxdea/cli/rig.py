@@ -44,7 +44,6 @@ def run(args) -> int:
 
     from .._campaigns import (
         CAMPAIGNS,
-        Condition,
         check_outputs,
         conditions,
         perturbed_tube,
@@ -62,7 +61,7 @@ def run(args) -> int:
         if not args.file:
             raise JaxdeaError("'jaxdea rig design' needs the campaign file: jaxdea rig design D/campaign.json --out DIR")
         designed = read_campaign(args.file)
-        conds = [Condition(e.name, e.campaign, 0.0, 0.0, e.duration, e.blocked, e.sample_rate) for e in designed]
+        conds = [e.condition() for e in designed]
     elif args.file:
         raise JaxdeaError(f"a campaign file ({args.file}) goes with 'jaxdea rig design', not with {args.campaign}")
     campaigns = CAMPAIGNS if args.campaign == "all" else (args.campaign,)
