@@ -125,8 +125,9 @@ def run_condition(rig: VirtualRig, cond: Condition, key, *, tube_name: str = "vi
 
 
 def record_of_run(rig: VirtualRig, cond: Condition, run: RigRun, *, tube_name: str = "virtual",
-                  seed: int | None = None) -> CampaignRecord:
-    """A rig's run of `cond` as a record (SPEC §7), with its summary for the manifest."""
+                  seed: int | None = None, metadata: dict[str, str] | None = None) -> CampaignRecord:
+    """A rig's run of `cond` as a record (SPEC §7), with its summary for the manifest;
+    `metadata`: more lines for the record (a designed experiment's input knots)."""
     run = jax.tree_util.tree_map(np.asarray, run)
     summary = summarise(rig, run)
     if summary["non_finite"]:
@@ -142,6 +143,7 @@ def record_of_run(rig: VirtualRig, cond: Condition, run: RigRun, *, tube_name: s
     }
     if seed is not None:
         meta["seed"] = str(seed)
+    meta.update(metadata or {})
     if summary["breakdown_trips"]:
         meta["breakdown_guard"] = f"tripped at t = {summary['breakdown_time_s']:.6g} s"
     columns = {

@@ -5,8 +5,9 @@ Gauss–Newton matrix its records would give the identification, $F = \\sum_e J_
 plus the priors of the nuisances: $J_e$ holds the forward-mode sensitivities of experiment
 $e$'s replayed radius (and current, and any added sensor) to the fit coordinates of the
 identification (`Layout`: log parameters, log Cα, Cβ, Cγ) and to the nuisances the
-identification estimates with them (a pressure level per record; a blocked syringe's law
-slope too), each row weighted by its sensor's noise. The replay is the identification's
+identification estimates with them (a blocked syringe's pressure level and law slope; a
+prescribed syringe's pressure curve, its knot values, which the identification fits to
+the pressure sensor's samples), each row weighted by its sensor's noise. The replay is the identification's
 (`replay_states`, exact RODAS4 sensitivities); a row of the replay's grid stands for the
 samples of the rig's rate it covers, so its weight is $\\sqrt{f_s/f_{grid}}/\\sigma$.
 The current rows are those the identification fits: one second from the first sample
@@ -257,8 +258,8 @@ class Sensors(eqx.Module):
 class Information:
     """The Fisher information of a campaign, in square-root form: for each experiment an
     upper-triangular factor $R_e$ with $R_e^T R_e = J_e^T J_e$ + its nuisances' priors,
-    over the fit coordinates `labels[:n_params]` and its own two nuisances (its pressure
-    level, and a blocked syringe's law slope, pinned for a prescribed one); and the map
+    over the fit coordinates `labels[:n_params]` and its own nuisances (a blocked
+    syringe's pressure level and law slope, a prescribed one's pressure knots); and the map
     `to_physical` [P, p] from the fit coordinates to the logs of the `physical`
     parameters. The covariance is formed from the stacked factors by QR, never from
     $J^TJ$, whose condition number is the square of theirs."""
@@ -270,20 +271,20 @@ class Information:
     to_physical: np.ndarray
 
     def rows(self, leave_out: str | None = None) -> np.ndarray:
-        """The stacked factors over [θ, each experiment's level and slope]; `leave_out`:
-        without that experiment's records (its nuisances then pinned)."""
-        names = list(self.factors)
+        """The stacked factors over [θ, each experiment's nuisances]; `leave_out`: without
+        that experiment's records (its nuisances then pinned)."""
+        widths = [R.shape[1] - self.n_params for R in self.factors.values()]
         out = []
-        for i, nm in enumerate(names):
-            R = self.factors[nm]
+        for (nm, R), off in zip(self.factors.items(), np.cumsum([0] + widths[:-1])):
             if nm == leave_out:
+                m = R.shape[1] - self.n_params
                 R = np.zeros_like(R)
-                R[-2:, -2:] = np.eye(2)
-            out.append(np.asarray(_placed(jnp.asarray(R), self.n_params, i, len(names))))
+                R[-m:, -m:] = np.eye(m)
+            out.append(np.asarray(_placed(jnp.asarray(R), self.n_params, int(off), sum(widths))))
         return np.concatenate(out)
 
     def matrix(self, leave_out: str | None = None) -> np.ndarray:
-        """F over [θ, each experiment's level and slope]."""
+        """F over [θ, each experiment's nuisances]."""
         A = self.rows(leave_out)
         return A.T @ A
 
@@ -298,10 +299,11 @@ class Information:
         return dict(zip(self.physical, (float(v) for v in sd)))
 
 
-def _placed(R, p: int, i: int, n_experiments: int):
-    """An experiment's factor in the campaign's columns [θ, level_1, slope_1, ...]."""
-    idx = jnp.asarray(list(range(p)) + [p + 2 * i, p + 2 * i + 1])
-    return jnp.zeros((R.shape[0], p + 2 * n_experiments)).at[:, idx].set(R)
+def _placed(R, p: int, offset: int, n_nuisances: int):
+    """An experiment's factor in the campaign's columns [θ, the experiments' nuisances]:
+    its own nuisances from column p + `offset`, of `n_nuisances` in all."""
+    idx = jnp.asarray(list(range(p)) + list(range(p + offset, p + offset + R.shape[1] - p)))
+    return jnp.zeros((R.shape[0], p + n_nuisances)).at[:, idx].set(R)
 
 
 def _physical_labels(params: TubeParams, names: Sequence[str]) -> list[str]:
@@ -377,6 +379,7 @@ class _Inputs(eqx.Module):
     sample_rate: jax.Array
     smooth: jax.Array
     current: jax.Array  # whether the identification fits its current (a theta2 record)
+    n_pressure_knots: jax.Array  # the pressure knots before the padding
     blocked: bool = eqx.field(static=True)
     n_grid: int = eqx.field(static=True)
 
@@ -394,7 +397,21 @@ def _inputs(exp: DesignedExperiment, pressure=None, voltage=None) -> _Inputs:
     pt, pv = _pad(exp.pressure_times, exp.pressure if pressure is None else pressure, d)
     vt, vv = _pad(exp.voltage_times, exp.voltage if voltage is None else voltage, d)
     return _Inputs(pt, pv, vt, vv, d, jnp.asarray(exp.sample_rate, jnp.float64), jnp.asarray(exp.smooth),
-                   jnp.asarray(exp.campaign.startswith("theta2")), exp.blocked, exp.grid_points)
+                   jnp.asarray(exp.campaign.startswith("theta2")), jnp.asarray(exp.pressure_times.shape[0]),
+                   exp.blocked, exp.grid_points)
+
+
+def _n_nuisances(exp: DesignedExperiment) -> int:
+    """A blocked syringe's pressure level and law slope; a prescribed one's knot values
+    (padded, as its knots)."""
+    return 2 if exp.blocked else -(-exp.pressure_times.shape[0] // KNOTS) * KNOTS
+
+
+def _corrected(inp: _Inputs, delta) -> _Inputs:
+    """A prescribed syringe's pressure knots moved by `delta`, one per knot before the
+    padding; the padding follows the last knot, so the curve stays held after it."""
+    j = jnp.minimum(jnp.arange(inp.pressure.shape[0]), inp.n_pressure_knots - 1)
+    return eqx.tree_at(lambda i: i.pressure, inp, inp.pressure + delta[j])
 
 
 def _signals(inp: _Inputs, ts):
@@ -408,15 +425,15 @@ def _signals(inp: _Inputs, ts):
 
 def _states(theta, nuisance, inp: _Inputs, prob: _Problem):
     """The replay of the experiment at the grid, on the tube of fit coordinates `theta`,
-    with its nuisances (pressure level, slope); and the grid, the voltage and the mask of
-    the current's rows."""
+    with its nuisances (a blocked syringe's pressure level and slope, a prescribed one's
+    knot corrections); and the grid, the voltage and the mask of the current's rows."""
     from ._statics import equilibrium
 
     base = prob.tube
     tube = Tube(prob.layout.from_theta(theta, base.params), base.geometry)
     ts = jnp.linspace(0.0, inp.duration, inp.n_grid)
     n = inp.n_grid
-    P, u = _signals(inp, ts)
+    P, u = _signals(inp if inp.blocked else _corrected(inp, nuisance), ts)
     zeros = jnp.zeros(n)
     on = u > 1.0
     t_on = jnp.where(jnp.any(on), ts[jnp.argmax(on)], jnp.inf)
@@ -428,7 +445,7 @@ def _states(theta, nuisance, inp: _Inputs, prob: _Problem):
         e = Experiment(ts, jnp.full(n, P0), u, zeros, zeros, jnp.ones(n, bool), cmask, False, gas, True)
         xs = replay_states(tube, e, prob.substeps, pressure_offset=nuisance[0], pressure_slope=nuisance[1])
     else:
-        e = Experiment(ts, P + nuisance[0], u, zeros, zeros, jnp.ones(n, bool), cmask, False)
+        e = Experiment(ts, P, u, zeros, zeros, jnp.ones(n, bool), cmask, False)
         xs = replay_states(tube, e, prob.substeps)
     return tube, xs, ts, u, cmask
 
@@ -450,39 +467,54 @@ def _weighted(tube, xs, u, cmask, inp: _Inputs, prob: _Problem):
                             w * tension / s.axial_force])
 
 
-def _nuisance_prior(inp: _Inputs, prob: _Problem, xs):
-    """The pressure sensor's information on an experiment's nuisances, 1/σ² each: its
-    pressure level (the mean of its samples: σ_P/√N), and a blocked syringe's relative
-    law slope (the regression of $1/(P + P_{atm})$ on the swept volume along the nominal
-    run's states `xs`); a prescribed syringe has no slope, which is pinned."""
+PRIOR_NODES = 2001  # quadrature nodes of a prescribed pressure curve's information
+
+
+def _nuisance_rows(inp: _Inputs, prob: _Problem, xs):
+    """The pressure sensor's information on an experiment's nuisances, as a square factor.
+    A blocked syringe: its level (the mean of its samples, σ_P/√N) and its relative law
+    slope (the regression of $1/(P + P_{atm})$ on the swept volume along the nominal run's
+    states `xs`). A prescribed syringe: the least-squares fit of its knot values to the
+    pressure samples, $B^T B/σ_P^2$ for the curve's basis $B$ at the rig's samples (a
+    quadrature over the duration); a padded knot, which moves nothing, gets unit
+    information."""
     n = inp.duration * inp.sample_rate + 1.0
-    level = prob.sensors.pressure / jnp.sqrt(n)
-    if not inp.blocked:
-        return jnp.stack([1.0 / level**2, jnp.ones(())])
-    V = jax.lax.stop_gradient(jax.vmap(prob.tube.swept_volume)(xs[:, 0]))
-    # σ_b / b = σ_y / (b √(N var V)), σ_y = σ_P/(P + P_atm)², b = 1/((P_b + P_atm) V_a)
-    slope = prob.sensors.pressure * prob.rig.air_volume / (inp.pressure[0] + P_ATM) / jnp.sqrt(n * jnp.var(V) + 1e-300)
-    return jnp.stack([1.0 / level**2, 1.0 / slope**2])
+    if inp.blocked:
+        level = prob.sensors.pressure / jnp.sqrt(n)
+        V = jax.lax.stop_gradient(jax.vmap(prob.tube.swept_volume)(xs[:, 0]))
+        # σ_b / b = σ_y / (b √(N var V)), σ_y = σ_P/(P + P_atm)², b = 1/((P_b + P_atm) V_a)
+        slope = (prob.sensors.pressure * prob.rig.air_volume / (inp.pressure[0] + P_ATM)
+                 / jnp.sqrt(n * jnp.var(V) + 1e-300))
+        return jnp.diag(jnp.stack([1.0 / level, 1.0 / slope]))
+    k = inp.pressure.shape[0]
+    tq = jnp.linspace(0.0, inp.duration, PRIOR_NODES)
+    wq = jnp.full(PRIOR_NODES, 1.0).at[jnp.array([0, -1])].set(0.5) * (n / (PRIOR_NODES - 1))
+    B = jax.jacfwd(lambda dl: _signals(_corrected(inp, dl), tq)[0])(jnp.zeros(k))
+    G = (B * wq[:, None]).T @ B / prob.sensors.pressure**2
+    G = G + jnp.diag((jnp.arange(k) >= inp.n_pressure_knots).astype(G.dtype))
+    return jnp.linalg.cholesky(G).T
 
 
 def _jacobian(inp: _Inputs, prob: _Problem):
-    """J of the experiment's rows over [θ, level, slope] at the tube, and the nominal
+    """J of the experiment's rows over [θ, its nuisances] at the tube, and the nominal
     replay (tube, states, grid, voltage)."""
     theta0 = prob.layout.to_theta(prob.tube.params)
+    m = 2 if inp.blocked else inp.pressure.shape[0]
 
     def rows(v):
-        tube, xs, ts, u, cmask = _states(v[:-2], v[-2:], inp, prob)
+        tube, xs, ts, u, cmask = _states(v[:-m], v[-m:], inp, prob)
         return _weighted(tube, xs, u, cmask, inp, prob), (tube, xs, ts, u)
 
-    return jax.jacfwd(rows, has_aux=True)(jnp.concatenate([theta0, jnp.zeros(2)]))
+    return jax.jacfwd(rows, has_aux=True)(jnp.concatenate([theta0, jnp.zeros(m)]))
 
 
 def _block(inp: _Inputs, prob: _Problem):
     """An experiment's rows A ($A^TA = J^TJ$ + its nuisances' priors, over the fit
-    coordinates, its level and its slope), and the nominal replay."""
+    coordinates and its nuisances), and the nominal replay."""
     J, (tube, xs, ts, u) = _jacobian(inp, prob)
-    prior = _nuisance_prior(inp, prob, xs)
-    rows = jnp.zeros((2, J.shape[1])).at[:, -2:].set(jnp.diag(jnp.sqrt(prior)))
+    prior = _nuisance_rows(inp, prob, xs)
+    m = prior.shape[0]
+    rows = jnp.zeros((m, J.shape[1])).at[:, -m:].set(prior)
     return jnp.concatenate([J, rows]), (tube, xs, ts, u)
 
 
@@ -505,7 +537,7 @@ def fisher_information(tube: Tube, campaign: Sequence[DesignedExperiment], *,
     if len(set(names)) != len(names):
         raise ParameterError(f"the experiments' names must differ: {names}")
     factors = {e.name: np.asarray(_block_jit(_inputs(e), prob)) for e in campaign}
-    return _information(prob, factors)
+    return _information(prob, factors, {e.name for e in campaign if e.blocked})
 
 
 def _problem(tube, params, sensors, rig, substeps) -> _Problem:
@@ -521,9 +553,13 @@ def _to_physical(prob: _Problem, phys: Sequence[str]) -> np.ndarray:
     return np.asarray(jax.jacfwd(lambda th: _physical_logs(layout.from_theta(th, params), phys))(theta0))
 
 
-def _information(prob: _Problem, factors: dict) -> Information:
+def _information(prob: _Problem, factors: dict, blocked: set) -> Information:
     phys = _physical_labels(prob.tube.params, prob.layout.names)
-    labels = prob.layout.labels + [f"{kind} {nm}" for nm in factors for kind in ("P-level", "slope")]
+    p = prob.layout.size()
+    labels = prob.layout.labels + [
+        lab for nm, R in factors.items()
+        for lab in ([f"P-level {nm}", f"slope {nm}"] if R.shape[1] - p == 2 and nm in blocked
+                    else [f"P-knot{j + 1} {nm}" for j in range(R.shape[1] - p)])]
     return Information(factors, labels, prob.layout.size(), phys, _to_physical(prob, phys))
 
 
@@ -588,6 +624,7 @@ class _Design(eqx.Module):
     targets: jax.Array  # indices into the physical parameters
     free: tuple  # DesignedExperiment per free slot
     slots: tuple[int, ...] = eqx.field(static=True)
+    widths: tuple[int, ...] = eqx.field(static=True)  # every experiment's nuisances, in campaign order
     criterion: str = eqx.field(static=True)
     P_max: jax.Array
     u_max: jax.Array
@@ -596,10 +633,16 @@ class _Design(eqx.Module):
     limits: DesignLimits = eqx.field(static=True)
 
 
-def _fixed_rows(factors: dict, p: int, n_experiments: int):
+def _offsets(widths: Sequence[int]) -> tuple[int, ...]:
+    return tuple(int(x) for x in np.cumsum([0] + list(widths[:-1])))
+
+
+def _fixed_rows(factors: dict, p: int, widths: Sequence[int]):
     """The factors of the experiments that are not free (`{slot: R}`), stacked in the
-    campaign's columns and reduced by QR to one square factor."""
-    rows = [_placed(jnp.asarray(R), p, i, n_experiments) for i, R in factors.items()]
+    campaign's columns (`widths`: every experiment's nuisances, in order) and reduced by
+    QR to one square factor."""
+    off = _offsets(widths)
+    rows = [_placed(jnp.asarray(R), p, off[i], sum(widths)) for i, R in factors.items()]
     return jnp.linalg.qr(jnp.concatenate(rows), mode="r")
 
 
@@ -671,8 +714,8 @@ def _objective(z, d: _Design):
         B, pk = jax.vmap(lambda inp: _free_block(inp, d))(stacked)
         for j, i in enumerate(members):
             blocks[i], peaks[i] = B[j], pk[j]
-    n = (d.fixed.shape[1] - p) // 2
-    rows = jnp.concatenate([d.fixed] + [_placed(B, p, i, n) for B, i in zip(blocks, d.slots)])
+    off = _offsets(d.widths)
+    rows = jnp.concatenate([d.fixed] + [_placed(B, p, off[i], sum(d.widths)) for B, i in zip(blocks, d.slots)])
     crit = _criterion_of(_physical_covariance(rows, p, d.to_physical), d.targets, d.criterion)
     peaks = jnp.concatenate(peaks)
     ok = jnp.all(peaks < 1.0) & jnp.isfinite(crit)
@@ -759,13 +802,14 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
     say(f"limit point {P_lim / MMHG:.1f} mmHg: pressures up to {P_max / MMHG:.1f} mmHg; information of the fixed "
         f"experiments ({', '.join(campaign[i].name for i in range(len(campaign)) if i not in free_idx) or 'none'})")
     p = prob.layout.size()
+    widths = tuple(_n_nuisances(e) for e in campaign)
     fixed = _fixed_rows({i: _block_jit(_inputs(e), prob) for i, e in enumerate(campaign) if i not in free_idx}, p,
-                        len(campaign))
+                        widths)
     pull_P, pull_u = _pull_in_table(tube, P_max)
     coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
     coarse_prob = _problem(tube, params, prob.sensors, prob.rig, 1)
     d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)), jnp.asarray([phys.index(t) for t in targets]),
-                coarse, tuple(free_idx), criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
+                coarse, tuple(free_idx), widths, criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
                 pull_P, pull_u, limits)
     z0 = _unconstrained(coarse, P_max, limits.max_voltage)
     key = jax.random.key(seed)
@@ -816,8 +860,11 @@ def run_design_on_rig(rig: VirtualRig, campaign: Sequence[DesignedExperiment], s
                tube_name: str = "virtual", progress: Callable[[str], None] | None = None) -> list:
     """Run a campaign on the virtual rig: one `CampaignRecord` per experiment, record `i`
     with the sensor noise of `fold_in(key(seed), i)` (as `run_campaigns`), labelled with
-    its `campaign` so that `identify` knows what it is. A run whose breakdown guard
-    tripped says so in its summary and metadata, as the paper's campaigns do."""
+    its `campaign` so that `identify` knows what it is. A prescribed syringe's record
+    names its pressure knots' times (`pressure_knots_s`, `pressure_interpolation`), so
+    that the identification fits the commanded curve to the pressure samples. A run whose
+    breakdown guard tripped says so in its summary and metadata, as the paper's campaigns
+    do."""
     from ._campaigns import _rig_for, record_of_run
     from ._rig import OpenLoop
 
@@ -830,5 +877,8 @@ def run_design_on_rig(rig: VirtualRig, campaign: Sequence[DesignedExperiment], s
         r = _rig_for(rig, cond)
         run = r.run(e.n_samples, OpenLoop(e.voltage_input()), e.pressure_input(), blocked=e.blocked,
                     key=jax.random.fold_in(base, i))
-        out.append(record_of_run(r, cond, run, tube_name=tube_name, seed=seed))
+        meta = None if e.blocked else {
+            "pressure_knots_s": ",".join(f"{float(t):.9g}" for t in np.asarray(e.pressure_times)),
+            "pressure_interpolation": "smooth" if e.smooth else "linear"}
+        out.append(record_of_run(r, cond, run, tube_name=tube_name, seed=seed, metadata=meta))
     return out

@@ -125,7 +125,10 @@ def _gas_law(record: Record, geometry, atmospheric_pressure: float):
 def smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15) -> np.ndarray:
     """The measured pressure of a slow, prescribed ramp (the Θ1 campaign) with the
     sensor's noise averaged out: a least-squares polynomial in time (Chebyshev basis),
-    its degree (≤ `max_degree`) chosen by BIC on the pressure samples. If even that
+    its degree (≤ `max_degree`) chosen by BIC on the pressure samples. A record that names
+    the knots its pressure was commanded on (`pressure_knots_s`, with
+    `pressure_interpolation` `smooth` or `linear`: a designed experiment's) is fitted on
+    that curve's basis instead, its knot values by least squares. If even that
     leaves residuals well above the sensor's white noise (estimated from second
     differences: a ramp with a kink, a pump that stalls), a Savitzky–Golay filter
     (quadratic, `window` seconds) is used instead.
@@ -150,6 +153,17 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
     dt = float(np.median(np.diff(t))) if n_s > 1 else 1.0
     if n_s < 8:
         return P, None, None
+    white = float(np.std(np.diff(P, 2))) / np.sqrt(6.0)  # σ of white noise from second differences
+    knots = _commanded_knots(record)
+    if knots is not None:
+        A = knot_basis(t, *knots)
+        if A.shape[1] <= n_s // 4:
+            coef = np.linalg.lstsq(A, P, rcond=None)[0]
+            fit = A @ coef
+            rss = float(np.sum((P - fit) ** 2))
+            if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
+                sigma = max(math.sqrt(rss / max(n_s - A.shape[1], 1)), 1e-3)
+                return fit, A, np.linalg.qr(A, mode="r") / sigma
     x = 2 * (t - t[0]) / max(t[-1] - t[0], 1e-300) - 1
     best = None
     for deg in range(1, min(max_degree, n_s // 4) + 1):
@@ -160,7 +174,6 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
         if best is None or bic < best[0]:
             best = (bic, fit, rss, deg)
     _, fit, rss, deg = best
-    white = float(np.std(np.diff(P, 2))) / np.sqrt(6.0)  # σ of white noise from second differences
     if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
         A = np.polynomial.chebyshev.chebvander(x, deg)
         sigma = max(math.sqrt(rss / max(n_s - deg - 1, 1)), 1e-3)  # floored at 1 mPa, as the syringe's level
@@ -169,6 +182,40 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
     if n < 5 or n_s <= n:
         return P, None, None
     return scipy.signal.savgol_filter(P, n, 2, mode="interp"), None, None
+
+
+def knot_basis(t, knot_times, smooth: bool = True) -> np.ndarray:
+    """The basis [N, k] of a curve through knots at `knot_times` at the times `t` (on one
+    clock, the record's): column j is the curve through the values e_j, joined by
+    `SmoothKnots` (`smooth`) or linearly, held constant outside the knots."""
+    from ._inputs import PiecewiseLinear, SmoothKnots
+
+    tk = jnp.asarray(knot_times, jnp.float64)
+    kind = SmoothKnots if smooth else PiecewiseLinear
+    if tk.shape[0] == 1:
+        return np.ones((np.size(t), 1))
+    curve = jax.vmap(lambda v: jax.vmap(kind(tk, v))(jnp.asarray(t, jnp.float64)))
+    return np.asarray(curve(jnp.eye(tk.shape[0]))).T
+
+
+def _commanded_knots(record: Record):
+    """The knot times and interpolation of a record's commanded pressure (its metadata
+    `pressure_knots_s` and `pressure_interpolation`), or None when it names none."""
+    text = record.metadata.get("pressure_knots_s")
+    if text is None:
+        return None
+    where = record.path or "record"
+    try:
+        tk = np.asarray([float(x) for x in str(text).split(",")])
+    except ValueError:
+        raise RecordError(f"{where}: pressure_knots_s {text!r}: give the knots' times in seconds, "
+                          "comma-separated and increasing, e.g. '0,12,24'") from None
+    if tk.size < 1 or not np.all(np.isfinite(tk)) or np.any(np.diff(tk) <= 0):
+        raise RecordError(f"{where}: pressure_knots_s {text!r}: the knots' times must be finite and increasing")
+    kind = record.metadata.get("pressure_interpolation", "smooth")
+    if kind not in ("smooth", "linear"):
+        raise RecordError(f"{where}: pressure_interpolation {kind!r}: choose 'smooth' or 'linear'")
+    return tk, kind == "smooth"
 
 
 def noisy_signal(x) -> bool:

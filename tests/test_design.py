@@ -4,6 +4,7 @@ knots, the design within the rig's limits, and the campaign file on the rig and 
 The programs compile once per module: the paper's campaigns (a prescribed and a blocked
 syringe), the design's value and gradient, shared by the tests and the CLI run."""
 
+import dataclasses
 import json
 
 import jax
@@ -18,6 +19,9 @@ from jaxdea._design import (
     Sensors,
     _Design,
     _fixed_rows,
+    _inputs,
+    _n_nuisances,
+    _nuisance_rows,
     _problem,
     _pull_in_table,
     _unconstrained,
@@ -31,7 +35,8 @@ from jaxdea._design import (
     run_design_on_rig,
     write_campaign,
 )
-from jaxdea._identify import STAGE_PARAMS
+from jaxdea._errors import RecordError
+from jaxdea._identify import STAGE_PARAMS, _smoothed_pressure
 from jaxdea._inputs import SmoothKnots
 from jaxdea.constants import MMHG
 
@@ -85,7 +90,7 @@ def test_an_axial_force_sensor_determines_K1(tube, paper):
 def test_the_information_is_that_of_the_replayed_radius(tube):
     """One prescribed experiment, radius only: F equals JᵀJ of the replayed radius by
     central differences in the fit coordinates, at the row weights the rig's rate gives."""
-    from jaxdea._design import _inputs, _rows
+    from jaxdea._design import _rows
 
     exp = DesignedExperiment("ramp", "theta1", 30.0, jnp.array([0.0, 30.0]), jnp.array([0.0, 120.0 * MMHG]),
                              jnp.array([0.0]), jnp.array([0.0]), smooth=False, grid_points=61)
@@ -94,7 +99,7 @@ def test_the_information_is_that_of_the_replayed_radius(tube):
     inp = _inputs(exp)
     info = fisher_information(tube, [exp], params=("K1", "Ca", "Cb", "Cg"))
     h = 1e-5
-    rows = jax.jit(lambda th: _rows(th, jnp.zeros(2), inp, prob))
+    rows = jax.jit(lambda th: _rows(th, jnp.zeros(_n_nuisances(exp)), inp, prob))
     J = np.stack([(np.asarray(rows(theta0.at[j].add(h))) - np.asarray(rows(theta0.at[j].add(-h)))) / (2 * h)
                   for j in range(4)], axis=1)
     F_fd = J.T @ J
@@ -109,15 +114,14 @@ def problem(tube, paper):
     prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 1)
     phys = paper.physical
     info = fisher_information(tube, layout)
-    fixed = _fixed_rows({i: info.factors[e.name] for i, e in enumerate(layout) if i > 1}, info.n_params, len(layout))
+    widths = tuple(_n_nuisances(e) for e in layout)
+    fixed = _fixed_rows({i: info.factors[e.name] for i, e in enumerate(layout) if i > 1}, info.n_params, widths)
     _, P_lim = limit_point(tube)
     P_max = 0.95 * P_lim
     pP, pu = _pull_in_table(tube, P_max)
-    import dataclasses
-
     coarse = tuple(dataclasses.replace(e, grid_points=121) for e in layout[:2])
     d = _Design(prob, fixed, jnp.asarray(paper.to_physical), jnp.asarray([phys.index("K1"), phys.index("C3")]),
-                coarse, (0, 1), "A", jnp.asarray(P_max), jnp.asarray(1e4), pP, pu, DesignLimits())
+                coarse, (0, 1), widths, "A", jnp.asarray(P_max), jnp.asarray(1e4), pP, pu, DesignLimits())
     return layout, d, _unconstrained(coarse, P_max, 1e4)
 
 
@@ -144,14 +148,16 @@ def test_the_design_gradient_matches_central_differences(problem):
         assert abs(float(g[j]) - fd) <= 1e-5 * max(abs(fd), 0.1 * float(jnp.max(jnp.abs(g)))), (j, float(g[j]), fd)
 
 
-def test_a_design_lowers_the_targets_errors_within_the_limits(tube, paper):
+def test_a_design_lowers_the_targets_errors_within_the_limits(tube):
+    """A few steps of the design lower the targets' summed relative variances (the A
+    criterion) on the experiments' own grids, from those of the layout it starts from."""
     layout = design_layout(140.0, tube)
     res = design_campaign(tube, layout, ["K1", "C3"], steps=6, starts=1)
     trace = res.history[0]
     assert trace[-1] < trace[0]
     assert all(0 <= p < 1 for p in res.peaks)
-    se, se0 = res.information.relative_std(), paper.relative_std()
-    assert se["K1"] < se0["K1"] and se["C3"] < se0["C3"]
+    se, se0 = res.information.relative_std(), fisher_information(tube, layout).relative_std()
+    assert se["K1"] ** 2 + se["C3"] ** 2 < 0.8 * (se0["K1"] ** 2 + se0["C3"] ** 2), (se, se0)
     _, P_lim = limit_point(tube)
     for e in res.campaign:
         assert float(jnp.max(e.pressure)) <= 0.95 * P_lim and float(jnp.max(e.voltage)) <= 1e4
@@ -174,6 +180,21 @@ def test_a_campaign_file_runs_on_the_rig(tmp_path, tube):
     assert rec.record.time.size == 2001
     u = np.asarray(rec.record.voltage)
     assert abs(u[1000] - 2e3) < 5.0 and abs(u[-1] - 1e3) < 5.0  # the knots, through the amplifier
+    # the record names its commanded pressure knots; the identification fits the pressure
+    # samples on that curve, and its information on the knot values is the design's nuisance prior
+    assert rec.record.metadata["pressure_knots_s"] == "0,1,2"
+    P_fit, basis, info_R = _smoothed_pressure(rec.record)
+    sensor = float(np.std(rec.record.pressure - np.asarray(rec.run.true_pressure)))
+    assert basis.shape == (2001, 3)
+    assert float(np.sqrt(np.mean((P_fit - np.asarray(rec.run.true_pressure)) ** 2))) < 0.1 * sensor
+    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 2)
+    inp = _inputs(back[0])
+    G_design = np.asarray(_nuisance_rows(inp, prob, None).T @ _nuisance_rows(inp, prob, None))[:3, :3]
+    G_fit = info_R.T @ info_R
+    assert np.allclose(G_design, G_fit, rtol=0.1, atol=0), (G_design, G_fit)
+    bad_meta = dataclasses.replace(rec.record, metadata={**rec.record.metadata, "pressure_knots_s": "0,2,1"})
+    with pytest.raises(RecordError, match="increasing"):
+        _smoothed_pressure(bad_meta)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"experiments": [{"name": "x"}]}))
     with pytest.raises(Exception, match="malformed"):
