@@ -14,9 +14,10 @@ For every parameter and campaign: the scatter of the estimates over the seeds, t
 reported Gauss–Newton standard error, the standard error `fisher_information` predicts
 for the campaign (at the reduced truth, the rig's sensors), the bias, and the coverage
 (|error| ≤ 3 reported standard errors). Per seed and campaign: the identified model's
-validation RMSE on the rig's validation records (one noise draw, shared), and the
-IDA-PBC steady-state error on the rig at 1.88 and 1.95 cm with the paper's gains, the
-controller and observer built on the identified model. Writes design_identify.json and
+validation RMSE on the rig's validation records (one noise draw, shared), the
+IDA-PBC steady-state error on the rig at 1.88 and 1.95 cm with the paper's gains (the
+controller and observer built on the identified model), and the largest radius error of
+its static curve at u = 0 up to 0.95 of the limit point, where K1 and C3 show. Writes design_identify.json and
 design_identify.png.
 
     python experiments/design_identify.py --campaign D/campaign.json [--seeds 0-7]
@@ -28,12 +29,13 @@ import json
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from _common import outputs, parser
 
 from jaxdea._campaigns import run_campaigns
 from jaxdea._control import IDAPBC, SampledController, SmoothStep, run_on_rig, step_metrics
-from jaxdea._design import Sensors, fisher_information, paper_campaign, read_campaign, run_design_on_rig
+from jaxdea._design import Sensors, fisher_information, limit_point, paper_campaign, read_campaign, run_design_on_rig
 from jaxdea._identify import (
     _BRANCH_LADDER,
     _with_branches,
@@ -44,19 +46,24 @@ from jaxdea._identify import (
 )
 from jaxdea._model import Tube
 from jaxdea._observe import Luenberger
-from jaxdea._params import params_to_dict
+from jaxdea._params import params_from_dict, params_to_dict
 from jaxdea._reproduce import PRESTRETCH, TARGETS, Settings, _yeoh_relative_std
 from jaxdea._rig import VirtualRig
-from jaxdea._statics import prestretch_pressure
-from jaxdea.constants import PAPER_CQ, PAPER_DELTA
+from jaxdea._statics import equilibrium, prestretch_pressure
+from jaxdea.constants import MMHG, PAPER_CQ, PAPER_DELTA
 
 ap = parser(__doc__)
-ap.add_argument("--campaign", required=True, help="the designed campaign file (jaxdea design's campaign.json)")
+ap.add_argument("--campaign", help="the designed campaign file (jaxdea design's campaign.json)")
 ap.add_argument("--seeds", default="0-7", help="noise seeds: a range a-b or a list a,b,c")
 ap.add_argument("--branches", type=int, default=2, help="creep branches of the fitted model")
 ap.add_argument("--steps", type=int, default=15, help="the joint fit's log steps (a third more linear)")
 ap.add_argument("--only", choices=("paper", "designed"), help="identify one campaign only")
+ap.add_argument("--merge", nargs="+", metavar="JSON",
+                help="fit nothing: combine earlier runs' design_identify.json (one per campaign, --only) into one "
+                     "table and figure")
 args = ap.parse_args()
+if not (args.campaign or args.merge):
+    ap.error("give --campaign D/campaign.json (or --merge earlier runs)")
 seeds = (list(range(int(args.seeds.split("-")[0]), int(args.seeds.split("-")[1]) + 1)) if "-" in args.seeds
          else [int(s) for s in args.seeds.split(",")])
 js, png = outputs(args.out, ["design_identify.json", "design_identify.png"], args.force)
@@ -68,25 +75,18 @@ guess = _with_branches(true.params, np.asarray(true.params.k)[keep], np.asarray(
 red = reduced_truth(true.params, guess)
 ref = Tube(dataclasses.replace(_with_branches(true.params, red["k"], red["eta"]), eta0=red["eta0"]), true.geometry)
 ref_d = params_to_dict(ref.params)
-designed = read_campaign(args.campaign)
+designed = read_campaign(args.campaign) if args.campaign else ()
 campaigns = {"paper": paper_campaign(ref), "designed": designed}
 if args.only:
     campaigns = {args.only: campaigns[args.only]}
 SCALARS = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p", "eta0")
 labels = list(SCALARS) + [f"{n}{j + 1}" for n in ("k", "eta") for j in range(args.branches)]
 
-t_all = time.perf_counter()
-print("predicted standard errors (fisher_information at the reduced truth)", flush=True)
-predicted = {nm: fisher_information(ref, camp, sensors=Sensors.of_rig(rig)).relative_std()
-             for nm, camp in campaigns.items()}
-for nm, se in predicted.items():
-    print(f"  {nm}: " + ", ".join(f"{k} {100 * se[k]:.3g} %" for k in ("K1", "C3", "C2", "C1") if k in se), flush=True)
-
-validation = [r.record for r in run_campaigns(rig, ["validation"], 10_000)]
 P_rig = float(prestretch_pressure(true, PRESTRETCH))
 
 
 def controller_errors(model: Tube) -> dict:
+    """IDA-PBC (the paper's gains) and the Luenberger observer built on `model`, on the rig."""
     out = {}
     for R in TARGETS:
         ref_R = SmoothStep(PRESTRETCH, R, 0.0, 0.3)
@@ -105,40 +105,90 @@ def records(name: str, seed: int):
     return [r.record for r in run_design_on_rig(rig, designed, seed)]
 
 
-fits = {nm: [] for nm in campaigns}
-truth_errors = controller_errors(true)
-print(f"IDA-PBC on the true tube's model: {truth_errors}", flush=True)
-for i, seed in enumerate(seeds):
-    for nm in campaigns:
-        t0 = time.perf_counter()
-        fit = fit_stage("joint", records(nm, seed), ref, max_steps=args.steps, coordinates="auto",
-                        jacobian=Settings().jacobian, prior=default_start(args.branches))
-        est = params_to_dict(fit.params)
-        std = dict(fit.summary()["relative_std_error"])
-        std.update(_yeoh_relative_std(fit))
-        model = Tube(fit.params, true.geometry)
-        val = validation_rmse(model, validation)
-        row = {"seed": seed, "loss": fit.loss, "n_residuals": fit.n_residuals, "iterations": fit.iterations,
-               "stop": fit.stop_reason, "undetermined": fit.unidentifiable,
-               "validation_rmse_radius_m": float(np.sqrt(np.mean([v["rmse_radius_m"] ** 2 for v in val]))),
-               "idapbc": controller_errors(model), "parameters": {}}
-        for k in labels:
-            e = est[k] if k in SCALARS else est[k[:-1]][int(k[-1]) - 1]
-            t = ref_d[k] if k in SCALARS else ref_d[k[:-1]][int(k[-1]) - 1]
-            row["parameters"][k] = {"estimate": e, "truth": t, "relative_error": e / t - 1,
-                                    "relative_std_error": std.get(k)}
-        row["seconds"] = time.perf_counter() - t0
-        fits[nm].append(row)
-        p = row["parameters"]
-        print(f"seed {seed} ({i + 1}/{len(seeds)}) {nm}: loss/n {fit.loss / fit.n_residuals:.3f}, "
-              f"K1 {100 * p['K1']['relative_error']:+.1f} ± {100 * p['K1']['relative_std_error']:.1f} %, "
-              f"C3 {100 * p['C3']['relative_error']:+.2f} ± {100 * p['C3']['relative_std_error']:.2f} %, "
-              f"validation {1e6 * row['validation_rmse_radius_m']:.2f} µm, "
-              f"IDA-PBC 1.95 cm {1e6 * row['idapbc']['1.95cm']['steady_state_error_m']:.1f} µm; "
-              f"{row['seconds']:.0f} s", flush=True)
+def identify_over_seeds():
+    """Predict, record and fit every campaign over the seeds."""
+    print("predicted standard errors (fisher_information at the reduced truth)", flush=True)
+    predicted = {nm: fisher_information(ref, camp, sensors=Sensors.of_rig(rig)).relative_std()
+                 for nm, camp in campaigns.items()}
+    for nm, se in predicted.items():
+        print(f"  {nm}: " + ", ".join(f"{k} {100 * se[k]:.3g} %" for k in ("K1", "C3", "C2", "C1") if k in se),
+              flush=True)
+    validation = [r.record for r in run_campaigns(rig, ["validation"], 10_000)]
+    fits = {nm: [] for nm in campaigns}
+    truth_errors = controller_errors(true)
+    print(f"IDA-PBC on the true tube's model: {truth_errors}", flush=True)
+    for i, seed in enumerate(seeds):
+        for nm in campaigns:
+            t0 = time.perf_counter()
+            fit = fit_stage("joint", records(nm, seed), ref, max_steps=args.steps, coordinates="auto",
+                            jacobian=Settings().jacobian, prior=default_start(args.branches))
+            est = params_to_dict(fit.params)
+            std = dict(fit.summary()["relative_std_error"])
+            std.update(_yeoh_relative_std(fit))
+            model = Tube(fit.params, true.geometry)
+            val = validation_rmse(model, validation)
+            row = {"seed": seed, "loss": fit.loss, "n_residuals": fit.n_residuals, "iterations": fit.iterations,
+                   "stop": fit.stop_reason, "undetermined": fit.unidentifiable,
+                   "validation_rmse_radius_m": float(np.sqrt(np.mean([v["rmse_radius_m"] ** 2 for v in val]))),
+                   "idapbc": controller_errors(model), "parameters": {}}
+            for k in labels:
+                e = est[k] if k in SCALARS else est[k[:-1]][int(k[-1]) - 1]
+                t = ref_d[k] if k in SCALARS else ref_d[k[:-1]][int(k[-1]) - 1]
+                row["parameters"][k] = {"estimate": e, "truth": t, "relative_error": e / t - 1,
+                                        "relative_std_error": std.get(k)}
+            row["seconds"] = time.perf_counter() - t0
+            fits[nm].append(row)
+            p = row["parameters"]
+            print(f"seed {seed} ({i + 1}/{len(seeds)}) {nm}: loss/n {fit.loss / fit.n_residuals:.3f}, "
+                  f"K1 {100 * p['K1']['relative_error']:+.1f} ± {100 * p['K1']['relative_std_error']:.1f} %, "
+                  f"C3 {100 * p['C3']['relative_error']:+.2f} ± {100 * p['C3']['relative_std_error']:.2f} %, "
+                  f"validation {1e6 * row['validation_rmse_radius_m']:.2f} µm, "
+                  f"IDA-PBC 1.95 cm {1e6 * row['idapbc']['1.95cm']['steady_state_error_m']:.1f} µm; "
+                  f"{row['seconds']:.0f} s", flush=True)
+
+    return predicted, fits, truth_errors
+
+
+t_all = time.perf_counter()
+if args.merge:
+    predicted, fits, truth_errors = {}, {}, None
+    for path in args.merge:
+        with open(path) as f:
+            earlier = json.load(f)
+        predicted.update(earlier["predicted_relative_std"])
+        fits.update(earlier["fits"])
+        truth_errors = earlier["idapbc_true_model"]
+        seeds = earlier["seeds"]
+else:
+    predicted, fits, truth_errors = identify_over_seeds()
+
+# the static curve at u = 0 up to the design's top pressure (0.95 of the true limit point):
+# where K1 and C3 show, beyond the operating points of the validation and the controller
+_, P_lim = limit_point(true)
+P_grid = jnp.linspace(0.0, 0.95 * P_lim, 40)
+
+
+@jax.jit
+def static_radius(params):
+    tube = Tube(params, true.geometry)
+    return jax.vmap(lambda P: tube.radius(equilibrium(tube, P, 0.0, check=False)))(P_grid)
+
+
+R_true = np.asarray(static_radius(true.params))
+
+
+def static_error(row) -> float:
+    p = row["parameters"]
+    d = {k: p[k]["estimate"] for k in SCALARS}
+    d.update({n: [p[f"{n}{j + 1}"]["estimate"] for j in range(args.branches)] for n in ("k", "eta")})
+    err = np.abs(np.asarray(static_radius(params_from_dict(d))) - R_true)
+    return float(np.max(err)) if np.all(np.isfinite(err)) else float("inf")
+
 
 summary = {}
 for nm, rows in fits.items():
+    for r in rows:
+        r["static_curve_max_error_m"] = static_error(r)
     summary[nm] = {}
     for k in labels:
         err = np.array([r["parameters"][k]["relative_error"] for r in rows])
@@ -150,6 +200,7 @@ for nm, rows in fits.items():
             "predicted_std": pred, "scatter_over_predicted": scatter / pred if pred else None,
             "within_3_sigma": int(np.sum(np.abs(err) <= 3 * sd)), "fits": len(rows), "z": (err / sd).tolist()}
     summary[nm]["validation_rmse_radius_m"] = float(np.mean([r["validation_rmse_radius_m"] for r in rows]))
+    summary[nm]["static_curve_max_error_m"] = [r["static_curve_max_error_m"] for r in rows]
     for R in ("1.88cm", "1.95cm"):
         summary[nm][f"idapbc_steady_state_error_{R}_m"] = float(np.mean(
             [r["idapbc"][R]["steady_state_error_m"] for r in rows]))
@@ -166,6 +217,9 @@ for nm in fits:
     print(f"{nm:9s}validation RMSE {1e6 * summary[nm]['validation_rmse_radius_m']:.3f} µm; IDA-PBC steady-state "
           f"error {1e6 * summary[nm]['idapbc_steady_state_error_1.88cm_m']:.2f} µm (1.88 cm), "
           f"{1e6 * summary[nm]['idapbc_steady_state_error_1.95cm_m']:.2f} µm (1.95 cm)")
+    se = np.asarray(summary[nm]["static_curve_max_error_m"])
+    print(f"{nm:9s}static curve 0-{0.95 * P_lim / MMHG:.1f} mmHg: largest radius error per fit, median "
+          f"{1e6 * np.median(se):.1f} µm, worst {1e6 * se.max():.1f} µm")
 seconds = time.perf_counter() - t_all
 print(f"{seconds:.0f} s")
 with open(js, "w") as f:
