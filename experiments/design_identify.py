@@ -60,7 +60,7 @@ ap.add_argument("--steps", type=int, default=15, help="the joint fit's log steps
 ap.add_argument("--only", choices=("paper", "designed"), help="identify one campaign only")
 ap.add_argument("--merge", nargs="+", metavar="JSON",
                 help="fit nothing: combine earlier runs' design_identify.json (one per campaign, --only) into one "
-                     "table and figure")
+                     "table and figure; with --campaign, the predictions are computed again")
 args = ap.parse_args()
 if not (args.campaign or args.merge):
     ap.error("give --campaign D/campaign.json (or --merge earlier runs)")
@@ -105,14 +105,20 @@ def records(name: str, seed: int):
     return [r.record for r in run_design_on_rig(rig, designed, seed)]
 
 
-def identify_over_seeds():
-    """Predict, record and fit every campaign over the seeds."""
+def predict(names) -> dict:
+    """The campaigns' predicted relative standard errors, at the reduced truth."""
     print("predicted standard errors (fisher_information at the reduced truth)", flush=True)
-    predicted = {nm: fisher_information(ref, camp, sensors=Sensors.of_rig(rig)).relative_std()
-                 for nm, camp in campaigns.items()}
+    predicted = {nm: fisher_information(ref, campaigns[nm], sensors=Sensors.of_rig(rig)).relative_std()
+                 for nm in names}
     for nm, se in predicted.items():
         print(f"  {nm}: " + ", ".join(f"{k} {100 * se[k]:.3g} %" for k in ("K1", "C3", "C2", "C1") if k in se),
               flush=True)
+    return predicted
+
+
+def identify_over_seeds():
+    """Predict, record and fit every campaign over the seeds."""
+    predicted = predict(campaigns)
     validation = [r.record for r in run_campaigns(rig, ["validation"], 10_000)]
     fits = {nm: [] for nm in campaigns}
     truth_errors = controller_errors(true)
@@ -159,6 +165,8 @@ if args.merge:
         fits.update(earlier["fits"])
         truth_errors = earlier["idapbc_true_model"]
         seeds = earlier["seeds"]
+    if args.campaign:  # predicted again, from the campaign file
+        predicted = predict(fits)
 else:
     predicted, fits, truth_errors = identify_over_seeds()
 

@@ -41,6 +41,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Callable, Sequence
 
@@ -318,12 +319,12 @@ def _physical_labels(params: TubeParams, names: Sequence[str]) -> list[str]:
 
 
 def _physical_logs(params: TubeParams, labels: Sequence[str]):
+    """The logs of the physical parameters `labels`: scalars by name (η0 is `eta0`), the
+    creep branches' `k1`, `eta1`, ... by branch."""
     vals = []
     for lab in labels:
-        if lab[:-1] in ("k", "eta") and lab[-1].isdigit():
-            vals.append(getattr(params, lab[:-1])[int(lab[-1]) - 1])
-        else:
-            vals.append(getattr(params, lab))
+        branch = re.fullmatch(r"(k|eta)([1-9][0-9]*)", lab)
+        vals.append(getattr(params, branch[1])[int(branch[2]) - 1] if branch else getattr(params, lab))
     return jnp.log(jnp.abs(jnp.stack(vals)))
 
 

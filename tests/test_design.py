@@ -66,6 +66,14 @@ def test_smooth_knots_pass_through_the_knots_and_stay_between_them():
     assert abs(left) < 1e-5 and abs(right) < 1e-5
 
 
+def test_the_physical_parameters_are_read_by_name_and_branch(tube):
+    from jaxdea._design import _physical_logs
+
+    p = tube.params
+    logs = np.asarray(_physical_logs(p, ["eta0", "eta1", "k2", "K1"]))
+    assert np.allclose(np.exp(logs), [p.eta0, p.eta[0], p.k[1], p.K1], rtol=1e-12)
+
+
 def test_the_paper_campaigns_leave_K1_and_C3_undetermined(paper):
     """What the identification reports on the paper's campaigns: K1 ~100 %, C3 ~15 %, while
     C1, eps_r and rho_s are pinned to a fraction of a per cent."""
