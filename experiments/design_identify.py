@@ -17,11 +17,14 @@ for the campaign (at the reduced truth, the rig's sensors), the bias, and the co
 validation RMSE on the rig's validation records (one noise draw, shared), the
 IDA-PBC steady-state error on the rig at 1.88 and 1.95 cm with the paper's gains (the
 controller and observer built on the identified model), and the largest radius error of
-its static curve at u = 0 up to 0.95 of the limit point, where K1 and C3 show. Writes design_identify.json and
-design_identify.png.
+its static curve at u = 0 up to 0.95 of the limit point, where K1 and C3 show. `--exact`
+puts the reduced truth itself on the rig (no misspecification). Writes
+design_identify.json and design_identify.png.
 
     python experiments/design_identify.py --campaign D/campaign.json [--seeds 0-7]
-        [--branches 2] [--steps 15] [--out DIR] [--force]
+        [--only paper|designed] [--exact] [--branches 2] [--steps 15] [--out DIR] [--force]
+    python experiments/design_identify.py --merge A/design_identify.json B/design_identify.json
+        [--campaign D/campaign.json] --out C
 """
 
 import dataclasses
@@ -58,6 +61,8 @@ ap.add_argument("--seeds", default="0-7", help="noise seeds: a range a-b or a li
 ap.add_argument("--branches", type=int, default=2, help="creep branches of the fitted model")
 ap.add_argument("--steps", type=int, default=15, help="the joint fit's log steps (a third more linear)")
 ap.add_argument("--only", choices=("paper", "designed"), help="identify one campaign only")
+ap.add_argument("--exact", action="store_true",
+                help="the rig's tube is the reduced truth itself (the fitted model exactly: no misspecification)")
 ap.add_argument("--merge", nargs="+", metavar="JSON",
                 help="fit nothing: combine earlier runs' design_identify.json (one per campaign, --only) into one "
                      "table and figure; with --campaign, the predictions are computed again")
@@ -75,6 +80,9 @@ guess = _with_branches(true.params, np.asarray(true.params.k)[keep], np.asarray(
 red = reduced_truth(true.params, guess)
 ref = Tube(dataclasses.replace(_with_branches(true.params, red["k"], red["eta"]), eta0=red["eta0"]), true.geometry)
 ref_d = params_to_dict(ref.params)
+if args.exact:
+    true = ref
+    rig = rig.with_tube(ref)
 designed = read_campaign(args.campaign) if args.campaign else ()
 campaigns = {"paper": paper_campaign(ref), "designed": designed}
 if args.only:
@@ -232,7 +240,7 @@ seconds = time.perf_counter() - t_all
 print(f"{seconds:.0f} s")
 with open(js, "w") as f:
     json.dump({"campaign_file": args.campaign, "branches": args.branches, "steps": args.steps, "seeds": seeds,
-               "reference": ref_d, "predicted_relative_std": predicted, "fits": fits, "summary": summary,
+               "exact": args.exact, "reference": ref_d, "predicted_relative_std": predicted, "fits": fits, "summary": summary,
                "idapbc_true_model": truth_errors, "seconds": seconds}, f, indent=2, default=float)
 
 import matplotlib  # noqa: E402
@@ -253,7 +261,9 @@ for j, (nm, c) in enumerate(zip(fits, ("C1", "C0"))):
 ax.set_yscale("log")
 ax.set_xticks(x, shown)
 ax.set_ylabel("relative error [%]")
-ax.set_title(f"joint refinement over {len(seeds)} noise seeds, Table 1 tube, n = {args.branches}")
+ax.set_title(f"joint refinement over {len(seeds)} noise seeds, "
+             + (f"the {args.branches}-branch reduced truth" if args.exact else "Table 1 tube")
+             + f", n = {args.branches}")
 ax.legend(fontsize=8)
 fig.tight_layout()
 fig.savefig(png, dpi=120)
