@@ -154,16 +154,22 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
     if n_s < 8:
         return P, None, None
     white = float(np.std(np.diff(P, 2))) / np.sqrt(6.0)  # σ of white noise from second differences
+
+    def accepted(A, fit, rss):
+        """The smoothed input, its basis and information, if the basis leaves only white noise."""
+        if np.sqrt(rss / n_s) > 1.2 * white + 1e-12 * np.max(np.abs(P)):
+            return None
+        sigma = max(math.sqrt(rss / max(n_s - A.shape[1], 1)), 1e-3)  # floored at 1 mPa, as the syringe's level
+        return fit, A, np.linalg.qr(A, mode="r") / sigma
+
     knots = _commanded_knots(record)
     if knots is not None:
         A = knot_basis(t, *knots)
         if A.shape[1] <= n_s // 4:
-            coef = np.linalg.lstsq(A, P, rcond=None)[0]
-            fit = A @ coef
-            rss = float(np.sum((P - fit) ** 2))
-            if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
-                sigma = max(math.sqrt(rss / max(n_s - A.shape[1], 1)), 1e-3)
-                return fit, A, np.linalg.qr(A, mode="r") / sigma
+            fit = A @ np.linalg.lstsq(A, P, rcond=None)[0]
+            out = accepted(A, fit, float(np.sum((P - fit) ** 2)))
+            if out is not None:
+                return out
     x = 2 * (t - t[0]) / max(t[-1] - t[0], 1e-300) - 1
     best = None
     for deg in range(1, min(max_degree, n_s // 4) + 1):
@@ -174,10 +180,9 @@ def _smoothed_pressure(record: Record, window: float = 1.0, max_degree: int = 15
         if best is None or bic < best[0]:
             best = (bic, fit, rss, deg)
     _, fit, rss, deg = best
-    if np.sqrt(rss / n_s) <= 1.2 * white + 1e-12 * np.max(np.abs(P)):
-        A = np.polynomial.chebyshev.chebvander(x, deg)
-        sigma = max(math.sqrt(rss / max(n_s - deg - 1, 1)), 1e-3)  # floored at 1 mPa, as the syringe's level
-        return fit, A, np.linalg.qr(A, mode="r") / sigma
+    out = accepted(np.polynomial.chebyshev.chebvander(x, deg), fit, rss)
+    if out is not None:
+        return out
     n = int(round(window / dt)) | 1
     if n < 5 or n_s <= n:
         return P, None, None
