@@ -234,6 +234,7 @@ def noisy_signal(x) -> bool:
 
 
 FIT_RATE = 100.0  # [Hz]: a record sampled faster is fitted as block means at this rate where it is slow
+SETTLE_NEWTON = 5  # Newton steps to a closed syringe's starting pressure (from the first sample's noise)
 SETTLE_TIME = 1.0  # [s]: after a change of the voltage, the samples of this long are fitted one by one
 
 
@@ -439,18 +440,21 @@ def replay_states(tube: Tube, exp: Experiment, substeps: int = 1, method: str = 
             return 1.0 / (a + b * v_mean + b * (1.0 + pressure_slope) * (tube.swept_volume(r) - v_mean)) - p_atm \
                 + pressure_offset
 
-        # the start: at rest on the gas law (a fixed point of r ↦ equilibrium at gas(r),
-        # a contraction: the syringe's ~1 Pa/µm against the tube's compliance); from the
-        # law at the measured first radius (in a loop, so that the equilibrium (the
-        # largest piece of this program) is traced and compiled once)
+        # the start: at rest on the gas law, the root of g(P) = gas(r_eq(P)) - P, by Newton's
+        # method on P from the measured first pressure. The plain iteration P ← gas(r_eq(P))
+        # contracts only by the syringe's stiffness times the tube's compliance, slowly at
+        # the pre-stretch, so what it leaves would follow the first sample's noise and start
+        # a transient the creep branches would fit. In a loop, so that the equilibrium (the
+        # largest piece of this program) is traced and compiled once
         def settle(_, carry):
             P, _x = carry
-            x = equilibrium(tube, P, exp.voltage[0], check=False)
-            return gas(x[0]), x
+            x, dx = jax.jvp(lambda P: equilibrium(tube, P, exp.voltage[0], check=False), (P,), (jnp.ones_like(P),))
+            g, dg = jax.jvp(gas, (x[0],), (dx[0],))
+            return P + (g - P) / (1.0 - dg), x
 
         P_start = jnp.asarray(exp.pressure[0] + pressure_offset, jnp.float64)
         x_start = jnp.zeros(tube.n_state, jnp.float64)
-        _, x0 = jax.lax.fori_loop(0, 7, settle, (P_start, x_start))
+        _, x0 = jax.lax.fori_loop(0, SETTLE_NEWTON, settle, (P_start, x_start))
     else:
         x0 = equilibrium(tube, exp.pressure[0], exp.voltage[0], check=False)
 
@@ -1162,7 +1166,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     - `syringe`: how blocked-syringe records are replayed. `"closed"`: the fitted gas law
       closed on the simulated radius, the rig's own system. `"input"`: the law evaluated
       at the measured radius drives the replay, whose loss landscape is easier from a far
-      start. `"auto"`: closed in the joint refinement, input in the other stages.
+      start; the laser's noise then enters the replay as an input, so the standard errors
+      are smaller than the estimates' scatter, and those of a closed replay (the joint
+      refinement's) are the ones to quote. `"auto"`: closed in the joint refinement, input
+      in the other stages.
     - `static`: Θ1 on ramps at u = 0 first solves the static force balance for the Yeoh
       constants (`static_start`, one linear least-squares solve) and starts there when
       that lowers the loss; under `coordinates="auto"` the fit then runs in linear

@@ -164,6 +164,13 @@ def test_syringe_pressure_removes_the_sensor_noise():
         stats[mode] = (float(np.sqrt(np.mean(res ** 2))), float(np.corrcoef(res[:-1], res[1:])[0, 1]))
     assert stats["gas-law"][1] < 0.1 < 0.15 < stats["syringe"][1], stats
     assert stats["gas-law"][0] < 1.08 and stats["syringe"][0] > stats["gas-law"][0] + 0.05, stats
+    # the replay starts at rest on the fitted law, whatever the first (noisy) pressure sample:
+    # a start that followed it would begin every record with a transient of its own
+    e = experiment_from_record(cr.record, fit_rate=None)
+    R0, _ = rep(TRUE, e, 1)
+    for dP in (-3.0 * sensor, 3.0 * sensor):
+        R1, _ = rep(TRUE, dataclasses.replace(e, pressure=e.pressure.at[0].add(dP)), 1)
+        assert float(np.max(np.abs(np.asarray(R1) - np.asarray(R0)))) < 1e-12
 
 
 def test_smoothed_pressure_of_a_ramp_averages_the_sensor_noise():
