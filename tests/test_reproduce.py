@@ -119,7 +119,7 @@ def test_tuning_within_the_rig_limits_runs_at_both_targets_without_a_trip(run):
     out, res = run
     d = res["deployable_tuning"]
     for target in ("1.95cm", "1.88cm"):
-        tuned, paper = d["targets"][target]["nominal tuning"], d["targets"][target]["paper"]
+        tuned = d["targets"][target]["nominal tuning"]
         assert tuned["tripped"] is False and tuned["stable"] is True
         assert tuned["peak_field_V_per_m"] <= d["max_field_V_per_m"]
     # from the paper's point, by the tuned measure: never worse than where it started
