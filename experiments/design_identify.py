@@ -64,11 +64,12 @@ ap.add_argument("--only", choices=("paper", "designed"), help="identify one camp
 ap.add_argument("--exact", action="store_true",
                 help="the rig's tube is the reduced truth itself (the fitted model exactly: no misspecification)")
 ap.add_argument("--merge", nargs="+", metavar="JSON",
-                help="fit nothing: combine earlier runs' design_identify.json (one per campaign, --only) into one "
-                     "table and figure; with --campaign, the predictions are computed again")
+                help="fit nothing: combine earlier runs' design_identify.json (per campaign, --only; runs of one "
+                     "campaign over other seeds are pooled) into one table and figure; with --campaign, the "
+                     "predictions are computed again")
 args = ap.parse_args()
-if not (args.campaign or args.merge):
-    ap.error("give --campaign D/campaign.json (or --merge earlier runs)")
+if not (args.campaign or args.merge or args.only == "paper"):
+    ap.error("give --campaign D/campaign.json (or --only paper, or --merge earlier runs)")
 seeds = (list(range(int(args.seeds.split("-")[0]), int(args.seeds.split("-")[1]) + 1)) if "-" in args.seeds
          else [int(s) for s in args.seeds.split(",")])
 js, png = outputs(args.out, ["design_identify.json", "design_identify.png"], args.force)
@@ -84,7 +85,7 @@ if args.exact:
     true = ref
     rig = rig.with_tube(ref)
 designed = read_campaign(args.campaign) if args.campaign else ()
-campaigns = {"paper": paper_campaign(ref), "designed": designed}
+campaigns = {"paper": paper_campaign(ref), "designed": designed} if designed else {"paper": paper_campaign(ref)}
 if args.only:
     campaigns = {args.only: campaigns[args.only]}
 SCALARS = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p", "eta0")
@@ -165,14 +166,18 @@ def identify_over_seeds():
 
 t_all = time.perf_counter()
 if args.merge:
-    predicted, fits, truth_errors = {}, {}, None
-    for path in args.merge:
+    predicted, fits, truth_errors, seeds = {}, {}, None, set()
+    for path in args.merge:  # runs of one campaign over other seeds are pooled
         with open(path) as f:
             earlier = json.load(f)
-        predicted.update(earlier["predicted_relative_std"])
-        fits.update(earlier["fits"])
+        for nm, se in earlier["predicted_relative_std"].items():
+            predicted.setdefault(nm, se)
+        for nm, rows in earlier["fits"].items():
+            known = {r["seed"] for r in fits.get(nm, [])}
+            fits.setdefault(nm, []).extend(r for r in rows if r["seed"] not in known)
         truth_errors = earlier["idapbc_true_model"]
-        seeds = earlier["seeds"]
+        seeds |= set(earlier["seeds"])
+    seeds = sorted(seeds)
     if args.campaign:  # predicted again, from the campaign file
         predicted = predict(fits)
 else:
@@ -261,7 +266,7 @@ for j, (nm, c) in enumerate(zip(fits, ("C1", "C0"))):
 ax.set_yscale("log")
 ax.set_xticks(x, shown)
 ax.set_ylabel("relative error [%]")
-ax.set_title(f"joint refinement over {len(seeds)} noise seeds, "
+ax.set_title("joint refinement over noise seeds (" + ", ".join(f"{nm} {len(rows)}" for nm, rows in fits.items()) + "), "
              + (f"the {args.branches}-branch reduced truth" if args.exact else "Table 1 tube")
              + f", n = {args.branches}")
 ax.legend(fontsize=8)
