@@ -383,6 +383,9 @@ class _Inputs(eqx.Module):
     n_pressure_knots: jax.Array  # the pressure knots before the padding
     blocked: bool = eqx.field(static=True)
     n_grid: int = eqx.field(static=True)
+    # a grid of the rig's own samples: the voltage is held between them, as the rig holds
+    # it (a coarser grid interpolates the commanded curve)
+    zoh: bool = eqx.field(static=True, default=False)
 
 
 def _pad(times, values, duration):
@@ -399,7 +402,7 @@ def _inputs(exp: DesignedExperiment, pressure=None, voltage=None) -> _Inputs:
     vt, vv = _pad(exp.voltage_times, exp.voltage if voltage is None else voltage, d)
     return _Inputs(pt, pv, vt, vv, d, jnp.asarray(exp.sample_rate, jnp.float64), jnp.asarray(exp.smooth),
                    jnp.asarray(exp.campaign.startswith("theta2")), jnp.asarray(exp.pressure_times.shape[0]),
-                   exp.blocked, exp.grid_points)
+                   exp.blocked, exp.grid_points, exp.grid_points == exp.n_samples)
 
 
 def _n_nuisances(exp: DesignedExperiment) -> int:
@@ -443,10 +446,15 @@ def _states(theta, nuisance, inp: _Inputs, prob: _Problem):
         P0 = inp.pressure[0]
         r_b = jax.lax.stop_gradient(equilibrium(base, P0, 0.0, check=False)[0])
         gas = jax.lax.stop_gradient(_gas_law(base, prob.rig, P0, r_b))
-        e = Experiment(ts, jnp.full(n, P0), u, zeros, zeros, jnp.ones(n, bool), cmask, False, gas, True)
+        e = Experiment(ts, jnp.full(n, P0), u, zeros, zeros, jnp.ones(n, bool), cmask, inp.zoh, gas, True)
+        # the slope is corrected about the nominal run's mean swept volume, as the fit
+        # corrects it about its record's: there the regression's level and slope are
+        # independent, which their priors assume (the law itself does not change)
+        nominal = jax.lax.stop_gradient(replay_states(base, e, prob.substeps))
+        e = dataclasses.replace(e, gas=gas.at[3].set(jnp.mean(jax.vmap(base.swept_volume)(nominal[:, 0]))))
         xs = replay_states(tube, e, prob.substeps, pressure_offset=nuisance[0], pressure_slope=nuisance[1])
     else:
-        e = Experiment(ts, P, u, zeros, zeros, jnp.ones(n, bool), cmask, False)
+        e = Experiment(ts, P, u, zeros, zeros, jnp.ones(n, bool), cmask, inp.zoh)
         xs = replay_states(tube, e, prob.substeps)
     return tube, xs, ts, u, cmask
 

@@ -115,6 +115,32 @@ def test_the_information_is_that_of_the_replayed_radius(tube):
     assert np.allclose(F, F_fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(F)))
 
 
+def test_the_information_of_blocked_steps_is_the_fits_own():
+    """The design's information on two blocked-syringe steps against the joint fit's
+    Gauss–Newton information on their rig records, at the truth: the same replay (the
+    voltage held between samples, as the rig holds it), the same nuisances (the law's
+    level and slope, the slope about the record's mean swept volume). Compared as the
+    parameters' precision with the nuisances marginalised, so that a nuisance the two
+    model differently shows."""
+    from jaxdea import TubeParams, fit_stage
+
+    tube = Tube(dataclasses.replace(TubeParams(), k=jnp.array([610.0, 1760.0]), eta=jnp.array([130.0, 1.18])))
+    steps = paper_campaign(tube, step_s=2.0)[1:]
+    records = [r.record for r in run_design_on_rig(VirtualRig(tube=tube), steps, seed=0)]
+    fit = fit_stage("joint", records, tube, max_steps=1, coordinates="log", jacobian="exact", prior_sigma=None)
+    info = fisher_information(tube, steps)
+    p = info.n_params
+    design_cov = np.linalg.inv(info.matrix())[:p, :p]
+    sd = np.asarray(fit.std_log)
+    fit_cov = np.asarray(fit.correlation) * np.outer(sd, sd)
+    assert list(fit.labels) == info.labels[:p]
+    for name in ("eps_r", "rho_s", "eta0", "k1", "eta1", "k2", "eta2"):
+        i = info.labels.index(name)
+        design_std = 1.0 / np.sqrt(np.linalg.inv(design_cov)[i, i])
+        fit_std = 1.0 / np.sqrt(np.linalg.inv(fit_cov)[i, i])
+        assert design_std == pytest.approx(fit_std, rel=0.02), name
+
+
 @pytest.fixture(scope="module")
 def problem(tube, paper):
     """The default design problem (the CLI's): the two steps fixed, two experiments free."""
