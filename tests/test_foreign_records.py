@@ -234,7 +234,7 @@ def _fit_of(params, loss, n=1000):
 def test_the_joint_grows_a_branch_only_where_the_records_ask_for_one(monkeypatch):
     """At the noise floor, or where the next branch is faster than the samples resolve, no
     fit is run; otherwise a grown fit is kept while the BIC falls."""
-    from jaxdea import _identify
+    from jaxdea._identify import _order
     records = [step_record(4e3, 107.4, 0.1)]  # 1 kHz
     two = dataclasses.replace(jaxdea.DEFAULT_PARAMS, k=jaxdea.DEFAULT_PARAMS.k[:2], eta=jaxdea.DEFAULT_PARAMS.eta[:2])
     ran = []
@@ -244,16 +244,16 @@ def test_the_joint_grows_a_branch_only_where_the_records_ask_for_one(monkeypatch
         ran.append(n)
         return _fit_of(start.params, {3: 2e3, 4: 1.99e3}[n])
 
-    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    monkeypatch.setattr(_order, "fit_stage", fit_stage)
     at_floor = _fit_of(two, 1000.0 + 5 * np.sqrt(2000.0))
-    assert _identify._more_branches(at_floor, records, GEOMETRY, {}, None) is at_floor and ran == []
+    assert _order._more_branches(at_floor, records, GEOMETRY, {}, None) is at_floor and ran == []
     far = _fit_of(two, 1e5)
-    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    got = _order._more_branches(far, records, GEOMETRY, {}, None)
     # three branches pay their way; the fourth (Table 1's 0.67 ms) is faster than ten 1 ms samples
     assert np.size(got.params.k) == 3 and ran == [3] and got.loss == 2e3 and got.seconds == 2.0
     ran.clear()
-    monkeypatch.setattr(_identify, "RESOLVED_SAMPLES", 0.1)
-    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    monkeypatch.setattr(_order, "RESOLVED_SAMPLES", 0.1)
+    got = _order._more_branches(far, records, GEOMETRY, {}, None)
     # the fourth lowers the loss too little for its two parameters: three are kept, its time counted
     assert ran == [3, 4] and np.size(got.params.k) == 3 and got.seconds == 3.0
 
@@ -261,7 +261,7 @@ def test_the_joint_grows_a_branch_only_where_the_records_ask_for_one(monkeypatch
 def test_a_joint_start_that_fails_on_the_ramp_starts_from_the_ramps_elastic_constants(monkeypatch):
     """Θ2 at a prescribed pressure fits the Yeoh constants on the steps alone; where they
     carry the ramp past the tube's limit point, the joint refinement starts from Θ1's."""
-    from jaxdea import _identify
+    from jaxdea._identify import _order
     theta1 = dataclasses.replace(jaxdea.DEFAULT_PARAMS, C1=jnp.asarray(2.9e5), C3=jnp.asarray(700.0))
     theta2 = dataclasses.replace(theta1, C1=jnp.asarray(2.0e5), C3=jnp.asarray(1.0))
     starts = []
@@ -272,16 +272,16 @@ def test_a_joint_start_that_fails_on_the_ramp_starts_from_the_ramps_elastic_cons
             raise jaxdea.FitError("stage joint: the start gives a non-finite loss")
         return _fit_of({"theta1": theta1, "theta2": theta2, "joint": start.params}[stage], 1.0)
 
-    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    monkeypatch.setattr(_order, "fit_stage", fit_stage)
     said = []
-    tube, fits = _identify.identify([ramp_record(1.0, 100.0)], stages=("theta1", "theta2", "joint"),
+    tube, fits = _order.identify([ramp_record(1.0, 100.0)], stages=("theta1", "theta2", "joint"),
                                     progress=said.append)
     assert starts[2] == ("joint", 2.0e5, 1.0) and starts[3] == ("joint", 2.9e5, 700.0)
     assert any("started from stage theta1's" in s for s in said)
     # a failure of any other stage is the caller's to see
-    monkeypatch.setattr(_identify, "fit_stage", lambda *a, **k: (_ for _ in ()).throw(jaxdea.FitError("x")))
+    monkeypatch.setattr(_order, "fit_stage", lambda *a, **k: (_ for _ in ()).throw(jaxdea.FitError("x")))
     with pytest.raises(jaxdea.FitError):
-        _identify.identify([ramp_record(1.0, 100.0)], stages=("theta1", "joint"))
+        _order.identify([ramp_record(1.0, 100.0)], stages=("theta1", "joint"))
 
 
 def test_an_undeclared_noise_is_estimated_from_the_records():
@@ -308,7 +308,7 @@ def test_an_undeclared_noise_is_estimated_from_the_records():
 
 
 def test_a_branch_the_joint_switched_off_is_grown_again_in_its_place(monkeypatch):
-    from jaxdea import _identify
+    from jaxdea._identify import _order
     records = [step_record(4e3, 107.4, 0.1)]
     p = jaxdea.DEFAULT_PARAMS
     k, eta = np.asarray(p.k[:3]).copy(), np.asarray(p.eta[:3]).copy()
@@ -320,22 +320,22 @@ def test_a_branch_the_joint_switched_off_is_grown_again_in_its_place(monkeypatch
         ran.append(np.asarray(start.params.k))
         return _fit_of(start.params, 2e3)
 
-    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
-    got = _identify._more_branches(_fit_of(dead, 1e5), records, GEOMETRY, {}, None)
+    monkeypatch.setattr(_order, "fit_stage", fit_stage)
+    got = _order._more_branches(_fit_of(dead, 1e5), records, GEOMETRY, {}, None)
     # the third branch grows beside the two live ones, the dead one dropped
     assert len(ran) == 1 and ran[0].size == 3 and np.all(ran[0] > 1.0) and np.size(got.params.k) == 3
 
 
 def test_a_branch_the_records_do_not_determine_is_not_kept(monkeypatch):
-    from jaxdea import _identify
+    from jaxdea._identify import _order
     records = [step_record(4e3, 107.4, 0.1)]
     two = dataclasses.replace(jaxdea.DEFAULT_PARAMS, k=jaxdea.DEFAULT_PARAMS.k[:2], eta=jaxdea.DEFAULT_PARAMS.eta[:2])
 
     def fit_stage(stage, recs, start, **kw):  # a far lower loss, but two branches trade
         return dataclasses.replace(_fit_of(start.params, 2e3), unidentifiable=["k1", "eta3", "rho_p"])
 
-    monkeypatch.setattr(_identify, "fit_stage", fit_stage)
+    monkeypatch.setattr(_order, "fit_stage", fit_stage)
     far = _fit_of(two, 1e5)
-    got = _identify._more_branches(far, records, GEOMETRY, {}, None)
+    got = _order._more_branches(far, records, GEOMETRY, {}, None)
     assert np.size(got.params.k) == 2 and got.loss == 1e5
-    assert _identify._undetermined_branches(fit_stage(None, None, jaxdea.Tube())) == ["k1", "eta3"]
+    assert _order._undetermined_branches(fit_stage(None, None, jaxdea.Tube())) == ["k1", "eta3"]

@@ -12,7 +12,6 @@ import jaxdea
 from jaxdea import Record, VirtualRig, fit_stage, perturbed_tube
 from jaxdea._campaigns import Condition, run_condition
 from jaxdea._identify import (
-    P_ATM,
     _smoothed_pressure,
     experiment_from_record,
     replay,
@@ -21,6 +20,7 @@ from jaxdea._identify import (
     substeps_for,
 )
 from jaxdea.cli import main
+from jaxdea.constants import P_ATM
 
 # a true tube with two creep branches (Table 1's 0.21 s and 0.67 ms ones), ±10 % off
 BASE = jaxdea.Tube(dataclasses.replace(jaxdea.TubeParams(), k=jax.numpy.array([610.0, 1760.0]),
