@@ -3,7 +3,7 @@ model with an estimated pressure offset (the paper's open problem of section 5).
 
 Why an EKF, and why the offset. The paper's static error in Fig. 17 is blamed on its
 linear Luenberger observer, but on the virtual rig the same loop fed with the *true*
-state keeps a static error of the same size (−50 … −170 µm on the second tube): the
+state keeps a static error of the same size (docs/beyond-the-paper.md): the
 error is the controller's model being wrong (every parameter of the second tube is
 up to 10 % off Table 1), so $Q^*(r^*)$ is the wrong charge. No observer of the state
 alone can remove that — it needs an estimate of what the model gets wrong. The

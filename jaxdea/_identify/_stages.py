@@ -118,41 +118,13 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     **Returns:** a `FitResult`: the fitted tube, the loss and its history, the standard
     errors, correlations and singular values, and the parameters not determined.
     """
-    if stage not in STAGES:
-        raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
-    if jacobian not in ("exact", "frozen"):
-        raise JaxdeaError(f"unknown jacobian {jacobian!r}; choose 'exact' or 'frozen'")
-    if not (isinstance(bootstrap, int) and (bootstrap == 0 or bootstrap >= 2)):
-        raise JaxdeaError(f"bootstrap = {bootstrap!r}: give 0 (none) or at least 2 refits (a scatter needs two)")
-    unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
-    if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
-        raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
-    names = tuple(nm for nm in STAGE_PARAMS[stage] if nm not in fixed)
-    if not names:
-        raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
+    _check_options(stage, optimizer, jacobian, bootstrap, fixed, elastic, syringe, coordinates, tolerance)
     chosen = _records_for_stage(stage, records)
-    if elastic not in ("auto", "held"):
-        raise JaxdeaError(f"elastic={elastic!r}: choose 'auto' or 'held'")
-    if stage == "theta2" and elastic == "auto" and not any(r.metadata.get("syringe") == "blocked" for r in chosen):
-        # at a prescribed pressure the steps' radius at rest is a point of the static curve,
-        # which no pressure level of the fit can take up: the Yeoh constants are fitted too
-        names = tuple(nm for nm in ("Ca", "Cb", "Cg") if nm not in fixed) + names
+    names = _stage_names(stage, fixed, elastic, chosen)
     signals = STAGE_SIGNALS[stage]
     if stage == "joint":
         signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
-    if syringe not in ("auto", "closed", "input"):
-        raise JaxdeaError(f"syringe={syringe!r}: choose 'auto', 'closed' or 'input'")
-    closed = syringe == "closed" or (syringe == "auto" and stage == "joint")
-    exps = [experiment_from_record(r, pressure="auto" if closed or r.metadata.get("syringe") != "blocked"
-                                   else "syringe") for r in chosen]
-    if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
-        exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
-                else e for e in exps]
-    if coordinates not in ("auto", "linear", "log"):
-        raise JaxdeaError(f"coordinates={coordinates!r}: choose 'log', 'linear' or 'auto'")
-    if coordinates == "linear" and optimizer == "optax":
-        raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
-                          "cannot step around; use coordinates='log' with optimizer='optax'")
+    exps = _stage_experiments(stage, chosen, syringe == "closed" or (syringe == "auto" and stage == "joint"))
     guess = None  # the static force balance's Yeoh constants, solved once for the whole stage
     if static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(names) \
             and all(not np.any(np.asarray(e.voltage)) for e in exps):
@@ -169,11 +141,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         coordinates = "linear"
         optimizer = "lm-jax" if optimizer == "lm" else optimizer
     if coordinates == "auto":
-        two_phase = (optimizer != "optax" and stage in ("theta1", "joint")
-                     and any(nm in names for nm in ("Ca", "Cb", "Cg")))
-        if not two_phase:
-            coordinates = "log"
-        else:  # theta1: a third of the steps in log, the rest linear; joint: all in log, a third more linear
+        if optimizer != "optax" and stage in ("theta1", "joint") and any(nm in names for nm in ("Ca", "Cb", "Cg")):
+            # theta1: a third of the steps in log, the rest linear; joint: all in log, a third more linear
             common = dict(optimizer=optimizer, sigma_radius=sigma_radius, sigma_current=sigma_current,
                           max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
                           prior=prior or start, fixed=fixed, jacobian=jacobian, pressure_offsets=pressure_offsets,
@@ -186,99 +155,185 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
                             coordinates="linear", bootstrap=bootstrap, seed=seed, **common)
             return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
+        coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
-    # the compiled residual and Jacobian are always the log layout's; a linear fit goes
-    # through them by the chain rule (`_via_log_coordinates`), so the two phases of
-    # `coordinates="auto"` share one compilation
-    core = dataclasses.replace(layout, coordinates="log")
-    res = make_residuals(exps, core, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                         max_step=max_step, pressure_offsets=pressure_offsets,
-                         pressure_slopes=pressure_offsets and pressure_slopes, ramp_pressure=ramp_pressure)
-    data_mask = res.mask
-    n_p, n_off, n_sl, n_rp = layout.size(), res.n_offsets, res.n_slopes, res.n_ramp
-    names = [r.path or r.metadata.get("condition", "record") for r in chosen]
-
-    def name_of(e):
-        return names[next(k for k, e2 in enumerate(exps) if e2 is e)]
-
-    members = [e for g in res.members if g[0].closed_syringe for e in g] if n_off else []
-    rec_names = [name_of(e) for e in members]
-    ramps = [e for g in res.members if g[0].pressure_basis is not None for e in g] if n_rp else []
-    off_labels = ([f"pressure_offset:{nm}" for nm in rec_names] + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
-                  + [f"ramp_pressure:{name_of(e)}:c{j}" for e in ramps for j in range(int(e.pressure_basis.shape[1]))])
-    labels = layout.labels + off_labels
-    n_x = n_off + n_sl + n_rp
-    scales = np.concatenate([layout.scales(), np.ones(n_x)])
-    theta0 = jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_x)])
-    prior_params = (prior or start).params
-    if np.shape(prior_params.k) != np.shape(start.params.k):  # a prior of another order: its creep from the start
-        prior_params = _with_branches(prior_params, start.params.k, start.params.eta)
-    centre = layout.to_theta(prior_params)
-    # one compilation of the objective and one of its Jacobian per stage and record shapes,
-    # shared by the optimiser, the covariance and the bootstrap (and by later fits of
-    # records of the same shapes, in either coordinates)
-    fixed_args = (res.groups, res.subs, core, start, tuple(signals), sigma_radius, sigma_current)
-    centre_core = core.to_theta(prior_params)
-
-    def res_jit(theta, _=None):
-        return _objective_jit(theta, *fixed_args, False, centre_core, prior_sigma, res.nuisances)
-
-    def jac_jit(theta, _=None):
-        return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre_core, prior_sigma,
-                                       res.nuisances)
-
-    if layout.coordinates != "log":
-        res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, centre, prior_sigma, data_mask.size)
+    prob = _StageProblem.build(stage, chosen, exps, layout, start, prior or start, signals, sigma_radius,
+                               sigma_current, max_step, prior_sigma, jacobian, pressure_offsets,
+                               pressure_offsets and pressure_slopes, ramp_pressure)
 
     t0 = time.perf_counter()
-    history = [float(jnp.sum(res_jit(theta0) ** 2))]
+    theta0 = prob.theta0
+    history = [float(jnp.sum(prob.res(theta0) ** 2))]
     if not np.isfinite(history[0]):
         raise FitError(f"stage {stage}: the start gives a non-finite loss (beyond pull-in on some record?)")
     if guess is not None:
-        theta_s = jnp.concatenate([layout.to_theta(guess), jnp.zeros(n_x)])
-        loss_s = float(jnp.sum(res_jit(theta_s) ** 2))
-        if progress:
-            progress(f"{stage}: the force balance with the creep's lag gives C1 {float(guess.C1):.4g}, "
-                     f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g} and the creep scaled by "
-                     f"{creep_scale:.3g}: loss {loss_s:.4g}"
-                     + ("" if loss_s < history[0] else " (no better than the start: not used)"))
-        if loss_s < history[0]:
-            theta0, history = theta_s, [loss_s]
+        theta0, history = _static_or_start(prob, guess, creep_scale, theta0, history, progress, stage)
     if progress:
-        progress(f"{stage}: {n_p} parameters" + (f" and {n_off} pressure level(s)" if n_off else "")
-                 + (" and slope(s)" if n_sl else "") + (f", {n_rp} ramp pressure coefficient(s)" if n_rp else "")
+        progress(f"{stage}: {layout.size()} parameters" + (f" and {prob.n_off} pressure level(s)" if prob.n_off else "")
+                 + (" and slope(s)" if prob.n_sl else "")
+                 + (f", {prob.n_rp} ramp pressure coefficient(s)" if prob.n_rp else "")
                  + f", {len(exps)} record(s), start loss {history[0]:.4g}")
-    if tolerance == "staged":
-        tol = STAGED_FRACTION * float(np.sum(data_mask))
-    elif isinstance(tolerance, str) or not tolerance > 0:
-        raise JaxdeaError(f"tolerance={tolerance!r}: give a positive decrement, or 'staged'")
-    else:
-        tol = float(tolerance)
+    tol = STAGED_FRACTION * float(np.sum(prob.data_mask)) if tolerance == "staged" else float(tolerance)
     if optimizer in ("lm", "trf"):
-        theta, iters, reason = _scipy_lsq(res_jit, jac_jit, theta0, optimizer, max_steps, history, progress, stage,
+        theta, iters, reason = _scipy_lsq(prob.res, prob.jac, theta0, optimizer, max_steps, history, progress, stage,
                                           tol)
     elif optimizer == "lm-jax":
-        theta, iters, reason = _lm(res_jit, jac_jit, theta0, max_steps, rtol, history, progress, stage, tol)
-    elif optimizer == "optax":
-        theta, iters = _optax(res_jit, theta0, max_steps, learning_rate, history, progress, stage)
-        reason = f"ran its {max_steps} steps"
+        theta, iters, reason = _lm(prob.res, prob.jac, theta0, max_steps, rtol, history, progress, stage, tol)
     else:
-        raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
-    r_opt, J_opt = np.asarray(res_jit(theta)), np.asarray(jac_jit(theta))
-    loss = float(r_opt @ r_opt)
-    decrement = gauss_newton_decrement(J_opt, r_opt)
-    params = layout.from_theta(theta[:n_p], start.params)
-    # on the W > 0 cone's face Cγ = 0, where the stage's optimum may lie
-    at_boundary = "Cg" in layout.names and \
-        float(yeoh_to_abc(params.C1, params.C2, params.C3)[2]) < 1e-4 * float(params.C1)
+        theta, iters = _optax(prob.res, theta0, max_steps, learning_rate, history, progress, stage)
+        reason = f"ran its {max_steps} steps"
     if tolerance == "staged":  # a looser stop and, through `identify`, a third of the budget, on purpose
         reason = (reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
                   .replace(f"(below {tol:.3g})", f"(below {tol:.3g}, a thousandth of the noise's loss: close "
                            "enough for the next stage)"))
     if progress:
         progress(f"{stage}: stopped: {reason}")
-    if progress and decrement > max(1.0, tol) and tolerance != "staged":
-        if at_boundary:
+    return _result(prob, theta, iters, reason, history, time.perf_counter() - t0, tol, tolerance == "staged",
+                   progress, bootstrap, seed, optimizer, max_steps)
+
+
+def _check_options(stage, optimizer, jacobian, bootstrap, fixed, elastic, syringe, coordinates, tolerance):
+    """Refuse an unknown choice before anything is compiled, naming the value and what is allowed."""
+    if stage not in STAGES:
+        raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
+    if optimizer not in ("lm", "trf", "lm-jax", "optax"):
+        raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
+    if jacobian not in ("exact", "frozen"):
+        raise JaxdeaError(f"unknown jacobian {jacobian!r}; choose 'exact' or 'frozen'")
+    if not (isinstance(bootstrap, int) and (bootstrap == 0 or bootstrap >= 2)):
+        raise JaxdeaError(f"bootstrap = {bootstrap!r}: give 0 (none) or at least 2 refits (a scatter needs two)")
+    unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
+    if unknown:  # names of other stages are ignored here (`identify` passes one list to every stage)
+        raise JaxdeaError(f"fixed={unknown}: not parameter names; choose from {', '.join(STAGE_PARAMS['joint'])}")
+    if all(nm in fixed for nm in STAGE_PARAMS[stage]):
+        raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
+    if elastic not in ("auto", "held"):
+        raise JaxdeaError(f"elastic={elastic!r}: choose 'auto' or 'held'")
+    if syringe not in ("auto", "closed", "input"):
+        raise JaxdeaError(f"syringe={syringe!r}: choose 'auto', 'closed' or 'input'")
+    if coordinates not in ("auto", "linear", "log"):
+        raise JaxdeaError(f"coordinates={coordinates!r}: choose 'log', 'linear' or 'auto'")
+    if coordinates == "linear" and optimizer == "optax":
+        raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
+                          "cannot step around; use coordinates='log' with optimizer='optax'")
+    if tolerance != "staged" and (isinstance(tolerance, str) or not tolerance > 0):
+        raise JaxdeaError(f"tolerance={tolerance!r}: give a positive decrement, or 'staged'")
+
+
+def _stage_names(stage, fixed, elastic, chosen) -> tuple:
+    """The parameters a stage moves: its own, less the fixed ones, and for Θ2 at a
+    prescribed pressure the Yeoh constants too."""
+    names = tuple(nm for nm in STAGE_PARAMS[stage] if nm not in fixed)
+    if stage == "theta2" and elastic == "auto" and not any(r.metadata.get("syringe") == "blocked" for r in chosen):
+        # at a prescribed pressure the steps' radius at rest is a point of the static curve,
+        # which no pressure level of the fit can take up: the Yeoh constants are fitted too
+        names = tuple(nm for nm in ("Ca", "Cb", "Cg") if nm not in fixed) + names
+    return names
+
+
+def _stage_experiments(stage, chosen, closed: bool) -> list:
+    """The stage's records made ready to replay: a blocked syringe closed on the simulated
+    radius or driven by its law at the measured one; ρ up to the end of its current window."""
+    exps = [experiment_from_record(r, pressure="auto" if closed or r.metadata.get("syringe") != "blocked"
+                                   else "syringe") for r in chosen]
+    if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
+        exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
+                else e for e in exps]
+    return exps
+
+
+@dataclasses.dataclass
+class _StageProblem:
+    """A stage's least-squares problem: the compiled residual and Jacobian in the fit
+    coordinates, the start θ, and the labels of the parameters and the nuisances."""
+
+    stage: str
+    layout: Layout
+    start: Tube
+    res: Callable
+    jac: Callable
+    theta0: jnp.ndarray
+    labels: list
+    off_labels: list
+    scales: np.ndarray
+    data_mask: np.ndarray
+    n_off: int
+    n_sl: int
+    n_rp: int
+    rec_names: list  # the blocked-syringe records' names, in the order of their nuisances
+    ramps: list  # (name, experiment) of each ramp whose pressure polynomial is corrected
+
+    @classmethod
+    def build(cls, stage, chosen, exps, layout, start, prior, signals, sigma_radius, sigma_current, max_step,
+              prior_sigma, jacobian, pressure_offsets, pressure_slopes, ramp_pressure):
+        # the compiled residual and Jacobian are always the log layout's; a linear fit goes
+        # through them by the chain rule (`_via_log_coordinates`), so the two phases of
+        # `coordinates="auto"` share one compilation
+        core = dataclasses.replace(layout, coordinates="log")
+        res = make_residuals(exps, core, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
+                             max_step=max_step, pressure_offsets=pressure_offsets, pressure_slopes=pressure_slopes,
+                             ramp_pressure=ramp_pressure)
+        n_off, n_sl, n_rp = res.n_offsets, res.n_slopes, res.n_ramp
+        names = [r.path or r.metadata.get("condition", "record") for r in chosen]
+
+        def name_of(e):
+            return names[next(k for k, e2 in enumerate(exps) if e2 is e)]
+
+        members = [e for g in res.members if g[0].closed_syringe for e in g] if n_off else []
+        rec_names = [name_of(e) for e in members]
+        ramps = [(name_of(e), e) for g in res.members if g[0].pressure_basis is not None for e in g] if n_rp else []
+        off_labels = ([f"pressure_offset:{nm}" for nm in rec_names]
+                      + [f"pressure_slope:{nm}" for nm in rec_names[:n_sl]]
+                      + [f"ramp_pressure:{nm}:c{j}" for nm, e in ramps for j in range(int(e.pressure_basis.shape[1]))])
+        n_x = n_off + n_sl + n_rp
+        prior_params = prior.params
+        if np.shape(prior_params.k) != np.shape(start.params.k):  # a prior of another order: its creep from the start
+            prior_params = _with_branches(prior_params, start.params.k, start.params.eta)
+        # one compilation of the objective and one of its Jacobian per stage and record shapes,
+        # shared by the optimiser, the covariance and the bootstrap (and by later fits of
+        # records of the same shapes, in either coordinates)
+        fixed_args = (res.groups, res.subs, core, start, tuple(signals), sigma_radius, sigma_current)
+        centre_core = core.to_theta(prior_params)
+
+        def res_jit(theta, _=None):
+            return _objective_jit(theta, *fixed_args, False, centre_core, prior_sigma, res.nuisances)
+
+        def jac_jit(theta, _=None):
+            return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre_core, prior_sigma,
+                                           res.nuisances)
+
+        if layout.coordinates != "log":
+            res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, layout.to_theta(prior_params),
+                                                    prior_sigma, res.mask.size)
+        return cls(stage, layout, start, res_jit, jac_jit, jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_x)]),
+                   layout.labels + off_labels, off_labels, np.concatenate([layout.scales(), np.ones(n_x)]), res.mask,
+                   n_off, n_sl, n_rp, rec_names, ramps)
+
+
+def _static_or_start(prob: _StageProblem, guess, creep_scale, theta0, history, progress, stage):
+    """The static force balance's start where it gives the lower loss, else the given one."""
+    theta_s = jnp.concatenate([prob.layout.to_theta(guess), jnp.zeros(prob.n_off + prob.n_sl + prob.n_rp)])
+    loss_s = float(jnp.sum(prob.res(theta_s) ** 2))
+    if progress:
+        progress(f"{stage}: the force balance with the creep's lag gives C1 {float(guess.C1):.4g}, "
+                 f"C2 {float(guess.C2):.4g}, C3 {float(guess.C3):.4g} and the creep scaled by "
+                 f"{creep_scale:.3g}: loss {loss_s:.4g}"
+                 + ("" if loss_s < history[0] else " (no better than the start: not used)"))
+    return (theta_s, [loss_s]) if loss_s < history[0] else (theta0, history)
+
+
+def _result(prob: _StageProblem, theta, iters, reason, history, seconds, tol, staged, progress, bootstrap, seed,
+            optimizer, max_steps) -> FitResult:
+    """The fit's result at θ: the parameters, their Gauss–Newton uncertainty (and bootstrap),
+    the nuisances' values, and a word where the fit stopped short of its optimum."""
+    layout, stage, n_p = prob.layout, prob.stage, prob.layout.size()
+    r_opt, J_opt = np.asarray(prob.res(theta)), np.asarray(prob.jac(theta))
+    loss = float(r_opt @ r_opt)
+    decrement = gauss_newton_decrement(J_opt, r_opt)
+    params = layout.from_theta(theta[:n_p], prob.start.params)
+    if progress and decrement > max(1.0, tol) and not staged:
+        # on the W > 0 cone's face Cγ = 0, where the stage's optimum may lie
+        if "Cg" in layout.names and float(yeoh_to_abc(params.C1, params.C2, params.C3)[2]) < 1e-4 * float(params.C1):
             progress(f"{stage}: stopped on the boundary of W > 0 (Cγ = C1 - C2²/(4 C3) ≈ 0), where the unconstrained "
                      f"Gauss–Newton step ({decrement:.3g} in loss) leaves the cone: the records ask for a softer "
                      "large-strain response than a Yeoh solid with W > 0 (with the creep held, often the ramp's "
@@ -286,25 +341,25 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         else:
             progress(f"{stage}: stopped {decrement:.3g} in loss short of its optimum (the Gauss–Newton decrement): "
                      f"the estimates may be a standard error or more from it; raise max_steps")
-    std, corr, sv, bad, _ = uncertainty(lambda _: r_opt, theta, labels, jacobian=lambda _: J_opt,
-                                        data_rows=data_mask.size, scales=scales)
-    bad = [b for b in bad if b not in off_labels]
-    boot = (_bootstrap(res_jit, jac_jit, data_mask, theta, labels, std, bootstrap, seed, optimizer, max_steps,
-                       progress, stage) if bootstrap else None)
+    std, corr, sv, bad, _ = uncertainty(lambda _: r_opt, theta, prob.labels, jacobian=lambda _: J_opt,
+                                        data_rows=prob.data_mask.size, scales=prob.scales)
+    bad = [b for b in bad if b not in prob.off_labels]
+    boot = (_bootstrap(prob.res, prob.jac, prob.data_mask, theta, prob.labels, std, bootstrap, seed, optimizer,
+                       max_steps, progress, stage) if bootstrap else None)
     th = np.asarray(theta)
     if boot:  # the parameters' refits (the pressure levels' scatter stays in std_log)
         boot["theta"] = [t[:n_p] for t in boot["theta"]]
+    n_off, n_sl = prob.n_off, prob.n_sl
     offsets = {nm: {"offset_Pa": float(th[n_p + k]), "std_Pa": float(std[n_p + k]),
                     **({"slope": float(th[n_p + n_off + k]), "slope_std": float(std[n_p + n_off + k])}
                        if k < n_sl else {})}
-               for k, nm in enumerate(rec_names)}
+               for k, nm in enumerate(prob.rec_names)}
     j0 = n_p + n_off + n_sl
-    for e in ramps:  # the ramp's polynomial input, corrected
+    for nm, e in prob.ramps:  # the ramp's polynomial input, corrected
         m = int(e.pressure_basis.shape[1])
         corr_pa = np.asarray(e.pressure_basis) @ th[j0:j0 + m]
-        offsets[name_of(e)] = {"ramp_coefficients_Pa": th[j0:j0 + m].tolist(), "ramp_std_Pa": std[j0:j0 + m].tolist(),
-                               "ramp_correction_rms_Pa": float(np.sqrt(np.mean(corr_pa ** 2)))}
+        offsets[nm] = {"ramp_coefficients_Pa": th[j0:j0 + m].tolist(), "ramp_std_Pa": std[j0:j0 + m].tolist(),
+                       "ramp_correction_rms_Pa": float(np.sqrt(np.mean(corr_pa ** 2)))}
         j0 += m
-    return FitResult(stage, params, layout.labels, th[:n_p], loss, int(r_opt.size), iters,
-                     time.perf_counter() - t0, std[:n_p], corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(),
-                     offsets or None, decrement, reason)
+    return FitResult(stage, params, layout.labels, th[:n_p], loss, int(r_opt.size), iters, seconds, std[:n_p],
+                     corr[:n_p, :n_p], sv, bad, history, boot, layout.scales(), offsets or None, decrement, reason)

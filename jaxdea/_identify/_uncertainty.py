@@ -97,9 +97,8 @@ def uncertainty(residuals: Callable, theta, labels, *, threshold: float = 0.1, k
     `data_rows`: the residuals' first rows that are data; the rest (a prior's) are left
     out, so the errors say what the records determine. A prior that holds a parameter
     the data cannot see would otherwise make the parameters it trades with look
-    determined: with K1 pinned within an e-fold of ~0, a full reproduce run reported C3 to
-    ~1 %; from the data alone its error is 6.4 % there (and 15–38 % at the truth from the
-    Θ1 ramp alone, whose K1 is not determined)."""
+    determined: a prior that pins K1 lends C3, which trades with it, a precision the
+    records do not have."""
     J = np.asarray((jacobian or jax.jacfwd(residuals))(theta))
     r = np.asarray(residuals(theta))
     if data_rows is not None:
