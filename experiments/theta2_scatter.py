@@ -16,7 +16,6 @@ error, their ratio and the mean squared z-score; writes theta2_scatter.json.
 import dataclasses
 import json
 
-import jax
 import numpy as np
 from _common import outputs, parser
 
