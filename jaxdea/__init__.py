@@ -72,7 +72,14 @@ from ._heart import Windkessel as Windkessel
 from ._heart import beat_metrics as beat_metrics
 from ._heart import optimise_timing as optimise_timing
 from ._heart import simulate_heartbeat as simulate_heartbeat
-from ._identify import default_start as default_start  # noqa: E402
+from ._identify import AbstractOptimiser as AbstractOptimiser  # noqa: E402
+from ._identify import AdamLBFGS as AdamLBFGS
+from ._identify import LevenbergMarquardt as LevenbergMarquardt
+from ._identify import Minimum as Minimum
+from ._identify import Minpack as Minpack
+from ._identify import OptimistixLM as OptimistixLM
+from ._identify import ReplayOptions as ReplayOptions
+from ._identify import default_start as default_start
 from ._identify import fit_creep_order as fit_creep_order
 from ._identify import fit_stage as fit_stage
 from ._identify import identify as identify
@@ -131,6 +138,8 @@ __all__ = [
     "AbstractInput",
     "AbstractLaw",
     "AbstractObserver",
+    "AbstractOptimiser",
+    "AdamLBFGS",
     "Activation",
     "Amplifier",
     "beat_metrics",
@@ -156,11 +165,15 @@ __all__ = [
     "FitError",
     "JaxdeaError",
     "Kinematics",
+    "LevenbergMarquardt",
     "load_params",
     "LogParams",
     "Luenberger",
+    "Minimum",
+    "Minpack",
     "monte_carlo",
     "OpenLoop",
+    "OptimistixLM",
     "optimise_timing",
     "OutputError",
     "OverwriteError",
@@ -176,6 +189,7 @@ __all__ = [
     "Record",
     "record_from_trajectory",
     "RecordError",
+    "ReplayOptions",
     "reproduce",
     "Rodas4",
     "run_campaigns",

@@ -15,8 +15,6 @@ import jaxdea
 from jaxdea import Record, default_start, validation_rmse
 from jaxdea._identify import (
     STOP_DECREMENT,
-    _lm,
-    _scipy_lsq,
     block_means,
     creep_lag_force,
     experiment_from_record,
@@ -163,20 +161,23 @@ def test_the_sensor_noise_comes_from_the_flags_the_metadata_or_the_rig():
         sensor_noise([bad])
 
 
-@pytest.mark.parametrize("optimizer", ["lm", "lm-jax"])
-def test_the_fit_stops_on_the_noises_scale_and_says_why(optimizer):
+@pytest.mark.parametrize("optimizer,most", [(jaxdea.Minpack(), 3), (jaxdea.LevenbergMarquardt(), 3),
+                                            (jaxdea.OptimistixLM(), 10)], ids=["Minpack", "LevenbergMarquardt",
+                                                                               "OptimistixLM"])
+def test_the_fit_stops_on_the_noises_scale_and_says_why(optimizer, most):
     """A least-squares problem whose optimum is reached in one Gauss–Newton step from a
-    far start: both optimisers stop there on the decrement, with the reason in words."""
+    far start: every Levenberg–Marquardt stops there, with the reason in words; those on
+    the Gauss–Newton decrement within a step or two of it, optimistix's on its own
+    criterion on successive steps."""
     A = np.random.default_rng(1).standard_normal((200, 3))
     b = A @ np.array([1.0, -2.0, 0.5]) + np.random.default_rng(2).standard_normal(200)
     res = lambda th, _=None: jnp.asarray(A) @ th - jnp.asarray(b)
     jac = lambda th, _=None: jnp.asarray(A)
     theta0 = jnp.zeros(3)
     history = [float(jnp.sum(res(theta0) ** 2))]
-    run = ((lambda: _scipy_lsq(res, jac, theta0, "lm", 50, history, None, "s")) if optimizer == "lm"
-           else (lambda: _lm(res, jac, theta0, 50, 1e-10, history, None, "s")))
-    theta, iters, reason = run()
-    assert reason.startswith("converged") and iters <= 3, (reason, iters)
+    theta, iters, reason = optimizer.minimise(res, jac, theta0, max_steps=50, history=history, label="s")
+    assert reason.startswith("converged") and iters <= most, (reason, iters)
+    assert history[-1] < history[0]
     exact = np.linalg.lstsq(A, b, rcond=None)[0]
     r = A @ np.asarray(theta) - b
     assert float(r @ r) - float((A @ exact - b) @ (A @ exact - b)) < STOP_DECREMENT
@@ -196,7 +197,8 @@ def test_a_noisy_prescribed_pressure_is_smoothed_and_a_clean_one_used_as_given()
     assert e.pressure_basis is not None and e.pressure_info is not None
 
 
-@pytest.mark.parametrize("optimizer", ["lm", "lm-jax"])
+@pytest.mark.parametrize("optimizer", [jaxdea.Minpack(), jaxdea.LevenbergMarquardt(rtol=1e-12)],
+                         ids=lambda o: type(o).__name__)
 def test_a_stage_says_how_long_its_budget_can_take(optimizer):
     """Rosenbrock's valley, a dozen Jacobians from (-1.2, 1): once the Jacobian has run
     twice the fit prints its time per Jacobian and the bound of the remaining budget."""
@@ -205,10 +207,8 @@ def test_a_stage_says_how_long_its_budget_can_take(optimizer):
     theta0 = jnp.array([-1.2, 1.0])
     said = []
     history = [float(jnp.sum(res(theta0) ** 2))]
-    if optimizer == "lm":
-        _, iters, _ = _scipy_lsq(res, jac, theta0, "lm", 50, history, said.append, "valley")
-    else:
-        _, iters, _ = _lm(res, jac, theta0, 50, 1e-12, history, said.append, "valley")
+    _, iters, _ = optimizer.minimise(res, jac, theta0, max_steps=50, history=history, progress=said.append,
+                                     label="valley")
     lines = [s for s in said if "per Jacobian" in s]
     assert iters >= 3 and len(lines) == 1, (iters, said)
     assert lines[0].startswith("valley: ") and "within about" in lines[0]

@@ -115,6 +115,50 @@ def test_theta1_stage_fits_the_ramp_and_flags_k1(records):
     assert float(quick.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
 
 
+class GaussNewton(jaxdea.AbstractOptimiser):
+    """Gauss–Newton with a fixed Marquardt damping and step halving: an optimiser a user
+    adds in one Module."""
+
+    damping: float = 1e-3
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=1e-2, history=None, progress=None, label="fit"):
+        theta = jax.numpy.asarray(theta0)
+        r = np.asarray(res(theta))
+        history = [float(r @ r)] if history is None else history
+        for k in range(max_steps):
+            J = np.asarray(jac(theta))
+            A = J.T @ J
+            step = -np.linalg.solve(A + self.damping * np.diag(np.diag(A)), J.T @ r)
+            if float(np.sum((J @ step) ** 2)) < tol:
+                return jaxdea.Minimum(theta, k, "converged")
+            for _ in range(20):
+                cand = theta + step
+                r_c = np.asarray(res(cand))
+                if np.isfinite(r_c @ r_c) and r_c @ r_c < history[-1]:
+                    break
+                step = step / 2
+            theta, r = cand, r_c
+            history.append(float(r @ r))
+        return jaxdea.Minimum(theta, max_steps, "ran out of steps")
+
+
+def test_a_new_optimiser_is_one_module(records):
+    start = with_params(K1=1.2, C1=1.1, C2=0.9, C3=1.1)
+    fit = fit_stage("theta1", [records["theta1"]], start, max_steps=15, optimizer=GaussNewton(),
+                    replay=jaxdea.ReplayOptions(max_step=2e-2))
+    assert fit.loss < fit.history[0] * 1e-4, fit.stop_reason
+    assert float(fit.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
+
+
+def test_the_replay_options_are_one_object_or_keywords_not_both(records):
+    with pytest.raises(jaxdea.JaxdeaError, match="unknown jacobian 'adjoint'"):
+        jaxdea.ReplayOptions(jacobian="adjoint")
+    with pytest.raises(jaxdea.JaxdeaError, match="sigma_radius=0.0: give a positive"):
+        jaxdea.ReplayOptions(sigma_radius=0.0)
+    with pytest.raises(jaxdea.JaxdeaError, match="replay= and max_step= given together"):
+        fit_stage("theta1", [records["theta1"]], TRUE, replay=jaxdea.ReplayOptions(), max_step=2e-2)
+
+
 def test_stage_needs_the_right_records(records, tmp_path):
     with pytest.raises(jaxdea.RecordError, match="stage theta1 needs"):
         fit_stage("theta1", [records["theta2"]], TRUE)
@@ -274,8 +318,10 @@ def test_linear_coordinates_round_trip_and_refuse_the_outside_of_the_yeoh_cone(r
                                [0.01 / float(th[0]), 0.01])
     with pytest.raises(jaxdea.JaxdeaError, match="Yeoh constants together"):
         Layout(("Ca", "Cb"), 2, "linear")
-    with pytest.raises(jaxdea.JaxdeaError, match="optax"):
+    with pytest.raises(jaxdea.JaxdeaError, match="AdamLBFGS cannot step around"):
         fit_stage("theta1", [records["theta1"]], TRUE, optimizer="optax", coordinates="linear")
+    with pytest.raises(jaxdea.JaxdeaError, match="unknown optimizer 'newton'"):
+        fit_stage("theta1", [records["theta1"]], TRUE, optimizer="newton")
 
 
 def test_linear_coordinates_through_the_log_compilation_are_the_direct_ones(records):

@@ -52,9 +52,14 @@ from ._noise import sensor_noise as sensor_noise
 from ._noise import white_noise as white_noise
 from ._optimise import CRAWL_WINDOW as CRAWL_WINDOW
 from ._optimise import STOP_DECREMENT as STOP_DECREMENT
+from ._optimise import AbstractOptimiser as AbstractOptimiser
+from ._optimise import AdamLBFGS as AdamLBFGS
+from ._optimise import LevenbergMarquardt as LevenbergMarquardt
+from ._optimise import Minimum as Minimum
+from ._optimise import Minpack as Minpack
+from ._optimise import OptimistixLM as OptimistixLM
 from ._optimise import _crawling as _crawling
-from ._optimise import _lm as _lm
-from ._optimise import _scipy_lsq as _scipy_lsq
+from ._optimise import optimiser_from_name as optimiser_from_name
 from ._order import OrderResult as OrderResult
 from ._order import _more_branches as _more_branches
 from ._order import _undetermined_branches as _undetermined_branches
@@ -72,6 +77,7 @@ from ._residuals import make_residuals as make_residuals
 from ._stages import STAGE_PARAMS as STAGE_PARAMS
 from ._stages import STAGE_SIGNALS as STAGE_SIGNALS
 from ._stages import STAGES as STAGES
+from ._stages import ReplayOptions as ReplayOptions
 from ._stages import fit_stage as fit_stage
 from ._static import creep_lag_force as creep_lag_force
 from ._static import static_start as static_start

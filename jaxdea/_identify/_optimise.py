@@ -1,16 +1,25 @@
-"""The least-squares loops of a fit: Levenberg–Marquardt on the compiled residuals, scipy's
-MINPACK and trust-region reflective, optax; their stopping rules."""
+"""The optimisers of a fit, each a Module with one `minimise` method: jaxdea's
+Levenberg–Marquardt on the compiled residuals, scipy's MINPACK and trust-region
+reflective, optimistix's Levenberg–Marquardt, optax's Adam then L-BFGS; their stopping rules.
+
+A new optimiser subclasses `AbstractOptimiser` and implements `minimise`; `fit_stage`,
+`identify` and the CLI take it in place of a name."""
 
 from __future__ import annotations
 
+import abc
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import optimistix as optx
 
+from .._errors import JaxdeaError
 from ._uncertainty import gauss_newton_decrement
 
 # a fit has converged when one more Gauss–Newton step would lower the loss (the sum of the
@@ -22,7 +31,7 @@ STOP_DECREMENT = 1e-2
 def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, tol=None):
     """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
     (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
-    scaled by the Jacobian's columns (optimistix's LM is not used: see `_lm`)."""
+    scaled by the Jacobian's columns (see `LevenbergMarquardt` for optimistix's)."""
     import scipy.optimize
 
     tol = STOP_DECREMENT if tol is None else tol
@@ -119,10 +128,11 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
     (`jax.jacfwd` through the replay); the damping also keeps every step within 5 e-folds
     in log space (a trust region).
 
-    Why not optimistix's `LevenbergMarquardt`: on the Θ1 problem (Jacobian singular
-    values spread over six decades) its first Gauss–Newton step jumps by ~100 in log
-    space, and its trust region then needs many rejected steps, each with a new
-    Jacobian, to recover; this loop's damping keeps the steps short from the start.
+    Beside optimistix's `LevenbergMarquardt` (`OptimistixLM`): on a problem whose
+    Jacobian's singular values spread over many decades (Θ1) a first undamped
+    Gauss–Newton step can jump far in log space, and a trust region then spends rejected
+    steps, each with a new Jacobian, to come back; this loop's damping keeps the steps
+    short from the start, and it stops on the Gauss–Newton decrement.
     """
     theta = jnp.asarray(theta0)
     r = res(theta)
@@ -214,3 +224,166 @@ def _lbfgs_step(opt, vg_state, loss, theta, state):
     v, g = vg_state(theta, state=state)
     upd, state = opt.update(g, state, theta, value=v, grad=g, value_fn=loss)
     return optax.apply_updates(theta, upd), state, v
+
+
+class Minimum(NamedTuple):
+    """Where an optimiser stopped: the point, its count of iterations (Jacobians) and why."""
+
+    theta: jnp.ndarray
+    iterations: int
+    reason: str
+
+
+class AbstractOptimiser(eqx.Module):
+    """A least-squares optimiser of a fit: minimises $\\|r(\\theta)\\|^2$ given the compiled
+    residual `res` and its Jacobian `jac`.
+
+    Implement `minimise`. Set the class attribute `traced = True` where `minimise` traces
+    `res` with JAX (a gradient or a compiled loop), which needs the fit's log coordinates
+    (the linear ones refuse a step out of the Yeoh cone on the host).
+    """
+
+    traced: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def minimise(self, res: Callable, jac: Callable, theta0, *, max_steps: int, tol: float = STOP_DECREMENT,
+                 history: list | None = None, progress: Callable[[str], None] | None = None,
+                 label: str = "fit") -> Minimum:
+        """Minimise the sum of the squared residuals from `theta0`.
+
+        **Arguments:**
+
+        - `res`, `jac`: θ ↦ the residual vector, and its Jacobian.
+        - `theta0`: the start.
+        - `max_steps`: the budget of Jacobians (of gradient steps, for a gradient method).
+        - `tol`: stop when one more Gauss–Newton step would lower the loss by less than this.
+        - `history`: the loss at the start, as a one-item list; each lower loss is appended.
+        - `progress`: called with a line of text per iteration.
+        - `label`: the text each progress line starts with.
+
+        **Returns:** a `Minimum`.
+        """
+
+    def for_refused_steps(self) -> AbstractOptimiser:
+        """The optimiser to use where some steps are refused (a NaN residual out of the
+        Yeoh cone, in linear coordinates): this one, unless it cannot step around them."""
+        return self
+
+
+def _history(history, res, theta0):
+    return [float(jnp.sum(res(theta0) ** 2))] if history is None else history
+
+
+class Minpack(AbstractOptimiser):
+    """scipy's `least_squares`: MINPACK's Levenberg–Marquardt (`method="lm"`) or the
+    trust-region reflective method (`"trf"`), with the variables scaled by the Jacobian's
+    columns, stopped on the Gauss–Newton decrement or when it crawls."""
+
+    method: str = "lm"
+
+    def __check_init__(self):
+        if self.method not in ("lm", "trf"):
+            raise JaxdeaError(f"Minpack(method={self.method!r}): choose 'lm' or 'trf'")
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=STOP_DECREMENT, history=None, progress=None, label="fit"):
+        return Minimum(*_scipy_lsq(res, jac, theta0, self.method, max_steps, _history(history, res, theta0), progress,
+                                   label, tol))
+
+    def for_refused_steps(self):
+        # MINPACK's LM cannot step around a refused point: jaxdea's retries with more damping
+        return LevenbergMarquardt() if self.method == "lm" else self
+
+
+class LevenbergMarquardt(AbstractOptimiser):
+    """jaxdea's Levenberg–Marquardt: Marquardt's scaling, a refused or worse step retried
+    with ten times the damping, every step within 5 e-folds in log space; stopped on the
+    Gauss–Newton decrement, when it crawls, or when the loss falls by less than `rtol`
+    of itself in a step."""
+
+    rtol: float = 1e-10
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=STOP_DECREMENT, history=None, progress=None, label="fit"):
+        return Minimum(*_lm(res, jac, theta0, max_steps, self.rtol, _history(history, res, theta0), progress, label,
+                            tol))
+
+
+class AdamLBFGS(AbstractOptimiser):
+    """optax: Adam with `learning_rate` for a third of the steps, then L-BFGS, on the
+    sum of squares with reverse-mode gradients through the replay."""
+
+    learning_rate: float = 3e-2
+    traced: ClassVar[bool] = True
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=STOP_DECREMENT, history=None, progress=None, label="fit"):
+        theta, iters = _optax(res, theta0, max_steps, self.learning_rate, _history(history, res, theta0), progress,
+                              label)
+        return Minimum(theta, iters, f"ran its {max_steps} steps")
+
+    def for_refused_steps(self):
+        raise JaxdeaError("linear coordinates refuse steps out of the Yeoh cone, which a gradient optimiser "
+                          "cannot step around; use log coordinates with AdamLBFGS")
+
+
+class OptimistixLM(AbstractOptimiser):
+    """optimistix's `LevenbergMarquardt`: the whole fit one compiled loop, the Jacobian by
+    forward mode through the replay inside it, no host round-trip per step. It stops on
+    its own Cauchy criterion (`rtol`, `atol` on the step and the residuals), not on the
+    Gauss–Newton decrement; the fit's result reports the decrement where it stopped."""
+
+    rtol: float = 1e-8
+    atol: float = 1e-8
+    traced: ClassVar[bool] = True
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=STOP_DECREMENT, history=None, progress=None, label="fit"):
+        history = _history(history, res, theta0)
+        solver = optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol)
+        if progress:
+            progress(f"{label}: optimistix's Levenberg–Marquardt, up to {max_steps} steps in one compiled loop "
+                     "(no progress until it ends)")
+        sol = _optimistix_solve(res, solver, jnp.asarray(theta0), max_steps)
+        theta = sol.value
+        loss = float(jnp.sum(res(theta) ** 2))
+        if np.isfinite(loss) and loss < history[-1]:
+            history.append(loss)
+        steps = int(sol.stats["num_steps"])
+        if sol.result == optx.RESULTS.successful:
+            reason = f"converged: optimistix's criterion (rtol {self.rtol:.1g}, atol {self.atol:.1g})"
+        elif sol.result == optx.RESULTS.max_steps_reached:
+            reason = f"ran its {max_steps} steps (raise max_steps)"
+        else:
+            reason = f"optimistix stopped: {optx.RESULTS[sol.result]}"
+        if progress:
+            progress(f"{label}: optimistix: {steps} steps, loss {loss:.6g}")
+        return Minimum(theta, steps, reason)
+
+    def for_refused_steps(self):
+        raise JaxdeaError("linear coordinates refuse steps out of the Yeoh cone on the host, which a compiled "
+                          "optimistix loop cannot see; use log coordinates with OptimistixLM")
+
+
+@eqx.filter_jit
+def _optimistix_solve(res, solver, theta0, max_steps):
+    # `res` as an argument, not wrapped in a new closure per call: a residual that is a
+    # pytree (a stage's) compiles once for every fit of records of the same shapes
+    return optx.least_squares(lambda th, _: res(th), solver, theta0, max_steps=max_steps, throw=False)
+
+
+OPTIMISERS = ("lm", "trf", "lm-jax", "optimistix", "optax")
+
+
+def optimiser_from_name(name: str | AbstractOptimiser, *, rtol: float = 1e-10,
+                        learning_rate: float = 3e-2) -> AbstractOptimiser:
+    """The optimiser a name stands for (an `AbstractOptimiser` is returned as it is):
+    `"lm"`/`"trf"`: `Minpack`; `"lm-jax"`: `LevenbergMarquardt(rtol)`; `"optimistix"`:
+    `OptimistixLM()`; `"optax"`: `AdamLBFGS(learning_rate)`.
+
+    **Raises:** `JaxdeaError` for another name.
+    """
+    if isinstance(name, AbstractOptimiser):
+        return name
+    table = {"lm": lambda: Minpack("lm"), "trf": lambda: Minpack("trf"), "lm-jax": lambda: LevenbergMarquardt(rtol),
+             "optimistix": OptimistixLM, "optax": lambda: AdamLBFGS(learning_rate)}
+    if name not in table:
+        raise JaxdeaError(f"unknown optimizer {name!r}; choose {', '.join(map(repr, OPTIMISERS))} or give an "
+                          "AbstractOptimiser")
+    return table[name]()

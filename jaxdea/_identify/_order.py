@@ -16,6 +16,7 @@ from .._params import TubeParams
 from .._records import Record
 from ._branches import _BRANCH_LADDER, _grow, _live_branches, _with_branches, default_start
 from ._campaign import with_campaigns
+from ._optimise import AbstractOptimiser
 from ._stages import fit_stage
 from ._uncertainty import FitResult
 
@@ -177,7 +178,7 @@ AUTO_ORDERS = (2, 3, 4)  # `identify(orders="auto")`: from Table 1's two time sc
 
 
 def identify(records: Sequence[Record], *, stages: Sequence[str] = ("theta1", "theta2", "rho", "joint"),
-             start: Tube | None = None, optimizer: str = "lm", max_steps: int = 60,
+             start: Tube | None = None, optimizer: str | AbstractOptimiser = "lm", max_steps: int = 60,
              progress: Callable[[str], None] | None = None, orders: Sequence[int] | str | None = None,
              **kw) -> tuple[Tube, list[FitResult]]:
     """The paper's staged identification from `start` (default `default_start()`):

@@ -111,6 +111,34 @@ def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_ra
                                   freeze_jacobian, centre, prior_sigma, nuisances)
 
 
+class _Objective(eqx.Module):
+    """A stage's weighted residuals (with the weak prior's rows) as a callable pytree: the
+    records' arrays are its leaves, so a loop compiled over it (`OptimistixLM`) is reused by
+    a fit of other records of the same shapes, as `_objective_jit` is."""
+
+    groups: tuple
+    subs: tuple
+    layout: Layout
+    base: Tube
+    signals: tuple
+    sigma_radius: float
+    sigma_current: float
+    freeze_jacobian: bool
+    centre: jnp.ndarray
+    prior_sigma: float | None
+    nuisances: tuple
+
+    def _args(self):
+        return (self.groups, self.subs, self.layout, self.base, self.signals, self.sigma_radius, self.sigma_current)
+
+    def __call__(self, theta, _=None):
+        return _objective_jit(theta, *self._args(), False, self.centre, self.prior_sigma, self.nuisances)
+
+    def jacobian(self, theta, _=None):
+        return _objective_jacobian_jit(theta, *self._args(), self.freeze_jacobian, self.centre, self.prior_sigma,
+                                       self.nuisances)
+
+
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,
                    sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
                    freeze_jacobian: bool = False, pressure_offsets: bool = False,

@@ -18,8 +18,8 @@ from ._branches import _with_branches
 from ._campaign import _records_for_stage
 from ._coordinates import Layout, _via_log_coordinates
 from ._experiment import _truncate, experiment_from_record
-from ._optimise import STOP_DECREMENT, _lm, _optax, _scipy_lsq
-from ._residuals import _objective_jacobian_jit, _objective_jit, make_residuals
+from ._optimise import STOP_DECREMENT, AbstractOptimiser, optimiser_from_name
+from ._residuals import _Objective, make_residuals
 from ._static import static_start
 from ._uncertainty import FitResult, _bootstrap, gauss_newton_decrement, uncertainty
 
@@ -32,12 +32,70 @@ STAGE_PARAMS = {
 STAGE_PARAMS["joint"] = STAGE_PARAMS["theta1"] + STAGE_PARAMS["theta2"] + STAGE_PARAMS["rho"]
 # which signal each stage fits, and which records it wants (by the `campaign` metadata)
 STAGE_SIGNALS = {"theta1": ("radius",), "theta2": ("radius",), "rho": ("current",), "joint": ("radius", "current")}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayOptions:
+    """How a stage replays its records and weights their residuals (`fit_stage(replay=)`).
+
+    **Attributes:**
+
+    - `sigma_radius`, `sigma_current`: the sensors' noise [m], [A]; the residuals are
+      weighted by them and the standard errors are in their units.
+    - `max_step`: the replay's largest integrator step [s].
+    - `jacobian`: `"exact"` (forward mode through the discrete replay) or `"frozen"`
+      (through the integrator's frozen-Jacobian tangent: the same residuals, no second
+      derivatives of the model, cheaper to compile and to run).
+    - `syringe`: how blocked-syringe records are replayed. `"closed"`: the fitted gas law
+      closed on the simulated radius, the rig's own system. `"input"`: the law evaluated
+      at the measured radius drives the replay, whose loss landscape is easier from a far
+      start; the laser's noise then enters the replay as an input, so the standard errors
+      are smaller than the estimates' scatter, and those of a closed replay (the joint
+      refinement's) are the ones to quote. `"auto"`: closed in the joint refinement, input
+      in the other stages.
+    - `pressure_offsets`: fit each blocked-syringe record's pressure level as a nuisance
+      parameter, with the pressure sensor's information on it (σ/√N of its samples) as a
+      data row, so the standard errors include it (`FitResult.pressure_offsets`).
+    - `pressure_slopes`: with `pressure_offsets`, the gas law's slope too, one relative
+      correction per record, with the regression's standard error as its data row.
+    - `ramp_pressure`: a record replayed with a smoothed pressure — the Θ1 ramp — gets
+      corrections of the smoothing basis' coefficients fitted, with the pressure sensor's
+      information on them as data rows (errors in variables).
+
+    **Raises:** `JaxdeaError` for an unknown `jacobian` or `syringe`, or a noise or step
+    that is not positive.
+    """
+
+    sigma_radius: float = 1e-6
+    sigma_current: float = 2e-6
+    max_step: float = 1e-3
+    jacobian: str = "exact"
+    syringe: str = "auto"
+    pressure_offsets: bool = True
+    pressure_slopes: bool = True
+    ramp_pressure: bool = True
+
+    def __post_init__(self):
+        if self.jacobian not in ("exact", "frozen"):
+            raise JaxdeaError(f"unknown jacobian {self.jacobian!r}; choose 'exact' or 'frozen'")
+        if self.syringe not in ("auto", "closed", "input"):
+            raise JaxdeaError(f"syringe={self.syringe!r}: choose 'auto', 'closed' or 'input'")
+        for name in ("sigma_radius", "sigma_current", "max_step"):
+            if not getattr(self, name) > 0:
+                raise JaxdeaError(f"{name}={getattr(self, name)!r}: give a positive value")
+
+    def closed_syringe(self, stage: str) -> bool:
+        """Whether `stage` replays a blocked syringe closed on the simulated radius."""
+        return self.syringe == "closed" or (self.syringe == "auto" and stage == "joint")
+
+
 # a stage whose result only starts the next one (`fit_stage(tolerance="staged")`) stops when the
 # step would remove less than this fraction of the noise's loss (the number of data residuals)
 STAGED_FRACTION = 1e-3
 
 
-def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str = "lm", max_steps: int = 60,
+def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: str | AbstractOptimiser = "lm",
+              max_steps: int = 60, replay: ReplayOptions | None = None,
               sigma_radius: float = 1e-6, sigma_current: float = 2e-6, max_step: float = 1e-3,
               rtol: float = 1e-10, progress: Callable[[str], None] | None = None, learning_rate: float = 3e-2,
               prior_sigma: float | None = 1.0, prior: Tube | None = None, fixed: Sequence[str] = (),
@@ -54,14 +112,17 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
       of them on all records).
     - `records`: the records; each stage takes those of its campaigns.
     - `start`: a `Tube`; the stage's parameters start there, the others are held.
-    - `optimizer`: `"lm"` (MINPACK's Levenberg–Marquardt), `"trf"`, `"lm-jax"` (jaxdea's
-      Levenberg–Marquardt, which retries refused steps with more damping) or `"optax"`
-      (Adam, then L-BFGS).
+    - `optimizer`: an `AbstractOptimiser` (`Minpack`, `LevenbergMarquardt`, `OptimistixLM`,
+      `AdamLBFGS`, or your own), or its name (`optimiser_from_name`): `"lm"` (MINPACK's
+      Levenberg–Marquardt), `"trf"`, `"lm-jax"` (jaxdea's Levenberg–Marquardt, which
+      retries refused steps with more damping), `"optimistix"` or `"optax"` (Adam, then
+      L-BFGS).
     - `max_steps`: the optimizer's budget of Jacobians.
-    - `sigma_radius`, `sigma_current`: the sensors' noise; the residuals are weighted by
-      them and the standard errors are in their units.
-    - `max_step`: the replay's largest integrator step [s].
-    - `rtol`: the optimizer's relative tolerance on the loss.
+    - `replay`: a `ReplayOptions`: how the records are replayed and their residuals
+      weighted. Its fields may instead be given one by one as keywords (`sigma_radius`,
+      `sigma_current`, `max_step`, `jacobian`, `syringe`, `pressure_offsets`,
+      `pressure_slopes`, `ramp_pressure`), not both.
+    - `rtol`: `"lm-jax"`'s relative tolerance on the loss.
     - `progress`: called with a line of text per iteration.
     - `learning_rate`: Adam's, for `optimizer="optax"`.
     - `prior_sigma`: a weak Gaussian prior on the log parameters, centred on `prior`
@@ -74,37 +135,19 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
       plus fresh sensor noise, refitted from the optimum with the same compiled residual
       and Jacobian; `FitResult.bootstrap` holds their scatter beside the Gauss–Newton
       errors (a ratio near 1 where the model is locally linear over the noise).
-    - `jacobian`: `"exact"` (forward mode through the discrete replay) or `"frozen"`
-      (through the integrator's frozen-Jacobian tangent: the same residuals, no second
-      derivatives of the model, cheaper to compile and to run).
     - `coordinates`: how K1 and the Yeoh constants are fitted. `"log"`: log K1, log Cα,
       log Cβ, log Cγ (W > 0 by construction). `"linear"`: multiples of Table 1's values,
       every step out of the cone Cα, Cβ, Cγ > 0, K1 > 0 refused. `"auto"`: Θ1 in log
       coordinates for a third of `max_steps`, then linear (or linear from the static
       start, below); the joint refinement in log coordinates, then a linear polish for a
-      third of `max_steps`; the other stages in log coordinates. `optimizer="optax"`
-      always runs in log coordinates (a gradient method cannot step around a refused
-      point).
-    - `pressure_offsets`: fit each blocked-syringe record's pressure level as a nuisance
-      parameter, with the pressure sensor's information on it (σ/√N of its samples) as a
-      data row, so the standard errors include it (`FitResult.pressure_offsets`).
-    - `pressure_slopes`: with `pressure_offsets`, the gas law's slope too, one relative
-      correction per record, with the regression's standard error as its data row.
-    - `ramp_pressure`: a record replayed with a smoothed (polynomial) pressure — the Θ1
-      ramp — gets corrections of the polynomial's coefficients fitted, with the pressure
-      sensor's information on them as data rows (errors in variables).
-    - `syringe`: how blocked-syringe records are replayed. `"closed"`: the fitted gas law
-      closed on the simulated radius, the rig's own system. `"input"`: the law evaluated
-      at the measured radius drives the replay, whose loss landscape is easier from a far
-      start; the laser's noise then enters the replay as an input, so the standard errors
-      are smaller than the estimates' scatter, and those of a closed replay (the joint
-      refinement's) are the ones to quote. `"auto"`: closed in the joint refinement, input
-      in the other stages.
+      third of `max_steps`; the other stages in log coordinates. An optimiser that
+      traces the residual (`AdamLBFGS`, `OptimistixLM`) always runs in log coordinates (it
+      cannot step around a point the linear ones refuse).
     - `static`: Θ1 on ramps at u = 0 first solves the static force balance for the Yeoh
       constants (`static_start`, one linear least-squares solve) and starts there when
       that lowers the loss; under `coordinates="auto"` the fit then runs in linear
-      coordinates, with `optimizer="lm"` served by `"lm-jax"`.
-
+      coordinates, with the optimiser's `for_refused_steps()` (MINPACK's LM served by
+      jaxdea's).
     - `tolerance`: stop when one more Gauss–Newton step would lower the loss by less than
       this (`STOP_DECREMENT`: the estimates within a tenth of a standard error of the
       optimum); `"staged"`: by less than `STAGED_FRACTION` of the noise's loss (the number
@@ -118,36 +161,37 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     **Returns:** a `FitResult`: the fitted tube, the loss and its history, the standard
     errors, correlations and singular values, and the parameters not determined.
     """
-    _check_options(stage, optimizer, jacobian, bootstrap, fixed, elastic, syringe, coordinates, tolerance)
+    opt = optimiser_from_name(optimizer, rtol=rtol, learning_rate=learning_rate)
+    replay = _replay_options(replay, sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step,
+                             jacobian=jacobian, syringe=syringe, pressure_offsets=pressure_offsets,
+                             pressure_slopes=pressure_slopes, ramp_pressure=ramp_pressure)
+    _check_options(stage, opt, bootstrap, fixed, elastic, coordinates, tolerance)
     chosen = _records_for_stage(stage, records)
     names = _stage_names(stage, fixed, elastic, chosen)
     signals = STAGE_SIGNALS[stage]
     if stage == "joint":
         signals = ("radius", "current") if all(r.has("current_A") for r in chosen) else ("radius",)
-    exps = _stage_experiments(stage, chosen, syringe == "closed" or (syringe == "auto" and stage == "joint"))
+    exps = _stage_experiments(stage, chosen, replay.closed_syringe(stage))
     guess = None  # the static force balance's Yeoh constants, solved once for the whole stage
     if static and stage == "theta1" and set(STAGE_PARAMS["theta1"]) <= set(names) \
             and all(not np.any(np.asarray(e.voltage)) for e in exps):
-        guess = static_start(exps, start, sigma_radius=sigma_radius)
+        guess = static_start(exps, start, sigma_radius=replay.sigma_radius)
         if guess is not None:  # the dynamic fit holds the creep at the ramp's lag
             creep_scale = float(guess.eta0) / float(start.params.eta0)
             start = Tube(eqx.tree_at(lambda p: [p.eta0, p.k, p.eta], start.params,
                                      [guess.eta0, guess.k, guess.eta]), start.geometry)
-    if coordinates == "auto" and optimizer != "optax" and guess is not None:
+    if coordinates == "auto" and not opt.traced and guess is not None:
         # the static balance brings the start close: linear steps from there. The stage's
         # optimum often lies on the cone's boundary (Cγ → 0: the Yeoh constants take up
         # the ramp's creep lag with the creep held), where log coordinates crawl towards
         # log Cγ = -∞ and MINPACK cannot step around the refused points: jaxdea's LM can
         coordinates = "linear"
-        optimizer = "lm-jax" if optimizer == "lm" else optimizer
+        opt = opt.for_refused_steps()
     if coordinates == "auto":
-        if optimizer != "optax" and stage in ("theta1", "joint") and any(nm in names for nm in ("Ca", "Cb", "Cg")):
+        if not opt.traced and stage in ("theta1", "joint") and any(nm in names for nm in ("Ca", "Cb", "Cg")):
             # theta1: a third of the steps in log, the rest linear; joint: all in log, a third more linear
-            common = dict(optimizer=optimizer, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                          max_step=max_step, rtol=rtol, progress=progress, prior_sigma=prior_sigma,
-                          prior=prior or start, fixed=fixed, jacobian=jacobian, pressure_offsets=pressure_offsets,
-                          pressure_slopes=pressure_slopes, ramp_pressure=ramp_pressure, syringe=syringe,
-                          tolerance=tolerance)
+            common = dict(optimizer=opt, replay=replay, progress=progress, prior_sigma=prior_sigma,
+                          prior=prior or start, fixed=fixed, tolerance=tolerance)
             short = max(3, max_steps // 3)
             log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
             first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
@@ -157,9 +201,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
                                        seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
         coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
-    prob = _StageProblem.build(stage, chosen, exps, layout, start, prior or start, signals, sigma_radius,
-                               sigma_current, max_step, prior_sigma, jacobian, pressure_offsets,
-                               pressure_offsets and pressure_slopes, ramp_pressure)
+    prob = _StageProblem.build(stage, chosen, exps, layout, start, prior or start, signals, replay, prior_sigma)
 
     t0 = time.perf_counter()
     theta0 = prob.theta0
@@ -174,14 +216,8 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
                  + (f", {prob.n_rp} ramp pressure coefficient(s)" if prob.n_rp else "")
                  + f", {len(exps)} record(s), start loss {history[0]:.4g}")
     tol = STAGED_FRACTION * float(np.sum(prob.data_mask)) if tolerance == "staged" else float(tolerance)
-    if optimizer in ("lm", "trf"):
-        theta, iters, reason = _scipy_lsq(prob.res, prob.jac, theta0, optimizer, max_steps, history, progress, stage,
-                                          tol)
-    elif optimizer == "lm-jax":
-        theta, iters, reason = _lm(prob.res, prob.jac, theta0, max_steps, rtol, history, progress, stage, tol)
-    else:
-        theta, iters = _optax(prob.res, theta0, max_steps, learning_rate, history, progress, stage)
-        reason = f"ran its {max_steps} steps"
+    theta, iters, reason = opt.minimise(prob.res, prob.jac, theta0, max_steps=max_steps, tol=tol, history=history,
+                                        progress=progress, label=stage)
     if tolerance == "staged":  # a looser stop and, through `identify`, a third of the budget, on purpose
         reason = (reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
                   .replace(f"(below {tol:.3g})", f"(below {tol:.3g}, a thousandth of the noise's loss: close "
@@ -189,17 +225,25 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if progress:
         progress(f"{stage}: stopped: {reason}")
     return _result(prob, theta, iters, reason, history, time.perf_counter() - t0, tol, tolerance == "staged",
-                   progress, bootstrap, seed, optimizer, max_steps)
+                   progress, bootstrap, seed, opt, max_steps)
 
 
-def _check_options(stage, optimizer, jacobian, bootstrap, fixed, elastic, syringe, coordinates, tolerance):
+def _replay_options(replay, **given) -> ReplayOptions:
+    """`replay`, or the options given one by one; refused where both are given."""
+    if replay is None:
+        return ReplayOptions(**given)
+    defaults = ReplayOptions()
+    both = [k for k, v in given.items() if v != getattr(defaults, k)]
+    if both:
+        raise JaxdeaError(f"replay= and {', '.join(both)}= given together: set {', '.join(both)} in the "
+                          "ReplayOptions (dataclasses.replace(replay, ...))")
+    return replay
+
+
+def _check_options(stage, optimizer, bootstrap, fixed, elastic, coordinates, tolerance):
     """Refuse an unknown choice before anything is compiled, naming the value and what is allowed."""
     if stage not in STAGES:
         raise JaxdeaError(f"unknown stage {stage!r}; choose from {', '.join(STAGES)}")
-    if optimizer not in ("lm", "trf", "lm-jax", "optax"):
-        raise JaxdeaError(f"unknown optimizer {optimizer!r}; choose 'lm', 'trf', 'lm-jax' or 'optax'")
-    if jacobian not in ("exact", "frozen"):
-        raise JaxdeaError(f"unknown jacobian {jacobian!r}; choose 'exact' or 'frozen'")
     if not (isinstance(bootstrap, int) and (bootstrap == 0 or bootstrap >= 2)):
         raise JaxdeaError(f"bootstrap = {bootstrap!r}: give 0 (none) or at least 2 refits (a scatter needs two)")
     unknown = [f for f in fixed if f not in STAGE_PARAMS["joint"]]
@@ -209,13 +253,12 @@ def _check_options(stage, optimizer, jacobian, bootstrap, fixed, elastic, syring
         raise JaxdeaError(f"stage {stage}: every parameter is fixed, nothing to fit")
     if elastic not in ("auto", "held"):
         raise JaxdeaError(f"elastic={elastic!r}: choose 'auto' or 'held'")
-    if syringe not in ("auto", "closed", "input"):
-        raise JaxdeaError(f"syringe={syringe!r}: choose 'auto', 'closed' or 'input'")
     if coordinates not in ("auto", "linear", "log"):
         raise JaxdeaError(f"coordinates={coordinates!r}: choose 'log', 'linear' or 'auto'")
-    if coordinates == "linear" and optimizer == "optax":
-        raise JaxdeaError("coordinates='linear' refuses steps out of the Yeoh cone, which a gradient optimiser "
-                          "cannot step around; use coordinates='log' with optimizer='optax'")
+    if coordinates == "linear" and optimizer.traced:
+        raise JaxdeaError(f"coordinates='linear' refuses steps out of the Yeoh cone on the host, which "
+                          f"{type(optimizer).__name__} cannot step around (it traces the residual); use "
+                          "coordinates='log' with it")
     if tolerance != "staged" and (isinstance(tolerance, str) or not tolerance > 0):
         raise JaxdeaError(f"tolerance={tolerance!r}: give a positive decrement, or 'staged'")
 
@@ -264,15 +307,16 @@ class _StageProblem:
     ramps: list  # (name, experiment) of each ramp whose pressure polynomial is corrected
 
     @classmethod
-    def build(cls, stage, chosen, exps, layout, start, prior, signals, sigma_radius, sigma_current, max_step,
-              prior_sigma, jacobian, pressure_offsets, pressure_slopes, ramp_pressure):
+    def build(cls, stage, chosen, exps, layout, start, prior, signals, replay: ReplayOptions, prior_sigma):
         # the compiled residual and Jacobian are always the log layout's; a linear fit goes
         # through them by the chain rule (`_via_log_coordinates`), so the two phases of
         # `coordinates="auto"` share one compilation
         core = dataclasses.replace(layout, coordinates="log")
-        res = make_residuals(exps, core, start, signals, sigma_radius=sigma_radius, sigma_current=sigma_current,
-                             max_step=max_step, pressure_offsets=pressure_offsets, pressure_slopes=pressure_slopes,
-                             ramp_pressure=ramp_pressure)
+        res = make_residuals(exps, core, start, signals, sigma_radius=replay.sigma_radius,
+                             sigma_current=replay.sigma_current, max_step=replay.max_step,
+                             pressure_offsets=replay.pressure_offsets,
+                             pressure_slopes=replay.pressure_offsets and replay.pressure_slopes,
+                             ramp_pressure=replay.ramp_pressure)
         n_off, n_sl, n_rp = res.n_offsets, res.n_slopes, res.n_ramp
         names = [r.path or r.metadata.get("condition", "record") for r in chosen]
 
@@ -292,15 +336,10 @@ class _StageProblem:
         # one compilation of the objective and one of its Jacobian per stage and record shapes,
         # shared by the optimiser, the covariance and the bootstrap (and by later fits of
         # records of the same shapes, in either coordinates)
-        fixed_args = (res.groups, res.subs, core, start, tuple(signals), sigma_radius, sigma_current)
-        centre_core = core.to_theta(prior_params)
-
-        def res_jit(theta, _=None):
-            return _objective_jit(theta, *fixed_args, False, centre_core, prior_sigma, res.nuisances)
-
-        def jac_jit(theta, _=None):
-            return _objective_jacobian_jit(theta, *fixed_args, jacobian == "frozen", centre_core, prior_sigma,
-                                           res.nuisances)
+        objective = _Objective(tuple(res.groups), tuple(res.subs), core, start, tuple(signals), replay.sigma_radius,
+                               replay.sigma_current, replay.jacobian == "frozen", core.to_theta(prior_params),
+                               prior_sigma, tuple(res.nuisances))
+        res_jit, jac_jit = objective, objective.jacobian
 
         if layout.coordinates != "log":
             res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, layout.to_theta(prior_params),

@@ -132,7 +132,9 @@ def _bootstrap(res, jac, data_mask, theta, labels, std, n, seed, optimizer, max_
     r_hat = np.asarray(res(theta))
     m = np.zeros(r_hat.shape, bool)
     m[: data_mask.size] = data_mask  # the prior's rows (after the data) get no noise
-    method = optimizer if optimizer in ("lm", "trf") else "lm"
+    from ._optimise import Minpack
+
+    method = optimizer.method if isinstance(optimizer, Minpack) else "lm"
     thetas = []
     for k in range(n):
         shift = np.where(m, r_hat + rng.standard_normal(r_hat.shape), 0.0)

@@ -8,6 +8,7 @@ import sys
 import time
 
 from .._errors import JaxdeaError
+from .._identify._optimise import OPTIMISERS
 from .._misc import all_or_nothing, check_outputs
 from ._args import (
     _add_record_options,
@@ -39,9 +40,10 @@ def register(sub) -> None:
     add_output(p, "PARAMS.json", "the parameter file to write; its report and figures go next to it")
     p.add_argument("--stage", choices=["theta1", "theta2", "rho", "joint", "all"], default="all",
                    help="one stage, or all four in turn (default)")
-    p.add_argument("--optimizer", choices=["lm", "trf", "lm-jax", "optax"], default="lm",
+    p.add_argument("--optimizer", choices=list(OPTIMISERS), default="lm",
                    help="lm: MINPACK's Levenberg-Marquardt on the compiled Jacobians (default); trf: scipy's "
-                   "trust region; lm-jax: optimistix's Levenberg-Marquardt; optax: Adam")
+                   "trust region; lm-jax: jaxdea's Levenberg-Marquardt; optimistix: optimistix's "
+                   "Levenberg-Marquardt, the whole fit one compiled loop; optax: Adam, then L-BFGS")
     p.add_argument("--params", "--start", dest="start", metavar="FILE",
                    help="the starting parameter file (default: Table 1 scaled by 1.2/0.8)")
     p.add_argument("--max-steps", "--steps", dest="max_steps", type=_number(minimum=1, integer=True), default=60,
