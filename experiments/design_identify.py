@@ -38,7 +38,14 @@ from _common import outputs, parser
 
 from jaxdea._campaigns import run_campaigns
 from jaxdea._control import IDAPBC, SampledController, SmoothStep, run_on_rig, step_metrics
-from jaxdea._design import Sensors, fisher_information, limit_point, paper_campaign, read_campaign, run_design_on_rig
+from jaxdea._design import (
+    Sensors,
+    fisher_information,
+    limit_point,
+    paper_campaign,
+    read_campaign,
+    run_design_on_rig,
+)
 from jaxdea._identify import (
     _BRANCH_LADDER,
     _with_branches,

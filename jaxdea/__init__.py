@@ -35,7 +35,6 @@ from ._control import SmoothStep as SmoothStep
 from ._control import run_on_rig as run_on_rig
 from ._control import simulate_closed_loop as simulate_closed_loop
 from ._control import step_metrics as step_metrics
-from ._control import target_charge as target_charge
 from ._deploy import Limits as Limits  # noqa: E402
 from ._deploy import PlantSet as PlantSet
 from ._deploy import evaluate_gains as evaluate_gains
@@ -127,6 +126,7 @@ from ._statics import prestretch_pressure as prestretch_pressure
 from ._statics import pull_in as pull_in
 from ._statics import static_curve as static_curve
 from ._statics import static_voltage as static_voltage
+from ._statics import target_charge as target_charge
 from ._tuning import Scenario as Scenario  # noqa: E402
 from ._tuning import monte_carlo as monte_carlo
 from ._tuning import one_at_a_time_sweep as one_at_a_time_sweep

@@ -40,7 +40,7 @@ def test_convergence_order(method, order, rhs):
 
 # --- the adaptive RODAS4 (jaxdea._rodas) -------------------------------------------------
 
-from jaxdea import Rodas4
+from jaxdea import Rodas4  # noqa: E402
 from jaxdea._rodas import MAX_STEPS, SUCCESS, rodas_solve  # noqa: E402
 
 TS = np.linspace(0.0, 1.0, 11)

@@ -1,0 +1,351 @@
+"""The design of a campaign by gradient, within the rig's limits.
+
+The criterion on chosen target parameters — `"A"`: the log of the
+sum of their relative variances; `"D"`: the log determinant of their covariance; `"E"`:
+the log of its largest eigenvalue — is differentiable in the knots: the gradient is the
+forward-mode derivative of $F$ (a derivative of sensitivities, so the replay's start, an
+equilibrium, carries exact second derivatives). The knots live in boxes (pressure in
+$[0, m_P P_{lim}]$, $P_{lim}$ the limit point's pressure under a prescribed syringe;
+voltage in the amplifier's range) through a logistic map, and two constraints along every
+designed experiment are held by a log barrier: the peak field $u/h_a$ (a soft maximum)
+below `DesignLimits.max_field`, and the voltage below `DesignLimits.pull_in_margin` of the
+pull-in voltage at the same pressure (prescribed syringe: a blocked one is stiffer, so
+this is conservative). optax's Adam minimises criterion + barrier from several starts
+(seeded); a step that leaves the feasible set or blows up is refused and the step size
+halved. `design_campaign` returns the best design and the history of every start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import ParameterError
+from .._identify import STAGE_PARAMS
+from .._model import Tube
+from .._rig import VirtualRig
+from .._statics import _first_root, pull_in
+from ..constants import BREAKDOWN_FIELD, MMHG
+from ._campaign import DesignedExperiment, total_duration
+from ._information import (
+    Information,
+    Sensors,
+    _block,
+    _block_jit,
+    _Inputs,
+    _inputs,
+    _n_nuisances,
+    _physical_covariance,
+    _physical_labels,
+    _placed,
+    _Problem,
+    _problem,
+    _signals,
+    _to_physical,
+    fisher_information,
+)
+
+CRITERIA = ("A", "D", "E")
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignLimits:
+    """What a designed experiment must respect (see the module docstring).
+
+    - `pressure_fraction`: the pressure's upper bound, a fraction of the limit point's
+      pressure (prescribed syringe, u = 0).
+    - `max_voltage` [V]: the amplifier's range.
+    - `max_field` [V/m]: the peak field $u/h_a$ (default 0.9 × 80 V/µm).
+    - `pull_in_margin`: the voltage at most this fraction of the pull-in voltage at the
+      same pressure.
+    - `sharpness`: the soft maximum's temperature, in units of each limit.
+    - `barrier`: the log barrier's weight.
+    """
+
+    pressure_fraction: float = 0.95
+    max_voltage: float = 10e3
+    max_field: float = 0.9 * BREAKDOWN_FIELD
+    pull_in_margin: float = 0.9
+    sharpness: float = 2e-3
+    barrier: float = 1e-2
+
+    def __post_init__(self):
+        for name in ("pressure_fraction", "pull_in_margin"):
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise ParameterError(f"{name} = {v} must be in (0, 1)")
+        if not 0 < self.max_field <= BREAKDOWN_FIELD:
+            raise ParameterError(f"max_field = {self.max_field / 1e6:g} V/um must be in (0, "
+                                 f"{BREAKDOWN_FIELD / 1e6:g}] V/um, the film's breakdown field")
+        if not 0 < self.max_voltage <= 10e3:
+            raise ParameterError(f"max_voltage = {self.max_voltage:g} V must be in (0, 10000] V (the amplifier)")
+
+
+def limit_point(tube: Tube):
+    """The limit point of the tube under a prescribed pressure at u = 0: the radius [m]
+    and the pressure [Pa] of the pressure–radius curve's maximum."""
+    from .._statics import prestretch_pressure
+
+    r0 = tube.geometry.r0
+    slope = jax.grad(lambda r: prestretch_pressure(tube, r + r0))
+    r = _first_root(slope, 1e-4, 1.5 * r0, "limit point of the pressure-radius curve")
+    return float(r + r0), float(prestretch_pressure(tube, r + r0))
+
+
+def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
+    P = jnp.linspace(0.0, P_max, n)
+    return P, jax.jit(jax.vmap(lambda p: pull_in(tube, p).voltage))(P)
+
+
+class _Design(eqx.Module):
+    """The fixed part of a design problem: what the objective closes over."""
+
+    prob: _Problem
+    fixed: jax.Array  # the stacked factors of the experiments that are not designed
+    to_physical: jax.Array
+    targets: jax.Array  # indices into the physical parameters
+    free: tuple  # DesignedExperiment per free slot
+    slots: tuple[int, ...] = eqx.field(static=True)
+    widths: tuple[int, ...] = eqx.field(static=True)  # every experiment's nuisances, in campaign order
+    criterion: str = eqx.field(static=True)
+    P_max: jax.Array
+    u_max: jax.Array
+    pull_in_P: jax.Array
+    pull_in_u: jax.Array
+    limits: DesignLimits = eqx.field(static=True)
+
+
+def _offsets(widths: Sequence[int]) -> tuple[int, ...]:
+    return tuple(int(x) for x in np.cumsum([0] + list(widths[:-1])))
+
+
+def _fixed_rows(factors: dict, p: int, widths: Sequence[int]):
+    """The factors of the experiments that are not free (`{slot: R}`), stacked in the
+    campaign's columns (`widths`: every experiment's nuisances, in order) and reduced by
+    QR to one square factor."""
+    off = _offsets(widths)
+    rows = [_placed(jnp.asarray(R), p, off[i], sum(widths)) for i, R in factors.items()]
+    return jnp.linalg.qr(jnp.concatenate(rows), mode="r")
+
+
+def _knots(z, d: _Design):
+    """The free experiments' knots from the unconstrained design vector: pressure in
+    [0, P_max], voltage in [0, u_max] after a first knot at 0 V."""
+    out, i = [], 0
+    for e in d.free:
+        P, u = e.pressure, e.voltage
+        if "pressure" in e.free:
+            k = 1 if e.blocked else P.shape[0]
+            P = P.at[:k].set(d.P_max * jax.nn.sigmoid(z[i:i + k]))
+            i += k
+        if "voltage" in e.free:
+            k = u.shape[0] - 1
+            u = u.at[1:].set(d.u_max * jax.nn.sigmoid(z[i:i + k]))
+            i += k
+        out.append((P, u))
+    return out
+
+
+def _unconstrained(campaign_free, P_max: float, u_max: float):
+    def logit(x):
+        x = np.clip(x, 1e-6, 1 - 1e-6)
+        return np.log(x / (1 - x))
+
+    z = []
+    for e in campaign_free:
+        if "pressure" in e.free:
+            z.append(logit(np.asarray(e.pressure[:1] if e.blocked else e.pressure) / P_max))
+        if "voltage" in e.free:
+            z.append(logit(np.asarray(e.voltage[1:]) / u_max))
+    return jnp.asarray(np.concatenate(z))
+
+
+def _criterion_of(cov, targets, kind: str):
+    C = cov[jnp.ix_(targets, targets)]
+    if kind == "A":
+        return jnp.log(jnp.trace(C))
+    if kind == "D":
+        return jnp.linalg.slogdet(C)[1]
+    return jnp.log(jnp.linalg.eigvalsh(C)[-1])
+
+
+def _free_block(inp: _Inputs, d: _Design):
+    """A designed experiment's rows (its J and its nuisances' priors) and its
+    constraints' soft peaks (field, pull-in), in units of their limits."""
+    B, (tube, xs, ts, u) = _block(inp, d.prob)
+    ha = jax.vmap(lambda x: tube.kinematics(x[0]).ha)(xs)
+    P, _ = _signals(inp, ts)
+    field = u / ha / d.limits.max_field
+    pull = u / (d.limits.pull_in_margin * jnp.interp(P, d.pull_in_P, d.pull_in_u))
+    tau = d.limits.sharpness
+    return B, jnp.stack([tau * jax.nn.logsumexp(field / tau), tau * jax.nn.logsumexp(pull / tau)])
+
+
+def _objective(z, d: _Design):
+    """criterion + barrier (+∞ outside the feasible set), the criterion and the
+    constraints' soft peaks."""
+    p = d.prob.layout.size()
+    inputs = [_inputs(e, P, u) for e, (P, u) in zip(d.free, _knots(z, d))]
+    # experiments of one syringe and grid are replayed together (one trace, vmapped)
+    groups: dict = {}
+    for i, inp in enumerate(inputs):
+        groups.setdefault((inp.blocked, inp.n_grid), []).append(i)
+    blocks, peaks = [None] * len(inputs), [None] * len(inputs)
+    for members in groups.values():
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[inputs[i] for i in members])
+        B, pk = jax.vmap(lambda inp: _free_block(inp, d))(stacked)
+        for j, i in enumerate(members):
+            blocks[i], peaks[i] = B[j], pk[j]
+    off = _offsets(d.widths)
+    rows = jnp.concatenate([d.fixed] + [_placed(B, p, off[i], sum(d.widths)) for B, i in zip(blocks, d.slots)])
+    crit = _criterion_of(_physical_covariance(rows, p, d.to_physical), d.targets, d.criterion)
+    peaks = jnp.concatenate(peaks)
+    ok = jnp.all(peaks < 1.0) & jnp.isfinite(crit)
+    barrier = -d.limits.barrier * jnp.sum(jnp.log(jnp.where(ok, 1.0 - peaks, 1.0)))
+    return jnp.where(ok, crit + barrier, jnp.inf), (crit, peaks)
+
+
+@eqx.filter_jit
+def _value_and_grad(z, d: _Design):
+    def f(z):
+        value, aux = _objective(z, d)
+        return value, (value, aux)
+
+    g, (value, aux) = jax.jacfwd(f, has_aux=True)(z)
+    return value, g, aux
+
+
+@dataclasses.dataclass
+class DesignResult:
+    """A designed campaign: its experiments, its information and the paper's, the
+    criterion's history per start, and the constraints' peaks (in units of their limits)."""
+
+    campaign: tuple
+    information: Information
+    reference: Information | None
+    targets: list[str]
+    criterion: str
+    history: list[list[float]]
+    peaks: list[float]
+    seconds: float
+
+    def summary(self) -> dict:
+        ours = self.information.relative_std()
+        out = {
+            "targets": self.targets, "criterion": self.criterion, "seconds": self.seconds,
+            "total_duration_s": total_duration(self.campaign),
+            "relative_std_error": ours,
+            "constraint_peaks": dict(zip(
+                [f"{kind} {e.name}" for e in self.campaign if e.free for kind in ("field", "pull-in")], self.peaks)),
+            "information_per_experiment": {
+                nm: {"targets_relative_std_without_it": {t: without[t] for t in self.targets}}
+                for nm, without in ((nm, self.information.relative_std(nm)) for nm in self.information.factors)},
+            "history": self.history,
+        }
+        if self.reference is not None:
+            out["paper_relative_std_error"] = self.reference.relative_std()
+        return out
+
+
+def _adam_from_starts(z0, d: _Design, starts: int, steps: int, learning_rate: float, seed: int, progress):
+    """optax's Adam from `z0` and from `starts - 1` perturbed starts drawn from `seed`; a
+    step that leaves the feasible set or blows up is refused and the step size halved.
+    Returns the best point, its constraints' peaks and each start's objective history."""
+    say = progress or (lambda _msg: None)
+    key = jax.random.key(seed)
+    best, best_value, best_peaks, history = z0, np.inf, None, []
+    for s in range(starts):
+        z = z0 if s == 0 else z0 + 0.5 * jax.random.normal(jax.random.fold_in(key, s), z0.shape)
+        value, g, (_, peaks) = _value_and_grad(z, d)
+        tries = 0
+        while not np.isfinite(float(value)) and tries < 8:  # pull a perturbed start back towards the feasible one
+            z = 0.5 * (z + z0)
+            value, g, (_, peaks) = _value_and_grad(z, d)
+            tries += 1
+        lr = learning_rate
+        opt = optax.adam(lr)
+        state = opt.init(z)
+        trace = [float(value)]
+        for k in range(steps):
+            updates, new_state = opt.update(g, state, z)
+            z_new = optax.apply_updates(z, updates)
+            v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
+            if np.isfinite(float(v_new)):
+                z, value, g, state, peaks = z_new, v_new, g_new, new_state, p_new
+            else:  # outside the feasible set or blown up: refuse the step, halve the step size
+                lr *= 0.5
+                opt = optax.adam(lr)
+                state = opt.init(z)
+            trace.append(float(value))
+            if progress and (k + 1) % 10 == 0:
+                say(f"start {s + 1}/{starts}, step {k + 1}/{steps}: objective {float(value):.4f}")
+        history.append(trace)
+        if float(value) < best_value:
+            best, best_value, best_peaks = z, float(value), peaks
+    return best, best_peaks, history
+
+
+def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets: Sequence[str], *,
+                    criterion: str = "A", params: Sequence[str] = STAGE_PARAMS["joint"],
+                    limits: DesignLimits | None = None, sensors: Sensors | None = None,
+                    rig: VirtualRig | None = None, steps: int = 60, starts: int = 3, learning_rate: float = 0.2,
+                    seed: int = 0, design_grid: int = 121, substeps: int = 2,
+                    progress: Callable[[str], None] | None = None) -> DesignResult:
+    """Move the free knots of `campaign` (see `design_layout`) to minimise `criterion` on
+    the relative variances of `targets` (physical names, e.g. `["K1", "C3"]`) at `tube`,
+    within `limits`; `starts` starts (the campaign's own, then perturbed ones drawn from
+    `seed`), `steps` Adam steps each, on replays of `design_grid` points (one RODAS4 step
+    each) per designed experiment. The result's information is then computed on each
+    experiment's own grid with `substeps` steps per interval."""
+    t_start = time.perf_counter()
+    limits = DesignLimits() if limits is None else limits
+    if criterion not in CRITERIA:
+        raise ParameterError(f"criterion {criterion!r}: choose from {', '.join(CRITERIA)}")
+    prob = _problem(tube, params, sensors, rig, substeps)
+    phys = _physical_labels(tube.params, prob.layout.names)
+    missing = [t for t in targets if t not in phys]
+    if missing or not targets:
+        raise ParameterError(f"targets {missing or list(targets)} are not among the fitted parameters {phys}")
+    say = progress or (lambda _msg: None)
+    campaign = tuple(campaign)
+    free_idx = [i for i, e in enumerate(campaign) if e.free]
+    if not free_idx:
+        raise ParameterError("no experiment of the campaign has free knots (DesignedExperiment.free)")
+    _, P_lim = limit_point(tube)
+    P_max = limits.pressure_fraction * P_lim
+    for e in campaign:
+        P_top, u_top = float(np.max(np.asarray(e.pressure))), float(np.max(np.asarray(e.voltage)))
+        if P_top > P_max or u_top > limits.max_voltage:
+            raise ParameterError(f"experiment {e.name!r} starts outside the boxes: pressure up to {P_top / MMHG:.1f} "
+                                 f"mmHg (at most {P_max / MMHG:.1f}), voltage up to {u_top:.0f} V "
+                                 f"(at most {limits.max_voltage:.0f})")
+    say(f"limit point {P_lim / MMHG:.1f} mmHg: pressures up to {P_max / MMHG:.1f} mmHg; information of the fixed "
+        f"experiments ({', '.join(campaign[i].name for i in range(len(campaign)) if i not in free_idx) or 'none'})")
+    p = prob.layout.size()
+    widths = tuple(_n_nuisances(e) for e in campaign)
+    fixed = _fixed_rows({i: _block_jit(_inputs(e), prob) for i, e in enumerate(campaign) if i not in free_idx}, p,
+                        widths)
+    pull_P, pull_u = _pull_in_table(tube, P_max)
+    coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
+    coarse_prob = _problem(tube, params, prob.sensors, prob.rig, 1)
+    d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)), jnp.asarray([phys.index(t) for t in targets]),
+                coarse, tuple(free_idx), widths, criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
+                pull_P, pull_u, limits)
+    z0 = _unconstrained(coarse, P_max, limits.max_voltage)
+    best, best_peaks, history = _adam_from_starts(z0, d, starts, steps, learning_rate, seed, progress)
+    knots = _knots(best, d)
+    out = list(campaign)
+    for i, (P, u) in zip(free_idx, knots):
+        out[i] = dataclasses.replace(campaign[i], pressure=P, voltage=u)
+    out = tuple(out)
+    say("information of the designed campaign on the experiments' own grids")
+    info = fisher_information(tube, out, params=params, sensors=prob.sensors, rig=prob.rig, substeps=substeps)
+    return DesignResult(out, info, None, list(targets), criterion, history, [float(x) for x in np.asarray(best_peaks)],
+                        time.perf_counter() - t_start)
