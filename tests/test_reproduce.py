@@ -52,6 +52,19 @@ def test_writes_the_report_figures_records_and_leaves_other_files(run):
     assert html.count("data:image/png;base64,") == len(FIGURES)  # figures inline
 
 
+def test_the_report_is_filled_from_results_json_alone(run):
+    """Rebuilt from the saved results, the report is the run's own, but for the total time
+    and the report step's time, which results.json records after the report is written."""
+    out, res = run
+    from jaxdea._reproduce import report
+
+    written = (out / "report.md").read_text().splitlines()
+    rebuilt = report(res).splitlines()
+    timing = written.index("## Timing")
+    assert rebuilt[:timing] == [re.sub(r", \d+ s on ", f", {res['seconds']:.0f} s on ", line) for line in written[:timing]]
+    assert rebuilt[timing:-2] == written[timing:-1] and rebuilt[-2].startswith("| report |") and rebuilt[-1] == ""
+
+
 def test_refuses_to_overwrite_without_force(run, capsys):
     out, _ = run
     before = (out / "report.md").read_text()

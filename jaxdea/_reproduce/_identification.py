@@ -1,0 +1,208 @@
+"""The campaigns on the rig, the staged identification and its comparison with the truth, Table 2, and the fits' figures.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._campaigns import conditions, run_campaigns, write_campaigns
+from .._identify import (
+    default_start,
+    experiment_from_record,
+    fit_creep_order,
+    fit_stage,
+    joint_starts,
+    reduced_truth,
+    replay,
+    replay_substeps,
+    validation_rmse,
+)
+from .._misc import (
+    save_figure,
+)
+from .._model import Tube
+from .._params import TubeParams, params_to_dict
+from ._settings import PAPER_TABLE2
+
+
+def _campaigns(rig, seed, s, out_dir, overwrite, say):
+    names = ["theta1", "theta2", "validation"]
+    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in names)
+    say(f"campaigns on the virtual rig: {n} records (Θ1 ramp, Θ2 steps, validation), seed {seed}")
+    res = run_campaigns(rig, names, seed, quick=s.quick_campaigns)
+    write_campaigns(os.path.join(out_dir, "records"), res, rig, seed=seed, tube_source="Table 1",
+                    overwrite=overwrite, figures=False)
+    return [r.record for r in res]
+
+
+def _identification(recs, truth: TubeParams, s, say):
+    fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
+    start = default_start()
+    # the prior of every stage is the start (fit_stage's prior_sigma, one e-fold), not the previous
+    # stage's result: a prior that followed the chain let Θ1, fitted with the start's creep, take K1
+    # towards 0, where its log-coordinate gradient vanishes
+    kw = dict(max_steps=s.max_steps, progress=None, jacobian=s.jacobian, prior=start)
+    # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
+    # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
+    fix_k1 = ("K1",) if s.hold_k1 else ()
+    t0 = time.perf_counter()
+    say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
+        + ("; K1 held at its start value)" if s.hold_k1 else ")"))
+    f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
+    tube = Tube(f1.params, start.geometry)
+    say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
+    order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
+    tube = Tube(order.best.params, start.geometry)
+    if s.rho_stage:
+        say(f"identification ρ = [ρ_s, ρ_p] on the current (n = {order.chosen} chosen by BIC)")
+        f3 = fit_stage("rho", fit_recs, tube, **kw)
+        tube = Tube(f3.params, start.geometry)
+    # the order is chosen again on the joint refinement, where the elastic constants move
+    # too: the staged Θ2 sees the ramp's creep lag through Θ1's constants (the start's creep)
+    starts = joint_starts(order, tube)
+    say(f"joint refinement of all parameters on all records (radius and current), n = "
+        f"{', '.join(map(str, s.orders))} creep branches")
+    joint = fit_creep_order(fit_recs, next(iter(starts.values())), orders=s.orders, stage="joint",
+                            starts=starts, fixed=fix_k1, coordinates=s.joint_coordinates,
+                            **{**kw, "max_steps": s.joint_steps,
+                               "progress": lambda m: say(m) if "branch(es)" in m else None})
+    f4 = joint.best
+    tube = Tube(f4.params, start.geometry)
+    est = params_to_dict(tube.params)
+    rows, undetermined = _parameter_rows(truth, tube.params, f4, fix_k1)
+    tau_true = np.asarray(truth.eta) / np.asarray(truth.k)
+    tau_est = np.asarray(tube.params.eta) / np.asarray(tube.params.k)
+    return tube, {
+        "jacobian": s.jacobian,
+        "start": params_to_dict(start.params),
+        "estimate": est,
+        "parameters": rows,
+        "creep": {"orders": joint.summary(), "chosen_branches": joint.chosen, "theta2_orders": order.summary(),
+                  "time_constants_true_s": sorted(tau_true.tolist()),
+                  "time_constants_estimated_s": sorted(tau_est.tolist()),
+                  "k_estimated": np.asarray(tube.params.k).tolist(), "eta_estimated": np.asarray(tube.params.eta).tolist()},
+        "stages": [f1.summary(), order.best.summary()] + ([f3.summary()] if s.rho_stage else [])
+        + [f.summary() for f in joint.fits.values()],
+        "undetermined": undetermined,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def _parameter_rows(truth: TubeParams, params: TubeParams, fit, held) -> tuple[dict, list]:
+    """Each identified parameter against the truth (a creep branch and η0 against the truth
+    as a model of the fitted order sees it), with its relative standard error from `fit`,
+    and the parameters the records do not determine."""
+    est = params_to_dict(params)
+    true = params_to_dict(truth)
+    scalar = ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p", "eta0")
+    stds = dict(fit.summary()["relative_std_error"])
+    stds.update(_yeoh_relative_std(fit))
+    undetermined = sorted(set(fit.unidentifiable) - {"Ca", "Cb", "Cg"}
+                          | {k for k in ("C1", "C2", "C3") if not stds.get(k, np.inf) < 0.1})
+    # the truth as a model with the fitted number of branches sees it (a 0.67 ms branch is a
+    # dashpot at 1 kHz; branches of near-equal τ add), for the comparison of η0 and the branches
+    red = reduced_truth(truth, params)
+    rows = {}
+    for k in scalar:
+        std = stds.get(k)
+        ref = red["eta0"] if k == "eta0" else true[k]
+        rel = float(est[k] / ref - 1)
+        rows[k] = {"truth": true[k], "estimate": est[k], "relative_error": rel, "table1": true[k],
+                   "relative_std_error": std, "held": k in held,
+                   "determined": k not in undetermined and k not in held}
+        if k == "eta0" and red["folded_into_eta0"]:
+            rows[k]["equivalent_truth"] = ref
+            rows[k]["relative_error_to_truth"] = float(est[k] / true[k] - 1)
+            rows[k]["note"] = ("compared with η0 + η of the true branches faster than the 1 ms sample interval "
+                               f"(branch {', '.join(str(i + 1) for i in red['folded_into_eta0'])}), which act as dashpots")
+    for name in ("k", "eta"):
+        for j, v in enumerate(np.asarray(getattr(params, name))):
+            lab = f"{name}{j + 1}"
+            ref = float(red[name][j])
+            std = stds.get(lab)
+            rows[lab] = {"truth": ref, "estimate": float(v), "relative_error": float(v / ref - 1) if np.isfinite(ref) else None,
+                         "relative_std_error": std, "held": False,
+                         "determined": bool(lab not in undetermined and np.isfinite(ref)),
+                         "equivalent_truth": ref, "tau_spread": float(red["tau_spread"][j]),
+                         "note": "true branches " + "+".join(str(i + 1) for i in red["groups"][j]) + " (k and η summed)"}
+    return rows, undetermined
+
+
+def _yeoh_relative_std(fit) -> dict:
+    """Relative standard errors of C1, C2, C3 from the covariance of log Cα, log Cβ, log Cγ
+    (delta method through C1 = Cβ² + Cγ, C2 = −2CαCβ, C3 = Cα²)."""
+    from .._params import abc_to_yeoh
+
+    labs = list(fit.labels)
+    if not all(n in labs for n in ("Ca", "Cb", "Cg")):
+        return {}
+    idx = [labs.index(n) for n in ("Ca", "Cb", "Cg")]
+    std = np.asarray(fit.std_log)[idx]
+    if not np.all(np.isfinite(std)):
+        return {k: float("inf") for k in ("C1", "C2", "C3")}
+    cov = np.asarray(fit.correlation)[np.ix_(idx, idx)] * np.outer(std, std)
+    logs = jnp.asarray(np.asarray(fit.theta)[idx])
+    J = np.asarray(jax.jacfwd(lambda lg: jnp.stack(abc_to_yeoh(*jnp.exp(lg))))(logs))
+    C = np.asarray(jnp.stack(abc_to_yeoh(*jnp.exp(logs))))
+    cov_c = J @ cov @ J.T
+    return {k: float(np.sqrt(max(cov_c[i, i], 0.0)) / abs(C[i])) for i, k in enumerate(("C1", "C2", "C3"))}
+
+
+def _table2(tube, truth_tube, recs, rig):
+    val = [r for r in recs if r.metadata["campaign"].startswith("validation")]
+    ours = validation_rmse(tube, val)
+    true = validation_rmse(truth_tube, val)
+    rows = []
+    for a, b in zip(ours, true):
+        rows.append({"condition": a["record"], "rmse_radius_m": a["rmse_radius_m"],
+                     "rmse_radius_true_model_m": b["rmse_radius_m"], "rmse_current_A": a.get("rmse_current_A"),
+                     "rmse_current_true_model_A": b.get("rmse_current_A"),
+                     "paper_rmse_radius_m": PAPER_TABLE2.get(a["record"])})
+    return {"rows": rows, "radius_noise_m": float(rig.radius_sensor.noise),
+            "current_noise_A": float(rig.current_sensor.noise)}
+
+
+def _plt():
+    from .._plot import _plt as p
+
+    return p()
+
+
+def _fit_figure(path, tube, recs, title, current=False, window=None):
+    plt = _plt()
+    fig, axes = plt.subplots(len(recs), 1, figsize=(7, 2.4 * len(recs)), squeeze=False)
+    for ax, rec in zip(axes[:, 0], recs):
+        e = experiment_from_record(rec, fit_rate=None)
+        R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
+        y, sim, unit, sc = ((rec.current, i, "current i [mA]", 1e3) if current else
+                            (rec.radius, R, "radius R [cm]", 1e2))
+        t = np.asarray(rec.time)
+        sel = slice(None) if window is None else (t >= window[0]) & (t <= window[1])
+        ax.plot(t[sel], np.asarray(y)[sel] * sc, ".", ms=1.5, alpha=0.5, color="0.5", label="measured (virtual rig)")
+        ax.plot(t[sel], np.asarray(sim)[sel] * sc, "C0-", lw=1, label="identified model")
+        ax.set_ylabel(unit)
+        ax.set_title(rec.metadata.get("condition", ""), fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    axes[-1, 0].set_xlabel("time t [s]")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=True, dpi=110)
+
+
+def _of(recs, campaign: str) -> list:
+    return [r for r in recs if r.metadata["campaign"].startswith(campaign)]
+
+
+def _identification_figures(figure, model, recs):
+    th2 = _of(recs, "theta2")
+    _fit_figure(figure("fig05"), model, _of(recs, "theta1"), "Θ1: slow pressure ramp, u = 0 (cf. Fig. 5b)")
+    _fit_figure(figure("fig06"), model, th2, "Θ2: voltage steps, syringe blocked (cf. Fig. 6b)")
+    _fit_figure(figure("fig07"), model, th2, "ρ: current over the first second (cf. Fig. 7)", current=True,
+                window=(0.0, 1.0))

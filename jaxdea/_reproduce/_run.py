@@ -1,0 +1,100 @@
+"""`reproduce`: the steps in order, then the report and `results.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable
+
+import jax
+
+from .._heart import heartbeat_study, plot_heartbeat
+from .._misc import (
+    is_incomplete,
+    mark_complete,
+    mark_incomplete,
+    write_text,
+)
+from .._params import params_to_dict, save_params
+from .._rig import VirtualRig
+from ..constants import PAPER_CQ, PAPER_DELTA
+from ._identification import _campaigns, _fit_figure, _identification, _identification_figures, _of, _table2
+from ._report import FIGURES, markdown_to_html, report
+from ._settings import (
+    PAPER_TABLE2,
+    PAPER_TABLE2_CURRENT,
+    Settings,
+    _command,
+    _json_ready,
+    _Steps,
+    check_outputs,
+)
+from ._studies import _control_studies
+
+
+def _write_report(out_dir: str, res: dict, run: _Steps, overwrite: bool) -> dict:
+    """The report (Markdown and HTML) from the results, then `results.json` with the
+    report's own time in it."""
+    res["timing_s"], res["seconds"] = dict(run.timing), run.seconds()
+    res = _json_ready(res)
+    md = report(res)
+    write_text(os.path.join(out_dir, "report.md"), md, overwrite=overwrite)
+    write_text(os.path.join(out_dir, "report.html"), markdown_to_html(md, out_dir), overwrite=overwrite)
+    run.finish()
+    res["timing_s"], res["seconds"] = dict(run.timing), run.seconds()
+    write_text(os.path.join(out_dir, "results.json"), json.dumps(_json_ready(res), indent=2) + "\n",
+               overwrite=overwrite)
+    return res
+
+
+def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bool = False,
+              progress: Callable[[str], None] | None = None, settings: Settings | None = None) -> dict:
+    """Run the paper's workflow on the virtual rig and write the report into `out_dir`
+    (see the module docstring). Returns the results (also in `results.json`)."""
+    from .. import __version__
+
+    s = settings or (Settings.quick() if quick else Settings())
+    check_outputs(out_dir, overwrite)
+    os.makedirs(out_dir, exist_ok=True)
+    # the outputs of an unfinished run are replaced by the next one
+    overwrite = overwrite or is_incomplete(out_dir)
+    mark_incomplete(out_dir, "jaxdea reproduce")
+    run = _Steps(progress, 12)
+    say = run.say
+
+    def figure(name):
+        return os.path.join(out_dir, FIGURES[name])
+
+    rig = VirtualRig()  # Table 1 tube, default sensors
+    truth = rig.tube
+    key = jax.random.key(seed)
+    run.step("campaigns")
+    recs = _campaigns(rig, seed, s, out_dir, overwrite, say)
+    run.step("identification")
+    model, idn = _identification(recs, truth.params, s, say)
+    save_params(os.path.join(out_dir, "identified.json"), model.params,
+                {"identification": {k: idn[k] for k in ("parameters", "undetermined", "creep")}}, overwrite=overwrite)
+    _identification_figures(figure, model, recs)
+    run.step("validation (Table 2)")
+    table2 = _table2(model, truth, recs, rig)
+    _fit_figure(figure("fig09"), model, _of(recs, "validation"), "validation records (cf. Fig. 9)")
+    studies = _control_studies(run, figure, model, rig, s, seed, key)
+    run.step("heartbeat: the tube in a Windkessel circulation")
+    heart = heartbeat_study(rig, beats=s.heart_beats, optimise_steps=s.heart_steps, progress=say)
+    plot_heartbeat(figure("heartbeat"), heart, overwrite=overwrite)
+    run.step("report")
+    res = {
+        "jaxdea_reproduce": 1, "version": __version__, "mode": "quick" if quick else "full", "seed": seed,
+        "command": _command(quick, seed, settings),
+        "machine": f"{os.cpu_count()} CPU core(s), JAX {jax.__version__} on {jax.default_backend()}",
+        "settings": dataclasses.asdict(s), "truth": params_to_dict(truth.params), "identification": idn,
+        "table2": table2, **studies, "heartbeat": heart["summary"],
+        "paper": {"C_Q": PAPER_CQ, "delta": PAPER_DELTA, "table2_radius_m": PAPER_TABLE2,
+                  "table2_current_A": PAPER_TABLE2_CURRENT},
+    }
+    res = _write_report(out_dir, res, run, overwrite)
+    mark_complete(out_dir)
+    say(f"wrote {out_dir}/report.md, report.html, results.json and {len(FIGURES)} figures")
+    return res
