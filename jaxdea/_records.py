@@ -150,6 +150,77 @@ def _read_lines(path: str, encoding: str | None) -> list[str]:
         raise RecordError(f"{path}: unknown encoding {encoding!r}") from None
 
 
+def _metadata_lines(path, lines):
+    """The `# key: value` lines before the header: the values, the line of each, and the
+    header's line number."""
+    found: dict[str, str] = {}
+    lines_of: dict[str, int] = {}
+    header_line = None
+    for i, line in enumerate(lines, start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            body = stripped[1:].strip()
+            if ":" not in body:
+                raise RecordError(f"{path}: line {i}: metadata must be '# key: value', got {line!r}")
+            key, value = body.split(":", 1)
+            found[key.strip()] = value.strip()
+            lines_of[key.strip()] = i
+            continue
+        header_line = i
+        break
+    if header_line is None:
+        raise RecordError(f"{path}: no header line (expected e.g. {','.join(REQUIRED)})")
+    return found, lines_of, header_line
+
+
+def _header(path, lines, header_line, sep, rename) -> list[str]:
+    """The header's column names, renamed, with every required one present once."""
+    names = [c.strip() for c in lines[header_line - 1].split(sep)]
+    for old in (rename or {}):
+        if old not in names:
+            raise RecordError(f"{path}: line {header_line}: rename names column {old!r}, which the header "
+                              f"does not have (columns: {', '.join(names)})")
+    names = [(rename or {}).get(n, n) for n in names]
+    missing = [c for c in REQUIRED if c not in names]
+    if missing:
+        others = [c for c in (",", ";", "\t") if c != sep and c in lines[header_line - 1]]
+        hint = (f"; its columns look separated by {others[0]!r}, not {sep!r} (sep=)" if len(names) == 1 and others
+                else "; map the export's names with rename=")
+        header = ", ".join(repr(n) for n in names)
+        header = header if len(header) <= 200 else header[:200] + "..."
+        raise RecordError(f"{path}: line {header_line}: missing required column(s) {', '.join(missing)} "
+                          f"(the header has {header}){hint}")
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")
+    return names
+
+
+def _rows(path, lines, header_line, names, sep, decimal) -> list:
+    """Each data line's number and values, every cell a number."""
+    rows = []
+    for i in range(header_line, len(lines)):
+        line = lines[i]
+        if not line.strip():
+            continue
+        cells = line.split(sep)
+        if len(cells) != len(names):
+            raise RecordError(f"{path}: line {i + 1}: {len(cells)} values for {len(names)} columns")
+        row = []
+        for name, cell in zip(names, cells):
+            text = cell.strip()
+            if decimal != ".":
+                text = text.replace(decimal, ".")
+            try:
+                row.append(float(text))
+            except ValueError:
+                raise RecordError(f"{path}: line {i + 1}: {name} = {cell.strip()!r} is not a number") from None
+        rows.append((i + 1, row))
+    return rows
+
+
 def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
                 units: Mapping[str, str] | None = None, rename: Mapping[str, str] | None = None,
                 encoding: str | None = None, metadata: Mapping[str, str] | None = None) -> Record:
@@ -184,61 +255,9 @@ def read_record(path: str | os.PathLike, *, sep: str = ",", decimal: str = ".",
         columns, found = read_mat_columns(path, rename, REQUIRED, OPTIONAL)
         return _finish(columns, found, {}, path, None, units, metadata)
     lines = _read_lines(path, encoding)
-    found: dict[str, str] = {}
-    lines_of: dict[str, int] = {}
-    header_line = None
-    for i, line in enumerate(lines, start=1):
-        stripped = line.strip()
-        if not stripped:
-            continue
-        if stripped.startswith("#"):
-            body = stripped[1:].strip()
-            if ":" not in body:
-                raise RecordError(f"{path}: line {i}: metadata must be '# key: value', got {line!r}")
-            key, value = body.split(":", 1)
-            found[key.strip()] = value.strip()
-            lines_of[key.strip()] = i
-            continue
-        header_line = i
-        break
-    if header_line is None:
-        raise RecordError(f"{path}: no header line (expected e.g. {','.join(REQUIRED)})")
-    names = [c.strip() for c in lines[header_line - 1].split(sep)]
-    for old in (rename or {}):
-        if old not in names:
-            raise RecordError(f"{path}: line {header_line}: rename names column {old!r}, which the header "
-                              f"does not have (columns: {', '.join(names)})")
-    names = [(rename or {}).get(n, n) for n in names]
-    missing = [c for c in REQUIRED if c not in names]
-    if missing:
-        others = [c for c in (",", ";", "\t") if c != sep and c in lines[header_line - 1]]
-        hint = (f"; its columns look separated by {others[0]!r}, not {sep!r} (sep=)" if len(names) == 1 and others
-                else "; map the export's names with rename=")
-        header = ", ".join(repr(n) for n in names)
-        header = header if len(header) <= 200 else header[:200] + "..."
-        raise RecordError(f"{path}: line {header_line}: missing required column(s) {', '.join(missing)} "
-                          f"(the header has {header}){hint}")
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        raise RecordError(f"{path}: line {header_line}: column {dup!r} appears twice")
-    rows = []
-    for i in range(header_line, len(lines)):
-        line = lines[i]
-        if not line.strip():
-            continue
-        cells = line.split(sep)
-        if len(cells) != len(names):
-            raise RecordError(f"{path}: line {i + 1}: {len(cells)} values for {len(names)} columns")
-        row = []
-        for name, cell in zip(names, cells):
-            text = cell.strip()
-            if decimal != ".":
-                text = text.replace(decimal, ".")
-            try:
-                row.append(float(text))
-            except ValueError:
-                raise RecordError(f"{path}: line {i + 1}: {name} = {cell.strip()!r} is not a number") from None
-        rows.append((i + 1, row))
+    found, lines_of, header_line = _metadata_lines(path, lines)
+    names = _header(path, lines, header_line, sep, rename)
+    rows = _rows(path, lines, header_line, names, sep, decimal)
     data = np.array([r for _, r in rows], dtype=float).reshape(len(rows), len(names))
     columns = {name: data[:, j].copy() for j, name in enumerate(names)}
     first = rows[0][0] if rows else header_line + 1

@@ -189,16 +189,9 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         opt = opt.for_refused_steps()
     if coordinates == "auto":
         if not opt.traced and stage in ("theta1", "joint") and any(nm in names for nm in ("Ca", "Cb", "Cg")):
-            # theta1: a third of the steps in log, the rest linear; joint: all in log, a third more linear
-            common = dict(optimizer=opt, replay=replay, progress=progress, prior_sigma=prior_sigma,
-                          prior=prior or start, fixed=fixed, tolerance=tolerance)
-            short = max(3, max_steps // 3)
-            log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
-            first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
-            fit = fit_stage(stage, records, Tube(first.params, start.geometry), max_steps=lin_steps,
-                            coordinates="linear", bootstrap=bootstrap, seed=seed, **common)
-            return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
-                                       seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
+            return _log_then_linear(stage, records, start, max_steps, bootstrap, seed, optimizer=opt, replay=replay,
+                                    progress=progress, prior_sigma=prior_sigma, prior=prior or start, fixed=fixed,
+                                    tolerance=tolerance)
         coordinates = "log"
     layout = Layout(names, start.n_branches, coordinates)
     prob = _StageProblem.build(stage, chosen, exps, layout, start, prior or start, signals, replay, prior_sigma)
@@ -211,10 +204,7 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if guess is not None:
         theta0, history = _static_or_start(prob, guess, creep_scale, theta0, history, progress, stage)
     if progress:
-        progress(f"{stage}: {layout.size()} parameters" + (f" and {prob.n_off} pressure level(s)" if prob.n_off else "")
-                 + (" and slope(s)" if prob.n_sl else "")
-                 + (f", {prob.n_rp} ramp pressure coefficient(s)" if prob.n_rp else "")
-                 + f", {len(exps)} record(s), start loss {history[0]:.4g}")
+        progress(prob.describe(len(exps), history[0]))
     tol = STAGED_FRACTION * float(np.sum(prob.data_mask)) if tolerance == "staged" else float(tolerance)
     theta, iters, reason = opt.minimise(prob.res, prob.jac, theta0, max_steps=max_steps, tol=tol, history=history,
                                         progress=progress, label=stage)
@@ -226,6 +216,18 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
         progress(f"{stage}: stopped: {reason}")
     return _result(prob, theta, iters, reason, history, time.perf_counter() - t0, tol, tolerance == "staged",
                    progress, bootstrap, seed, opt, max_steps)
+
+
+def _log_then_linear(stage, records, start, max_steps, bootstrap, seed, **common) -> FitResult:
+    """`coordinates="auto"` for the Yeoh constants: Θ1 a third of the steps in log
+    coordinates, the rest linear; the joint refinement all in log, a third more linear."""
+    short = max(3, max_steps // 3)
+    log_steps, lin_steps = (short, max_steps) if stage == "theta1" else (max_steps, short)
+    first = fit_stage(stage, records, start, max_steps=log_steps, coordinates="log", **common)
+    fit = fit_stage(stage, records, Tube(first.params, start.geometry), max_steps=lin_steps, coordinates="linear",
+                    bootstrap=bootstrap, seed=seed, **common)
+    return dataclasses.replace(fit, iterations=first.iterations + fit.iterations,
+                               seconds=first.seconds + fit.seconds, history=first.history + fit.history[1:])
 
 
 def _replay_options(replay, **given) -> ReplayOptions:
@@ -305,6 +307,12 @@ class _StageProblem:
     n_rp: int
     rec_names: list  # the blocked-syringe records' names, in the order of their nuisances
     ramps: list  # (name, experiment) of each ramp whose pressure polynomial is corrected
+
+    def describe(self, n_records: int, loss: float) -> str:
+        return (f"{self.stage}: {self.layout.size()} parameters"
+                + (f" and {self.n_off} pressure level(s)" if self.n_off else "") + (" and slope(s)" if self.n_sl else "")
+                + (f", {self.n_rp} ramp pressure coefficient(s)" if self.n_rp else "")
+                + f", {n_records} record(s), start loss {loss:.4g}")
 
     @classmethod
     def build(cls, stage, chosen, exps, layout, start, prior, signals, replay: ReplayOptions, prior_sigma):

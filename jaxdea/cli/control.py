@@ -91,28 +91,8 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    import jax
-    import numpy as np
-
-    from .._control import (
-        IDAPBC,
-        PID,
-        SampledController,
-        SmoothStep,
-        run_on_rig,
-        simulate_closed_loop,
-        step_metrics,
-    )
-    from .._inputs import Constant
-    from .._model import Tube
-    from .._observe import EKF, Luenberger
-    from .._params import TubeParams, load_params
-    from .._plot import plot_record
-    from .._records import Record, write_record
-    from .._rig import VirtualRig
-    from .._statics import prestretch_pressure, pull_in
-
+def _check_flags(args):
+    """Refuse flags that do not go together, before anything is built."""
     if args.controller == "pid" and (args.integral or args.compensate_creep or args.pressure_feedforward):
         raise JaxdeaError("--integral, --compensate-creep and --pressure-feedforward are IDA-PBC options")
     if args.voltage_offset != 0.0 and args.mode != "continuous":
@@ -120,19 +100,14 @@ def run(args) -> int:
     if args.compensate_creep and args.mode == "rig" and args.observer in ("luenberger", "extended"):
         raise JaxdeaError("--compensate-creep needs estimates of the creep states: use --observer ekf (or none)")
     _check_samples(args.duration, 1000.0, "the loop at its 1 kHz output")
-    paths = _out_paths(args.out, args.force, (".png", ".json"))
-    model = Tube(load_params(args.params) if args.params is not None else TubeParams())
-    plant = Tube(load_params(args.tube) if args.tube else model.params)
-    # the pre-stretch is set by the measured radius (SPEC §5): the plant's own pressure
-    P = float(prestretch_pressure(plant, args.prestretch))
-    pi = pull_in(model, P)
-    if not args.target < float(pi.radius):
-        raise JaxdeaError(f"--target {args.target * 100:.4g}cm is at or beyond the pull-in radius "
-                          f"{float(pi.radius) * 100:.4g} cm at {P / MMHG:.4g} mmHg")
-    ref = SmoothStep(args.prestretch, args.target, args.step_at, args.rise)
-    P_plant = P
-    if args.pressure_step != 0.0:
-        P_plant = Constant(P) + SmoothStep(0.0, args.pressure_step, args.pressure_step_at, args.pressure_step_rise)
+
+
+def _law(args, model, ref, P, P_plant):
+    """The control law the flags ask for, on the controller's model."""
+    import numpy as np
+
+    from .._control import IDAPBC, PID
+
     if args.controller == "idapbc":
         k_i = IDAPBC.integral_gain(model, args.target, args.cq, args.integral_bandwidth) if args.integral else None
         # in continuous mode the feed-forward reads the plant's (noise-free) pressure directly
@@ -140,14 +115,20 @@ def run(args) -> int:
         law = IDAPBC(model, ref, P_law, C_Q=args.cq, delta=args.delta, k_i=k_i,
                      compensate_creep=args.compensate_creep)
         law.check_reachable(np.linspace(0.0, args.duration, 64))
-    else:
-        law = PID(args.kp, args.ki, args.kd, ref, u_max=args.u_max, feedforward=args.feedforward,
-                  tube=model, pressure=P)
-    _progress(f"{args.controller} {args.mode} loop: R {args.prestretch * 100:.4g} -> {args.target * 100:.4g} cm "
-              f"(rise {args.rise:g} s) at P = {P / MMHG:.4g} mmHg for {args.duration:g} s")
-    t0 = time.perf_counter()
-    meta = {"campaign": f"closed-loop-{args.controller}", "mode": args.mode, "sample_rate_hz": "1000",
-            "controller": args.controller, "pressure_Pa": repr(P)}
+        return law
+    return PID(args.kp, args.ki, args.kd, ref, u_max=args.u_max, feedforward=args.feedforward, tube=model, pressure=P)
+
+
+def _run_loop(args, plant, model, law, P, P_plant, meta: dict):
+    """The loop in continuous time or on the virtual rig (with the observer the flags
+    name); returns the run with NumPy arrays and the extra record columns."""
+    import jax
+    import numpy as np
+
+    from .._control import SampledController, run_on_rig, simulate_closed_loop
+    from .._observe import EKF, Luenberger
+    from .._rig import VirtualRig
+
     if args.mode == "continuous":
         run = simulate_closed_loop(plant, law, P_plant, args.duration, u_limits=(0.0, args.u_max),
                                    voltage_disturbance=args.voltage_offset or None)
@@ -167,10 +148,15 @@ def run(args) -> int:
     run = jax.tree_util.tree_map(lambda a: np.asarray(a) if hasattr(a, "shape") else a, run)
     if not np.all(np.isfinite(run.radius)):
         raise JaxdeaError("the closed loop diverged (non-finite state); lower the gains or the target")
-    R = run.measured_radius if run.measured_radius is not None else run.radius
-    columns = {"time_s": run.ts, "pressure_Pa": run.pressure, "voltage_V": run.voltage, "radius_m": R,
-               "current_A": run.current, "reference_m": run.reference, **cols}
-    record = Record(columns=columns, metadata=meta)
+    return run, cols
+
+
+def _metrics(args, run) -> dict:
+    """The step's metrics, the guard, and the radius' move after a pressure step."""
+    import numpy as np
+
+    from .._control import step_metrics
+
     m = step_metrics(run)
     if run.tripped is not None:
         m["breakdown_guard_tripped"] = bool(np.any(run.tripped))
@@ -183,12 +169,12 @@ def run(args) -> int:
             m["radius_shift_after_pressure_step_m"] = float(run.radius[after].mean() - run.radius[before].mean())
             m["peak_radius_move_after_pressure_step_m"] = float(
                 np.max(np.abs(run.radius[ts >= args.pressure_step_at] - run.radius[before].mean())))
-    with all_or_nothing(paths):
-        plot_record(record, paths[1], f"{args.controller} ({args.mode}) to {args.target * 100:.4g} cm",
-                    overwrite=args.force)
-        write_record(paths[0], record, overwrite=args.force)
-        _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target,
-                               "controller": args.controller, "mode": args.mode}, args.force)
+    return m
+
+
+def _say_metrics(args, m):
+    import numpy as np
+
     settle = (f"{m['settling_time_s']:.3f} s" if np.isfinite(m["settling_time_s"])
               else "not within the run (creep residue, Remark 6)")
     print(f"settling (2 %): {settle}; overshoot {m['overshoot_percent']:.2f} %; steady-state error "
@@ -199,5 +185,49 @@ def run(args) -> int:
         print(f"pressure change {args.pressure_step / MMHG:+.4g} mmHg at {args.pressure_step_at:g} s: radius "
               f"moved {m['radius_shift_after_pressure_step_m'] * 1e6:+.1f} µm (peak "
               f"{m['peak_radius_move_after_pressure_step_m'] * 1e6:.1f} µm)")
+
+
+def run(args) -> int:
+    from .._control import SmoothStep
+    from .._inputs import Constant
+    from .._model import Tube
+    from .._params import TubeParams, load_params
+    from .._plot import plot_record
+    from .._records import Record, write_record
+    from .._statics import prestretch_pressure, pull_in
+
+    _check_flags(args)
+    paths = _out_paths(args.out, args.force, (".png", ".json"))
+    model = Tube(load_params(args.params) if args.params is not None else TubeParams())
+    plant = Tube(load_params(args.tube) if args.tube else model.params)
+    # the pre-stretch is set by the measured radius (SPEC §5): the plant's own pressure
+    P = float(prestretch_pressure(plant, args.prestretch))
+    pi = pull_in(model, P)
+    if not args.target < float(pi.radius):
+        raise JaxdeaError(f"--target {args.target * 100:.4g}cm is at or beyond the pull-in radius "
+                          f"{float(pi.radius) * 100:.4g} cm at {P / MMHG:.4g} mmHg")
+    ref = SmoothStep(args.prestretch, args.target, args.step_at, args.rise)
+    P_plant = P
+    if args.pressure_step != 0.0:
+        P_plant = Constant(P) + SmoothStep(0.0, args.pressure_step, args.pressure_step_at, args.pressure_step_rise)
+    law = _law(args, model, ref, P, P_plant)
+    _progress(f"{args.controller} {args.mode} loop: R {args.prestretch * 100:.4g} -> {args.target * 100:.4g} cm "
+              f"(rise {args.rise:g} s) at P = {P / MMHG:.4g} mmHg for {args.duration:g} s")
+    t0 = time.perf_counter()
+    meta = {"campaign": f"closed-loop-{args.controller}", "mode": args.mode, "sample_rate_hz": "1000",
+            "controller": args.controller, "pressure_Pa": repr(P)}
+    run, cols = _run_loop(args, plant, model, law, P, P_plant, meta)
+    R = run.measured_radius if run.measured_radius is not None else run.radius
+    columns = {"time_s": run.ts, "pressure_Pa": run.pressure, "voltage_V": run.voltage, "radius_m": R,
+               "current_A": run.current, "reference_m": run.reference, **cols}
+    record = Record(columns=columns, metadata=meta)
+    m = _metrics(args, run)
+    with all_or_nothing(paths):
+        plot_record(record, paths[1], f"{args.controller} ({args.mode}) to {args.target * 100:.4g} cm",
+                    overwrite=args.force)
+        write_record(paths[0], record, overwrite=args.force)
+        _write_json(paths[2], {"metrics": m, "pressure_Pa": P, "target_m": args.target,
+                               "controller": args.controller, "mode": args.mode}, args.force)
+    _say_metrics(args, m)
     print(f"wrote {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
     return 0

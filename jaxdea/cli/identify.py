@@ -123,25 +123,12 @@ _NOISE_SOURCE = {"given": "from the command line", "metadata": "the records' met
                  "records": "estimated from the records' second differences", "rig": "the virtual rig's sensors"}
 
 
-def run(args) -> int:
-    from .._identify import (
-        NOISE_FREE,
-        SENSOR_NOISE,
-        identify,
-        information_criteria,
-        plot_fit,
-        sensor_noise,
-        validation_rmse,
-    )
-    from .._misc import write_text
-    from .._model import Tube
-    from .._params import load_params, params_to_dict, save_params
-    from .._records import read_record
-
+def _outputs(args) -> tuple[str, list[str]]:
+    """The report's and the figures' paths beside `--out`, refused where two records would
+    share a figure or an output exists (without `--force`)."""
     if not args.out.endswith(".json"):
         raise JaxdeaError(f"--out {args.out!r} must end in .json (a parameter file)")
     stem = args.out[:-5]
-    report = stem + "-report.md"
     names = {}
     for p in args.records:
         name = os.path.splitext(os.path.basename(p))[0]
@@ -149,15 +136,16 @@ def run(args) -> int:
             raise JaxdeaError(f"records {names[name]} and {p} share the name {name!r}, so their figures "
                               f"({stem}-{name}.png) would collide; rename one")
         names[name] = p
-    figures = [f"{stem}-{name}.png" for name in names]
+    report, figures = stem + "-report.md", [f"{stem}-{name}.png" for name in names]
     check_outputs([args.out, report, *figures], overwrite=args.force)
-    fixed = _fixed(args.fix)
-    orders = _orders(args.orders, args.start)
-    records = [read_record(p, **_record_options(args)) for p in args.records]
-    stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
-    start = Tube(load_params(args.start)) if args.start else None
-    fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
-    val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
+    return report, figures
+
+
+def _weights(args, fit_recs) -> tuple[float, float, dict, bool]:
+    """The sensors' noise the residuals are weighted by, where each came from, and whether
+    the records are noise-free; said on the progress line."""
+    from .._identify import NOISE_FREE, SENSOR_NOISE, sensor_noise
+
     sigma_radius, sigma_current, source = sensor_noise(fit_recs, args.radius_noise, args.current_noise,
                                                        explain=True)
     noise_free = sigma_radius <= NOISE_FREE * SENSOR_NOISE["radius_noise_m"]
@@ -165,9 +153,84 @@ def run(args) -> int:
     _progress(f"weights: radius σ = {sigma_radius * 1e6:.4g} µm, current σ = {sigma_current * 1e6:.4g} µA "
               f"({'; '.join(where)})"
               + ("; noise-free records: fitted to the nanometre" if noise_free else ""))
+    return sigma_radius, sigma_current, source, noise_free
+
+
+def _report_lines(args, tube, fits, fit_recs, rows, figures, weights, stages, seconds) -> list[str]:
+    """The Markdown report: the parameters, the weights, each stage, the standard errors,
+    the validation and the figures."""
+    from .._params import params_to_dict
+
+    sigma_radius, sigma_current, source, noise_free = weights
+    lines = [f"# Identification report ({', '.join(stages)})", "",
+             f"Records: {', '.join(r.path for r in fit_recs)}; optimizer {args.optimizer}; "
+             f"{seconds:.1f} s.", "", "| parameter | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in params_to_dict(tube.params).items()]
+    lines += ["", f"Weights: radius σ = {sigma_radius * 1e6:.4g} µm ({_NOISE_SOURCE[source['radius']]}), "
+              f"current σ = {sigma_current * 1e6:.4g} µA ({_NOISE_SOURCE[source['current']]})"
+              + (": noise-free records" if noise_free else "") + ".", "",
+              "| stage | loss | rms weighted residual | iterations | seconds | stopped | not determined |",
+              "|---|---|---|---|---|---|---|"]
+    for f in fits:
+        s = f.summary()
+        lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
+                     f"{f.seconds:.1f} | {f.stop_reason} | {', '.join(f.unidentifiable) or '-'} |")
+    far = [f"{f.stage} ({f.summary()['rms_weighted_residual']:.3g} σ)" for f in fits
+           if f.summary()["rms_weighted_residual"] > FAR_FROM_NOISE]
+    if far:
+        lines += ["", f"**Far from the noise floor:** {', '.join(far)}. The model, the sensors' noise levels or "
+                  "the other stages' parameters are wrong there, and those standard errors are not to be trusted."]
+    lines += ["", "Relative standard errors (last stage, Gauss–Newton at the sensors' noise):", ""]
+    lines += [f"- {k}: {v:.3g}" for k, v in fits[-1].summary()["relative_std_error"].items()]
+    if rows:
+        lines += ["", "Validation (Table 2):", "", "| record | RMSE radius [µm] | RMSE current [µA] |", "|---|---|---|"]
+        for row in rows:
+            cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
+            lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
+    lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
+                                                   for p in figures]
+    return lines
+
+
+def _say_results(fits, rows, weights):
+    """Each stage's loss and residual on stdout, a warning on stderr for one far from the
+    noise floor, and the validation."""
+    sigma_radius, sigma_current, _, noise_free = weights
+    rms = [f.summary()["rms_weighted_residual"] for f in fits]
+    for f, r in zip(fits, rms):
+        print(f"{f.stage}: loss {f.loss:.6g}, rms residual {r:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
+              + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else "")
+              + (f"; {f.stop_reason}" if f.stop_reason else ""))
+        if r > FAR_FROM_NOISE:
+            print(f"warning: {f.stage} ends {r:.3g} σ from the noise floor (rms residual in units of the "
+                  "sensors' noise): the model, the sensors' noise levels or the other stages' parameters are "
+                  "wrong, and its standard errors are not to be trusted", file=sys.stderr)
+    if noise_free:
+        print(f"noise-free records: the {fits[-1].stage} stage's rms residual is {rms[-1]:.3g} × the weights' σ "
+              f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit estimates it")
+    for row in rows:
+        print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
+
+
+def run(args) -> int:
+    from .._identify import identify, information_criteria, plot_fit, validation_rmse
+    from .._misc import write_text
+    from .._model import Tube
+    from .._params import load_params, save_params
+    from .._records import read_record
+
+    report, figures = _outputs(args)
+    fixed = _fixed(args.fix)
+    orders = _orders(args.orders, args.start)
+    records = [read_record(p, **_record_options(args)) for p in args.records]
+    stages = ("theta1", "theta2", "rho", "joint") if args.stage == "all" else (args.stage,)
+    start = Tube(load_params(args.start)) if args.start else None
+    fit_recs = [r for r in records if not r.metadata.get("campaign", "").startswith("validation")]
+    val_recs = [r for r in records if r.metadata.get("campaign", "").startswith("validation")]
+    weights = _weights(args, fit_recs)
     t0 = time.perf_counter()
     tube, fits = identify(fit_recs, stages=stages, start=start, optimizer=args.optimizer,
-                          sigma_radius=sigma_radius, sigma_current=sigma_current,
+                          sigma_radius=weights[0], sigma_current=weights[1],
                           max_steps=args.max_steps, progress=_progress, fixed=fixed,
                           jacobian=args.jacobian, bootstrap=args.bootstrap, seed=args.seed,
                           coordinates=args.coordinates, orders=orders, static=not args.no_static_start)
@@ -184,53 +247,13 @@ def run(args) -> int:
     if val_recs:
         rows = validation_rmse(tube, val_recs)
         extra["identification"]["validation_rmse"] = rows
-    lines = [f"# Identification report ({', '.join(stages)})", "",
-             f"Records: {', '.join(r.path for r in fit_recs)}; optimizer {args.optimizer}; "
-             f"{time.perf_counter() - t0:.1f} s.", "", "| parameter | value |", "|---|---|"]
-    pd = params_to_dict(tube.params)
-    for k, v in pd.items():
-        lines.append(f"| {k} | {v} |")
-    lines += ["", f"Weights: radius σ = {sigma_radius * 1e6:.4g} µm ({_NOISE_SOURCE[source['radius']]}), "
-              f"current σ = {sigma_current * 1e6:.4g} µA ({_NOISE_SOURCE[source['current']]})"
-              + (": noise-free records" if noise_free else "") + ".", "",
-              "| stage | loss | rms weighted residual | iterations | seconds | stopped | not determined |",
-              "|---|---|---|---|---|---|---|"]
-    for f in fits:
-        s = f.summary()
-        lines.append(f"| {f.stage} | {f.loss:.6g} | {s['rms_weighted_residual']:.3g} | {f.iterations} | "
-                     f"{f.seconds:.1f} | {f.stop_reason} | {', '.join(f.unidentifiable) or '-'} |")
-    rms = [f.summary()["rms_weighted_residual"] for f in fits]
-    far = [f"{f.stage} ({r:.3g} σ)" for f, r in zip(fits, rms) if r > FAR_FROM_NOISE]
-    if far:
-        lines += ["", f"**Far from the noise floor:** {', '.join(far)}. The model, the sensors' noise levels or "
-                  "the other stages' parameters are wrong there, and those standard errors are not to be trusted."]
-    lines += ["", "Relative standard errors (last stage, Gauss–Newton at the sensors' noise):", ""]
-    lines += [f"- {k}: {v:.3g}" for k, v in last.summary()["relative_std_error"].items()]
-    if rows:
-        lines += ["", "Validation (Table 2):", "", "| record | RMSE radius [µm] | RMSE current [µA] |", "|---|---|---|"]
-        for row in rows:
-            cur = f"{row['rmse_current_A'] * 1e6:.3f}" if "rmse_current_A" in row else "-"
-            lines.append(f"| {row['record']} | {row['rmse_radius_m'] * 1e6:.3f} | {cur} |")
-    lines += ["", "Measured vs identified:", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
-                                                   for p in figures]
+    lines = _report_lines(args, tube, fits, fit_recs, rows, figures, weights, stages, time.perf_counter() - t0)
     # the parameter file last; an interrupted or failed write leaves none of the three kinds
     with all_or_nothing([args.out, report, *figures]):
         for r, png in zip(records, figures):
             plot_fit(tube, r, png, overwrite=args.force)
         write_text(report, "\n".join(lines) + "\n", overwrite=args.force)
         save_params(args.out, tube.params, extra, overwrite=args.force)
-    for f, r in zip(fits, rms):
-        print(f"{f.stage}: loss {f.loss:.6g}, rms residual {r:.3g} σ, {f.iterations} iterations, {f.seconds:.1f} s"
-              + (f"; not determined: {', '.join(f.unidentifiable)}" if f.unidentifiable else "")
-              + (f"; {f.stop_reason}" if f.stop_reason else ""))
-        if r > FAR_FROM_NOISE:
-            print(f"warning: {f.stage} ends {r:.3g} σ from the noise floor (rms residual in units of the "
-                  "sensors' noise): the model, the sensors' noise levels or the other stages' parameters are "
-                  "wrong, and its standard errors are not to be trusted", file=sys.stderr)
-    if noise_free:
-        print(f"noise-free records: the {fits[-1].stage} stage's rms residual is {rms[-1]:.3g} × the weights' σ "
-              f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit estimates it")
-    for row in rows:
-        print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
+    _say_results(fits, rows, weights)
     print(f"wrote {args.out}, {report} and {len(figures)} figures")
     return 0

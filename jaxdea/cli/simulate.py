@@ -54,20 +54,15 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    import jax
+def _inputs(args, tube):
+    """The sample times and the inputs: a record's, replayed, or a voltage step at a
+    constant pressure, refused beyond the pull-in voltage unless `--allow-pull-in`."""
     import numpy as np
 
     from .._inputs import Constant, PiecewiseLinear, rate_limited_step
-    from .._model import Tube
-    from .._params import TubeParams, load_params
-    from .._plot import plot_record
-    from .._records import read_record, record_from_trajectory, write_record
-    from .._simulate import SolverOptions, simulate
+    from .._records import read_record
 
-    out, png = _out_paths(args.out, args.force)
-    params = load_params(args.params) if args.params is not None else TubeParams()
-    tube = Tube(params)
+    rec = None
     if args.inputs:
         rec = read_record(args.inputs, **_record_options(args))
         ts = np.asarray(rec.time)
@@ -93,6 +88,23 @@ def run(args) -> int:
         voltage = rate_limited_step(args.voltage, args.step_at, args.rise) if args.voltage else Constant(0.0)
         source = (f"P={units.format(args.pressure, 'pressure')}, u={units.format(args.voltage, 'voltage')} "
                   f"step at {args.step_at:g}s with {units.format(args.rise, 'time', 'ms')} rise")
+    return ts, pressure, voltage, source, rec
+
+
+def run(args) -> int:
+    import jax
+    import numpy as np
+
+    from .._model import Tube
+    from .._params import TubeParams, load_params
+    from .._plot import plot_record
+    from .._records import record_from_trajectory, write_record
+    from .._simulate import SolverOptions, simulate
+
+    out, png = _out_paths(args.out, args.force)
+    params = load_params(args.params) if args.params is not None else TubeParams()
+    tube = Tube(params)
+    ts, pressure, voltage, source, rec = _inputs(args, tube)
     options = SolverOptions(method=args.method, rtol=args.rtol, atol=args.rtol)
     _progress(f"simulating {source} over {ts[-1] - ts[0]:g} s ({len(ts)} samples); "
               "the first run compiles (~10 s)")

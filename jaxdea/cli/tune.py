@@ -108,19 +108,10 @@ def run(args) -> int:
     return _tune_deployable(args, sc, js, png)
 
 
-def _tune_deployable(args, sc, js, png) -> int:
-    import numpy as np
-
-    from .._deploy import (
-        Limits,
-        PlantSet,
-        check_summary,
-        evaluate_gains,
-        statistic,
-        tune_deployable,
-        tuning_problem,
-    )
-    from .._plot import plot_deployable_tuning
+def _deployable_problem(args, sc):
+    """The tuning problem the flags ask for: the controller and its start, the plants, the
+    limits and the loop; said on the progress line."""
+    from .._deploy import Limits, PlantSet, tuning_problem
     from .._tuning import idapbc_gains, pid_gains
 
     if args.samples > MAX_PLANTS or args.check_samples > MAX_PLANTS:
@@ -146,6 +137,37 @@ def _tune_deployable(args, sc, js, png) -> int:
     where = f"the virtual rig ({observer or 'true state'})" if args.on == "rig" else "the continuous loop"
     _progress(f"tuning {args.controller} on {where}, {plants.label}, {args.statistic} of cost (30), from "
               + ", ".join(f"{k} = {v:.4g}" for k, v in start.items()))
+    return problem, start, plants, limits, observer
+
+
+def _check_gains(args, problem, gains):
+    """Each set of gains on a fresh Monte Carlo batch (`--check-samples`): the plant set,
+    each one's metrics and their summary."""
+    from .._deploy import PlantSet, check_summary, evaluate_gains
+
+    checks, summaries, check = {}, {}, None
+    if args.check_samples:
+        spread = args.robust or args.check_spread
+        check = PlantSet.monte_carlo(args.check_samples, args.seed + 1, spread)
+        for name, v in gains.items():
+            _progress(f"checking the {name} gains on {check.label}")
+            m = evaluate_gains(problem, v, check)
+            checks[name] = m
+            summaries[name] = check_summary(m)
+            s = summaries[name]
+            print(f"check, {name}: cost p50 {s['cost_p50']:.4g}, p95 {s['cost_p95']:.4g}; worst steady-state error "
+                  f"{s['worst_steady_state_error_m'] * 1e6:.3g} um; tripped {s['fraction_tripped']:.2%}, unstable "
+                  f"{s['fraction_unstable']:.2%}; peak field {s['max_peak_field_V_per_m'] / 1e6:.3g} V/um")
+    return check, checks, summaries
+
+
+def _tune_deployable(args, sc, js, png) -> int:
+    import numpy as np
+
+    from .._deploy import evaluate_gains, statistic, tune_deployable
+    from .._plot import plot_deployable_tuning
+
+    problem, start, plants, limits, observer = _deployable_problem(args, sc)
     r = tune_deployable(problem, start, steps=args.steps, progress=_progress)
     print(f"tuned: {args.statistic} of cost (30) {r.statistic:.6g} (start {r.start_statistic:.6g}) at "
           + ", ".join(f"{k} = {v:.5g}" for k, v in r.values.items())
@@ -159,19 +181,7 @@ def _tune_deployable(args, sc, js, png) -> int:
         m = evaluate_gains(problem, v)
         on_tuning[name] = {"statistic": float(statistic(m["cost"], args.statistic)), "margins": m["margins"],
                            "tripped": int(np.sum(m["tripped"])), "values": v}
-    checks, summaries = {}, {}
-    if args.check_samples:
-        spread = args.robust or args.check_spread
-        check = PlantSet.monte_carlo(args.check_samples, args.seed + 1, spread)
-        for name, v in gains.items():
-            _progress(f"checking the {name} gains on {check.label}")
-            m = evaluate_gains(problem, v, check)
-            checks[name] = m
-            summaries[name] = check_summary(m)
-            s = summaries[name]
-            print(f"check, {name}: cost p50 {s['cost_p50']:.4g}, p95 {s['cost_p95']:.4g}; worst steady-state error "
-                  f"{s['worst_steady_state_error_m'] * 1e6:.3g} um; tripped {s['fraction_tripped']:.2%}, unstable "
-                  f"{s['fraction_unstable']:.2%}; peak field {s['max_peak_field_V_per_m'] / 1e6:.3g} V/um")
+    check, checks, summaries = _check_gains(args, problem, gains)
     with all_or_nothing([js, png]):
         plot_deployable_tuning(png, r.history, checks, {"max_field": float(limits.max_field),
                                                          "breakdown_field": BREAKDOWN_FIELD},
