@@ -11,7 +11,8 @@ import json
 
 from _common import outputs, parser
 
-from jaxdea._heart import Heart, heartbeat_study, plot_heartbeat, save_heartbeat_csv
+from jaxdea._heart import Heart, heartbeat_study, save_heartbeat_csv
+from jaxdea._plot import plot_heartbeat
 from jaxdea._rig import VirtualRig
 
 ap = parser(__doc__)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ._misc import check_overwrite, save_figure
-from .constants import MMHG
+from .constants import ML, MMHG
 
 
 def _plt():
@@ -230,3 +230,70 @@ def plot_design(path: str, inputs: list, errors: dict, targets: list, threshold:
         a.grid(alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path, overwrite=overwrite, dpi=110)
+
+
+def plot_heartbeat(path: str, study: dict, *, overwrite: bool = False) -> None:
+    """Aortic pressure, voltage and the tube's extra volume over the last two beats for
+    each activation, and the optimisation's history."""
+    import numpy as np
+
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    runs, s = study["runs"], study["summary"]
+    k = 2 * s["samples_per_beat"]
+    hist = s["history"]
+    fig, axes = plt.subplots(4 if hist else 3, 1, figsize=(7.5, 10 if hist else 7.8))
+    t = np.asarray(runs["inactive"].ts[-k:])
+    t = t - t[0]
+    V0 = np.asarray(runs["inactive"].volume[-k:])
+    for name, run in runs.items():
+        axes[0].plot(t, np.asarray(run.P_ao[-k:]) / MMHG, label=name)
+        axes[1].plot(t, np.asarray(run.voltage[-k:]) / 1e3, label=name)
+        axes[2].plot(t, (np.asarray(run.volume[-k:]) - V0) / ML, label=name)
+    ax2 = axes[0].twinx()
+    ax2.plot(t, np.asarray(runs["inactive"].flow[-k:]) / ML, "k:", lw=0.8)
+    ax2.set_ylabel("ventricular flow [mL/s] (dotted)")
+    axes[0].set_ylabel("aortic pressure [mmHg]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[1].set_ylabel("voltage [kV]")
+    axes[2].set_ylabel("tube volume − inactive [mL]")
+    axes[2].set_xlabel("time over the last two beats [s]")
+    lb = s["last_beat"]
+    title = ", ".join(f"{n}: {lb[n]['heart_work_saved_percent']:.2f} % heart work, "
+                      f"{lb[n]['work_saved_per_joule']:.3f} J/J" for n in lb)
+    axes[0].set_title(f"{s['heart']['rate_bpm']:.0f} bpm — " + title, fontsize=8)
+    if hist:
+        axes[3].plot([h["step"] for h in hist], [h["saved_per_joule"] for h in hist], "o-", ms=3)
+        axes[3].set_xlabel("Adam step")
+        axes[3].set_ylabel("heart work saved per J")
+        axes[3].set_title("gradient optimisation of the timing (objective: periodic beat)", fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite, dpi=110)
+
+
+def plot_fits(path: str, panels: list, title: str | None = None, *, sharex: bool = False, overwrite: bool = False,
+              dpi: int = 120) -> None:
+    """Measured against modelled signals, one panel each (cf. the paper's Figs. 5b, 6b, 7, 9).
+
+    **Arguments:**
+
+    - `panels`: dicts with `t` [s], `measured` and `model` (in the units of `ylabel`),
+      `ylabel`, and optionally `title`.
+    - `title`: the figure's title; `sharex`: one time axis for all panels.
+    """
+    check_overwrite(path, overwrite)
+    plt = _plt()
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.5 * len(panels)), sharex=sharex, squeeze=False)
+    for ax, pn in zip(axes[:, 0], panels):
+        ax.plot(pn["t"], pn["measured"], ".", ms=1.5, alpha=0.5, color="0.5", label="measured")
+        ax.plot(pn["t"], pn["model"], "C0-", lw=1, label="identified model")
+        ax.set_ylabel(pn["ylabel"])
+        if pn.get("title"):
+            ax.set_title(pn["title"], fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    axes[-1, 0].set_xlabel("time t [s]")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, overwrite=overwrite, dpi=dpi)

@@ -4,6 +4,9 @@ jaxdea takes them from here."""
 MMHG = 133.322387415
 """1 mmHg in Pa (the conventional value: 13.5951 g/cm³ of mercury at standard gravity)."""
 
+ML = 1e-6
+"""1 mL in m³."""
+
 P_ATM = 101_325.0
 """The atmosphere [Pa] the syringe's gas law and the virtual rig assume."""
 

@@ -43,7 +43,6 @@ The circulation and the coupled run (`_circulation`); a beat's metrics, the timi
 optimisation and the study (`_study`).
 """
 
-from ._circulation import ML as ML
 from ._circulation import PUBLISHED as PUBLISHED
 from ._circulation import Activation as Activation
 from ._circulation import Heart as Heart
@@ -58,5 +57,4 @@ from ._study import beat_metrics as beat_metrics
 from ._study import beat_quantities as beat_quantities
 from ._study import heartbeat_study as heartbeat_study
 from ._study import optimise_timing as optimise_timing
-from ._study import plot_heartbeat as plot_heartbeat
 from ._study import save_heartbeat_csv as save_heartbeat_csv

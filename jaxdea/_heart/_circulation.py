@@ -14,10 +14,7 @@ from .._misc import is_traced
 from .._model import Tube
 from .._rig import VirtualRig
 from .._statics import equilibrium
-from ..constants import MMHG
-
-ML = 1e-6
-
+from ..constants import ML, MMHG
 
 # published figures the report sets beside ours
 PUBLISHED = {

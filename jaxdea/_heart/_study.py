@@ -257,46 +257,6 @@ def heartbeat_study(rig: VirtualRig, *, heart: Heart | None = None, windkessel: 
     return {"summary": out, "runs": runs}
 
 
-def plot_heartbeat(path: str, study: dict, *, overwrite: bool = False) -> None:
-    """Aortic pressure, voltage and the tube's extra volume over the last two beats for
-    each activation, and the optimisation's history."""
-    from .._misc import check_overwrite, save_figure
-    from .._plot import _plt
-
-    check_overwrite(path, overwrite)
-    plt = _plt()
-    runs, s = study["runs"], study["summary"]
-    k = 2 * s["samples_per_beat"]
-    hist = s["history"]
-    fig, axes = plt.subplots(4 if hist else 3, 1, figsize=(7.5, 10 if hist else 7.8))
-    t = np.asarray(runs["inactive"].ts[-k:])
-    t = t - t[0]
-    V0 = np.asarray(runs["inactive"].volume[-k:])
-    for name, run in runs.items():
-        axes[0].plot(t, np.asarray(run.P_ao[-k:]) / MMHG, label=name)
-        axes[1].plot(t, np.asarray(run.voltage[-k:]) / 1e3, label=name)
-        axes[2].plot(t, (np.asarray(run.volume[-k:]) - V0) / ML, label=name)
-    ax2 = axes[0].twinx()
-    ax2.plot(t, np.asarray(runs["inactive"].flow[-k:]) / ML, "k:", lw=0.8)
-    ax2.set_ylabel("ventricular flow [mL/s] (dotted)")
-    axes[0].set_ylabel("aortic pressure [mmHg]")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[1].set_ylabel("voltage [kV]")
-    axes[2].set_ylabel("tube volume − inactive [mL]")
-    axes[2].set_xlabel("time over the last two beats [s]")
-    lb = s["last_beat"]
-    title = ", ".join(f"{n}: {lb[n]['heart_work_saved_percent']:.2f} % heart work, "
-                      f"{lb[n]['work_saved_per_joule']:.3f} J/J" for n in lb)
-    axes[0].set_title(f"{s['heart']['rate_bpm']:.0f} bpm — " + title, fontsize=8)
-    if hist:
-        axes[3].plot([h["step"] for h in hist], [h["saved_per_joule"] for h in hist], "o-", ms=3)
-        axes[3].set_xlabel("Adam step")
-        axes[3].set_ylabel("heart work saved per J")
-        axes[3].set_title("gradient optimisation of the timing (objective: periodic beat)", fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, overwrite=overwrite, dpi=110)
-
-
 def save_heartbeat_csv(path: str, study: dict, *, overwrite: bool = False) -> None:
     """Time, ventricular flow and, per activation, aortic pressure, voltage, current,
     radius and tube volume — every sample of every beat."""

@@ -111,27 +111,15 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
 
 def plot_fit(tube: Tube, record: Record, path: str, *, overwrite: bool = False) -> None:
     """Measured against simulated radius (and current) of one record (cf. Figs. 5b, 6b, 7, 9)."""
-    from .._misc import check_overwrite, save_figure
-    from .._plot import _plt
+    from .._misc import check_overwrite
+    from .._plot import plot_fits
 
     check_overwrite(path, overwrite)
     e = experiment_from_record(record, fit_rate=None)
     R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
-    plt = _plt()
-    rows = 2 if record.has("current_A") else 1
-    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.6 * rows), sharex=True, squeeze=False)
-    ax = axes[0, 0]
-    ax.plot(record.time, record.radius * 100, ".", ms=1.5, alpha=0.5, label="measured")
-    ax.plot(record.time, np.asarray(R) * 100, "k-", lw=1, label="identified model")
-    ax.set_ylabel("radius R [cm]")
-    ax.legend(loc="best")
-    ax.set_title(record.metadata.get("condition", record.path or "record"))
-    if rows == 2:
-        axes[1, 0].plot(record.time, record.current * 1e3, ".", ms=1.5, alpha=0.5)
-        axes[1, 0].plot(record.time, np.asarray(i) * 1e3, "k-", lw=1)
-        axes[1, 0].set_ylabel("current i [mA]")
-    axes[-1, 0].set_xlabel("time t [s]")
-    for a in axes[:, 0]:
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path, overwrite=overwrite, dpi=120)
+    panels = [{"t": record.time, "measured": record.radius * 100, "model": np.asarray(R) * 100,
+               "ylabel": "radius R [cm]", "title": record.metadata.get("condition", record.path or "record")}]
+    if record.has("current_A"):
+        panels.append({"t": record.time, "measured": record.current * 1e3, "model": np.asarray(i) * 1e3,
+                       "ylabel": "current i [mA]"})
+    plot_fits(path, panels, sharex=True, overwrite=overwrite)

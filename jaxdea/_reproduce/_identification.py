@@ -23,11 +23,9 @@ from .._identify import (
     replay_substeps,
     validation_rmse,
 )
-from .._misc import (
-    save_figure,
-)
 from .._model import Tube
 from .._params import TubeParams, params_to_dict
+from .._plot import plot_fits
 from ._settings import PAPER_TABLE2
 
 
@@ -168,32 +166,20 @@ def _table2(tube, truth_tube, recs, rig):
             "current_noise_A": float(rig.current_sensor.noise)}
 
 
-def _plt():
-    from .._plot import _plt as p
-
-    return p()
-
-
 def _fit_figure(path, tube, recs, title, current=False, window=None):
-    plt = _plt()
-    fig, axes = plt.subplots(len(recs), 1, figsize=(7, 2.4 * len(recs)), squeeze=False)
-    for ax, rec in zip(axes[:, 0], recs):
+    """Each record measured against the identified model's replay, radius or current,
+    over `window` [s] (default: the whole record)."""
+    panels = []
+    for rec in recs:
         e = experiment_from_record(rec, fit_rate=None)
         R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts))
         y, sim, unit, sc = ((rec.current, i, "current i [mA]", 1e3) if current else
                             (rec.radius, R, "radius R [cm]", 1e2))
         t = np.asarray(rec.time)
         sel = slice(None) if window is None else (t >= window[0]) & (t <= window[1])
-        ax.plot(t[sel], np.asarray(y)[sel] * sc, ".", ms=1.5, alpha=0.5, color="0.5", label="measured (virtual rig)")
-        ax.plot(t[sel], np.asarray(sim)[sel] * sc, "C0-", lw=1, label="identified model")
-        ax.set_ylabel(unit)
-        ax.set_title(rec.metadata.get("condition", ""), fontsize=9)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, loc="best")
-    axes[-1, 0].set_xlabel("time t [s]")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path, overwrite=True, dpi=110)
+        panels.append({"t": t[sel], "measured": np.asarray(y)[sel] * sc, "model": np.asarray(sim)[sel] * sc,
+                       "ylabel": unit, "title": rec.metadata.get("condition", "")})
+    plot_fits(path, panels, title, overwrite=True, dpi=110)
 
 
 def _of(recs, campaign: str) -> list:

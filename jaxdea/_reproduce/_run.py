@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import jax
 
-from .._heart import heartbeat_study, plot_heartbeat
+from .._heart import heartbeat_study
 from .._misc import (
     is_incomplete,
     mark_complete,
@@ -18,6 +18,7 @@ from .._misc import (
     write_text,
 )
 from .._params import params_to_dict, save_params
+from .._plot import plot_heartbeat
 from .._rig import VirtualRig
 from ..constants import PAPER_CQ, PAPER_DELTA
 from ._identification import _campaigns, _fit_figure, _identification, _identification_figures, _of, _table2

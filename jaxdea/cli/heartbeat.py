@@ -61,16 +61,16 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .._heart import (
-        ML,
         Activation,
         Heart,
         heartbeat_study,
-        plot_heartbeat,
         save_heartbeat_csv,
     )
     from .._model import Tube
     from .._params import TubeParams, load_params
+    from .._plot import plot_heartbeat
     from .._rig import VirtualRig
+    from ..constants import ML
 
     names = ("heartbeat.json", "heartbeat.csv", "heartbeat.png")
     paths = [os.path.join(args.out, n) for n in names]
