@@ -131,7 +131,7 @@ def test_the_information_of_blocked_steps_is_the_fits_own():
     info = fisher_information(tube, steps)
     p = info.n_params
     design_cov = np.linalg.inv(info.matrix())[:p, :p]
-    sd = np.asarray(fit.std_log)
+    sd = np.asarray(fit.std)
     fit_cov = np.asarray(fit.correlation) * np.outer(sd, sd)
     assert list(fit.labels) == info.labels[:p]
     for name in ("eps_r", "rho_s", "eta0", "k1", "eta1", "k2", "eta2"):

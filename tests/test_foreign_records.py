@@ -231,6 +231,12 @@ def _fit_of(params, loss, n=1000):
                      np.zeros(0), [], [loss])
 
 
+def test_the_fit_results_std_log_is_a_deprecated_name_of_std():
+    fit = _fit_of(jaxdea.DEFAULT_PARAMS, 1.0)
+    with pytest.warns(DeprecationWarning, match="FitResult.std"):
+        assert fit.std_log is fit.std
+
+
 def test_the_joint_grows_a_branch_only_where_the_records_ask_for_one(monkeypatch):
     """At the noise floor, or where the next branch is faster than the samples resolve, no
     fit is run; otherwise a grown fit is kept while the BIC falls."""

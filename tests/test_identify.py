@@ -63,7 +63,7 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     fit = fit_stage("theta2", [records["theta2"]], start, max_steps=25, bootstrap=8, seed=3, jacobian="frozen")
     err = {lab: abs(float(np.exp(t)) / v - 1) for lab, t, v in zip(
         fit.labels, fit.theta, [TRUE.params.eta0, *TRUE.params.k, *TRUE.params.eta, TRUE.params.eps_r])}
-    std = dict(zip(fit.labels, fit.std_log))
+    std = dict(zip(fit.labels, fit.std))
     for lab in ("eps_r", "k1", "eta1"):
         assert err[lab] < 5e-3, (lab, err, std)
     # every parameter the fit calls determined is recovered within 3 of its standard errors (+0.1 %)
@@ -86,7 +86,7 @@ def test_theta2_stage_recovers_eps_r_and_the_slow_branch(records):
     boot = fit.bootstrap
     determined = [lab for lab in fit.labels if lab not in fit.unidentifiable]
     assert len(determined) >= 3, fit.unidentifiable
-    z = (np.asarray(boot["theta"]) - fit.theta) / fit.std_log
+    z = (np.asarray(boot["theta"]) - fit.theta) / fit.std
     idx = [fit.labels.index(lab) for lab in determined]
     assert np.all(np.abs(z[:, idx]) < 4.5), z[:, idx]
     assert 0.55 < float(np.sqrt(np.mean(z[:, idx] ** 2))) < 1.6, z[:, idx]

@@ -394,7 +394,7 @@ def _result(prob: _StageProblem, theta, iters, reason, history, seconds, tol, st
     boot = (_bootstrap(prob.res, prob.jac, prob.data_mask, theta, prob.labels, std, bootstrap, seed, optimizer,
                        max_steps, progress, stage) if bootstrap else None)
     th = np.asarray(theta)
-    if boot:  # the parameters' refits (the pressure levels' scatter stays in std_log)
+    if boot:  # the parameters' refits (the pressure levels' scatter stays in std)
         boot["theta"] = [t[:n_p] for t in boot["theta"]]
     n_off, n_sl = prob.n_off, prob.n_sl
     offsets = {nm: {"offset_Pa": float(th[n_p + k]), "std_Pa": float(std[n_p + k]),

@@ -29,12 +29,12 @@ class FitResult:
     n_residuals: int
     iterations: int
     seconds: float
-    std_log: np.ndarray  # standard errors in the fit coordinates (log: ≈ relative errors; see `scales`)
+    std: np.ndarray  # standard errors in the fit coordinates: of a log one ≈ relative, of a linear one see `scales`
     correlation: np.ndarray
     singular_values: np.ndarray
     unidentifiable: list[str]
     history: list[float]
-    bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std_log
+    bootstrap: dict | None = None  # fit_stage(bootstrap=K): the refits' scatter against std
     scales: np.ndarray | None = None  # per label: a linear coordinate's scale (value = θ·scale), 0 for log
     # per blocked-syringe record: the fitted level [Pa] and its std (and the slope's); per smoothed
     # ramp record: its polynomial's fitted coefficient corrections [Pa], their stds, the rms correction
@@ -46,9 +46,18 @@ class FitResult:
     stop_reason: str = ""  # why the optimiser stopped, in words
 
     @property
+    def std_log(self) -> np.ndarray:
+        """Deprecated: `std` (it holds the linear coordinates' errors too)."""
+        import warnings
+
+        warnings.warn("FitResult.std_log is deprecated and will be removed; use FitResult.std", DeprecationWarning,
+                      stacklevel=2)
+        return self.std
+
+    @property
     def relative_std(self) -> np.ndarray:
-        """Relative standard errors of the parameters (`std_log` through the coordinates)."""
-        return relative_std(self.theta, self.std_log, self.scales)
+        """Relative standard errors of the parameters (`std` through the coordinates)."""
+        return relative_std(self.theta, self.std, self.scales)
 
     def summary(self) -> dict:
         return {

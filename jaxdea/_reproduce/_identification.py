@@ -141,7 +141,7 @@ def _yeoh_relative_std(fit) -> dict:
     if not all(n in labs for n in ("Ca", "Cb", "Cg")):
         return {}
     idx = [labs.index(n) for n in ("Ca", "Cb", "Cg")]
-    std = np.asarray(fit.std_log)[idx]
+    std = np.asarray(fit.std)[idx]
     if not np.all(np.isfinite(std)):
         return {k: float("inf") for k in ("C1", "C2", "C3")}
     cov = np.asarray(fit.correlation)[np.ix_(idx, idx)] * np.outer(std, std)
