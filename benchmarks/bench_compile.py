@@ -83,7 +83,8 @@ def main():
         rw, rl = np.median(runs[name]["written"]), np.median(runs[name]["loop"])
         a, b = written[name][3], looped[name][3]
         diff = float(np.max(np.abs(a - b)) / np.max(np.abs(a)))
-        print(f"{name:22s} {cw:15.1f} s {cl:5.1f} s {cw / cl:5.2f}x   {rw * 1e3:10.2f} ms {rl * 1e3:6.2f} ms   {diff:.1e}")
+        print(f"{name:22s} {cw:15.1f} s {cl:5.1f} s {cw / cl:5.2f}x   {rw * 1e3:10.2f} ms {rl * 1e3:6.2f} ms  "
+              f" {diff:.1e}")
 
 
 if __name__ == "__main__":

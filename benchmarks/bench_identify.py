@@ -1,13 +1,14 @@
 """Θ2 identification: jaxdea (replay with the rig's RODAS4, forward-mode Jacobian —
-exact, and through the integrator's frozen-Jacobian tangent — MINPACK LM) against scipy (`least_squares`, finite-difference Jacobian,
-`solve_ivp` LSODA on a NumPy vector field), same records, same start, side by side.
+exact, and through the integrator's frozen-Jacobian tangent — MINPACK LM) against scipy
+(`least_squares`, finite-difference Jacobian, `solve_ivp` LSODA on a NumPy vector field),
+same records, same start, side by side.
 
     python benchmarks/bench_identify.py [--duration 3]
 
 Both minimise the same objective: the noise-weighted residuals plus jaxdea's weak prior
 (one e-fold around the start; without it MINPACK's LM ran the unobservable fast branch
-off to exp(365) from this start). The true tube has two creep branches (Table 1's 0.21 s and 0.67 ms ones, every parameter
-drawn within ±10 %); the records are noise-free 4 kV and 5 kV steps on the blocked
+off to exp(365) from this start). The true tube has two creep branches (Table 1's 0.21 s
+and 0.67 ms ones, every parameter drawn within ±10 %); the records are noise-free 4 kV and 5 kV steps on the blocked
 syringe. Prints wall time, final loss, parameter errors and the ratio of wall times to
 reach the loss the slower one ends at — for a first fit (compilation included) and for
 a second fit of records of the same shapes ("warm": the compiled objective and Jacobian
@@ -129,7 +130,8 @@ def main():
         e_ = np.exp(f_.theta - truth) - 1
         target = max(f_.loss, loss_sp) * 1.0001
         t_sp_reach = next((tt for tt, l in hist if l <= target), t_sp)
-        print(f"{jac} Jacobian: {t_:.1f} s{'' if 'warm' in jac else ' incl. compilation'}, loss {f_.loss:.3e}, eps_r {e_[-1]:+.2e}; "
+        print(f"{jac} Jacobian: {t_:.1f} s{'' if 'warm' in jac else ' incl. compilation'}, loss "
+              f"{f_.loss:.3e}, eps_r {e_[-1]:+.2e}; "
               f"time to reach loss {target:.3e}: jaxdea {t_:.1f} s (whole fit), scipy {t_sp_reach:.1f} s -> "
               f"RATIO {t_sp_reach / t_:.2f}x (target >= 50x)")
 

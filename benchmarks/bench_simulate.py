@@ -5,9 +5,10 @@ Prints: compile time apart from run time; time per simulation after compilation;
 error of each against a scipy Radau rtol = 1e-12 reference; scipy's best stiff solver
 (LSODA, BDF, Radau) at the loosest tolerance that is at least as accurate as jaxdea's
 default; diffrax's Kvaerno3 and jaxdea's RODAS4 as a diffrax solver as rows, every row
-timed in the same interleaved rounds (of back-to-back blocks); a batch of B parameter sets (every parameter within ±5 %, each from its
-own equilibrium, each member its own adaptive loop, split over `--devices` host devices)
-against a scipy loop over the same sets, in alternating rounds; and the ratios.
+timed in the same interleaved rounds (of back-to-back blocks); a batch of B parameter sets
+(every parameter within ±5 %, each from its own equilibrium, each member its own adaptive
+loop, split over `--devices` host devices) against a scipy loop over the same sets, in
+alternating rounds; and the ratios.
 
     python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20] [--devices 2]
 """

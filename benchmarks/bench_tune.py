@@ -40,7 +40,8 @@ def main():
           f"corrections); gradient cost <= Nelder-Mead's (to 1e-12): {g.cost <= nm.cost * (1 + 1e-12)}")
     print(f"to reach cost {target:.13g}: gradient {need['gradient']:.1f}, Nelder-Mead {need['nelder-mead']:.0f} "
           f"forward-run equivalents -> RATIO {need['nelder-mead'] / need['gradient']:.2f}x; in total "
-          f"{g.forward_evaluations:.1f} vs {nm.forward_evaluations:.0f} -> {nm.forward_evaluations / g.forward_evaluations:.2f}x")
+          f"{g.forward_evaluations:.1f} vs {nm.forward_evaluations:.0f} -> "
+          f"{nm.forward_evaluations / g.forward_evaluations:.2f}x")
     print(f"paper: C_Q = {PAPER_CQ:.5g} F, delta = {PAPER_DELTA:.5g} Ohm")
 
 

@@ -252,7 +252,8 @@ seconds = time.perf_counter() - t_all
 print(f"{seconds:.0f} s")
 with open(js, "w") as f:
     json.dump({"campaign_file": args.campaign, "branches": args.branches, "steps": args.steps, "seeds": seeds,
-               "exact": args.exact, "reference": ref_d, "predicted_relative_std": predicted, "fits": fits, "summary": summary,
+               "exact": args.exact, "reference": ref_d, "predicted_relative_std": predicted, "fits": fits,
+               "summary": summary,
                "idapbc_true_model": truth_errors, "seconds": seconds}, f, indent=2, default=float)
 
 import matplotlib  # noqa: E402
@@ -267,7 +268,8 @@ for j, (nm, c) in enumerate(zip(fits, ("C1", "C0"))):
     off = -0.18 if j == 0 else 0.18
     for i, k in enumerate(shown):
         err = 100 * np.abs([r["parameters"][k]["relative_error"] for r in fits[nm]])
-        ax.plot(np.full(err.size, x[i] + off), err, ".", color=c, alpha=0.6, label=f"{nm}: |error| per seed" if i == 0 else None)
+        ax.plot(np.full(err.size, x[i] + off), err, ".", color=c, alpha=0.6,
+                label=f"{nm}: |error| per seed" if i == 0 else None)
     pred = [100 * (predicted[nm].get(k) or np.nan) for k in shown]
     ax.plot(x + off, pred, "_", ms=16, mew=2, color=c, label=f"{nm}: predicted std. error")
 ax.set_yscale("log")

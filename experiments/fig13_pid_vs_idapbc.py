@@ -44,7 +44,8 @@ for kp, kd_ratio in itertools.product((3e6, 1e7, 3e7, 1e8), (0.0, 1e-3, 3e-3)):
         f"{k} ITAE {row[k]['itae']:.2e} {'stable' if row[k]['stable'] else 'UNSTABLE'}" for k in ("1.88cm", "1.95cm")))
 lost = [g for g in grid if g["1.88cm"]["stable"] and not g["1.95cm"]["stable"]]
 print(f"{len(lost)} of {len(grid)} PID gain sets are stable at 1.88 cm but not at 1.95 cm; "
-      f"{sum(g['1.88cm']['stable'] for g in grid)} stable at 1.88 cm, {sum(g['1.95cm']['stable'] for g in grid)} at 1.95 cm")
+      f"{sum(g['1.88cm']['stable'] for g in grid)} stable at 1.88 cm, "
+      f"{sum(g['1.95cm']['stable'] for g in grid)} at 1.95 cm")
 # "tuned to be good at 1.88 cm": the lowest ITAE at 1.88 cm among the stable runs
 best = min((g for g in grid if g["1.88cm"]["stable"]), key=lambda g: g["1.88cm"]["itae"])
 best = {**best, "itae": best["1.88cm"]["itae"]}
@@ -61,7 +62,8 @@ for R in (0.0188, 0.0195):
         m = step_metrics(run)
         report[name] = {**m, "itae": itae(run), "tripped": bool(np.any(run.tripped))}
         print(f"{name:16s}: ITAE {report[name]['itae']:.3e}, overshoot {m['overshoot_percent']:.2f} %, "
-              f"peak {m['peak_voltage_V'] / 1e3:.3f} kV, stable {m['stable']}, breakdown guard {report[name]['tripped']}")
+              f"peak {m['peak_voltage_V'] / 1e3:.3f} kV, stable {m['stable']}, breakdown guard "
+              f"{report[name]['tripped']}")
 save_runs_csv(csv, runs)
 plot_runs(png, runs, "PID tuned at 1.88 cm vs IDA-PBC, on the rig (cf. Fig. 13)")
 with open(js, "w") as f:

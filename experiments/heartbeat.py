@@ -31,10 +31,12 @@ for bpm in rates:
     summary[f"{bpm}bpm"] = {k: s[k] for k in ("heart", "activations", "last_beat", "tripped", "peak_field_V_per_m",
                                               "periodic_change_percent", "history")}
     for name, m in s["last_beat"].items():
-        print(f"{bpm} bpm {name:12s}: saved {m['heart_work_saved_J'] * 1e3:6.1f} mJ ({m['heart_work_saved_percent']:.2f} %), "
+        print(f"{bpm} bpm {name:12s}: saved {m['heart_work_saved_J'] * 1e3:6.1f} mJ "
+              f"({m['heart_work_saved_percent']:.2f} %), "
               f"{m['electrical_energy_J'] * 1e3:5.0f} mJ electrical, {m['work_saved_per_joule']:.3f} J/J, "
               f"displaced {m['displaced_volume_m3'] * 1e6:.2f} mL, systolic {m['systolic_change_percent']:+.2f} %, "
-              f"EDP {m['end_diastolic_change_percent']:+.2f} %, early diastolic {m['early_diastolic_change_percent']:+.2f} %, "
+              f"EDP {m['end_diastolic_change_percent']:+.2f} %, early diastolic "
+              f"{m['early_diastolic_change_percent']:+.2f} %, "
               f"trip {s['tripped'][name]}")
 with open(paths["heartbeat.json"], "w") as f:
     json.dump(summary, f, indent=2)

@@ -31,7 +31,8 @@ ap.add_argument("--noise", action="store_true", help="the rig's default sensor n
 ap.add_argument("--quick", action="store_true", help="the quick campaigns (20 s ramp, 3 s steps)")
 ap.add_argument("--tube-seed", type=int, default=0, help="seed of the ±10 %% true tube")
 ap.add_argument("--orders", default="1,2,3", help="numbers of creep branches to try (BIC chooses)")
-ap.add_argument("--joint-steps", type=int, default=None, help="the joint refinement's step budget (default: reproduce's)")
+ap.add_argument("--joint-steps", type=int, default=None, help="the joint refinement's step budget (default: "
+                                                              "reproduce's)")
 args = ap.parse_args()
 tag = ("noisy" if args.noise else "noisefree") + ("-quick" if args.quick else "") + f"-tube{args.tube_seed}"
 (js,) = outputs(args.out, [f"identify_virtual_tube-{tag}.json"], args.force)
@@ -40,7 +41,8 @@ rig = VirtualRig(tube=true)
 if not args.noise:
     rig = rig.noiseless()
 settings = Settings(quick_campaigns=args.quick, orders=tuple(int(n) for n in args.orders.split(",")),
-                    joint_steps=args.joint_steps or (Settings.quick().joint_steps if args.quick else Settings().joint_steps))
+                    joint_steps=args.joint_steps
+                    or (Settings.quick().joint_steps if args.quick else Settings().joint_steps))
 t0 = time.perf_counter()
 recs = [r.record for r in run_campaigns(rig, ["theta1", "theta2", "validation"], args.seed, quick=args.quick)]
 val_recs = [r for r in recs if r.metadata["campaign"].startswith("validation")]
@@ -56,9 +58,11 @@ for k, p in idn["parameters"].items():
 print("not determined:", ", ".join(idn["undetermined"]))
 det = [k for k, p in idn["parameters"].items() if p["determined"]]
 worst = max(det, key=lambda k: abs(idn["parameters"][k]["relative_error"]))
-worst_z = max(det, key=lambda k: abs(idn["parameters"][k]["relative_error"] / idn["parameters"][k]["relative_std_error"]))
+worst_z = max(det,
+              key=lambda k: abs(idn["parameters"][k]["relative_error"] / idn["parameters"][k]["relative_std_error"]))
 print(f"determined: largest error {worst} {100 * idn['parameters'][worst]['relative_error']:+.4f} %, largest "
-      f"|error|/std {worst_z} {idn['parameters'][worst_z]['relative_error'] / idn['parameters'][worst_z]['relative_std_error']:+.2f}")
+      f"|error|/std {worst_z} "
+      f"{idn['parameters'][worst_z]['relative_error'] / idn['parameters'][worst_z]['relative_std_error']:+.2f}")
 for a, b in zip(rows, rows_true):
     print(f"validation {a['record']}: RMSE radius {a['rmse_radius_m'] * 1e6:.3f} µm (true model: "
           f"{b['rmse_radius_m'] * 1e6:.3f} µm)")

@@ -34,7 +34,8 @@ for shape, rise, dur in (("step", 0.02, 4.0), ("drift", 10.0, 13.0)):
             ("true state", IDAPBC(model, ref, P0), None, False),
             ("true state + feed-forward", IDAPBC(model, ref, P0), None, True),
             ("EKF + creep comp.", IDAPBC(model, ref, P0, compensate_creep=True), EKF.design(model), False),
-            ("EKF + creep comp. + feed-forward", IDAPBC(model, ref, P0, compensate_creep=True), EKF.design(model), True)):
+            ("EKF + creep comp. + feed-forward", IDAPBC(model, ref, P0, compensate_creep=True), EKF.design(model),
+             True)):
         run = run_on_rig(rig, SampledController(law, obs, pressure_feedforward=ff), P, dur, key=key)
         ts, R = np.asarray(run.ts), np.asarray(run.radius)
         before = R[(ts > 1.2) & (ts < 1.5)].mean()
@@ -44,7 +45,8 @@ for shape, rise, dur in (("step", 0.02, 4.0), ("drift", 10.0, 13.0)):
         report["unmatched"][f"{shape}: {name}"] = row
         if shape == "step":
             runs[name] = run
-        print(f"{shape:5s} {name:34s}: final shift {row['final_shift_m'] * 1e6:8.2f} µm, peak {row['peak_move_m'] * 1e6:7.1f} µm, "
+        print(f"{shape:5s} {name:34s}: final shift {row['final_shift_m'] * 1e6:8.2f} µm, peak "
+              f"{row['peak_move_m'] * 1e6:7.1f} µm, "
               f"rms {row['rms_move_m'] * 1e6:7.2f} µm, trip {row['tripped']}")
 R = 0.0188
 ref2 = SmoothStep(0.0185, R, 0.0, 0.3)

@@ -181,7 +181,8 @@ def target_charge(tube: Tube, radius, pressure, *, check: bool = True, clamp: bo
     Q = tube.capacitance(r) * jnp.sqrt(2 * jnp.maximum(excess, 1e-9) / dC)
     Q = jnp.where(reachable | clamp, Q, jnp.nan)
     if check and is_traced(Q):
-        Q = eqx.error_if(Q, ~(reachable | clamp), "target radius unreachable: at or below the pressure-only equilibrium")
+        Q = eqx.error_if(Q, ~(reachable | clamp), "target radius unreachable: at or below the pressure-only "
+                                                  "equilibrium")
     return Q
 
 

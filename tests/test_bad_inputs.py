@@ -382,12 +382,14 @@ API_CASES = [
      OverwriteError, "existing.csv exists"),
     ("write over a parameter file", lambda r: jaxdea.save_params(r / "existing.json", jaxdea.TubeParams()),
      OverwriteError, "existing.json exists"),
-    ("write into a missing folder", lambda r: jaxdea.write_record(r / "nodir" / "x.csv", jaxdea.read_record(r / "good.csv")),
+    ("write into a missing folder", lambda r: jaxdea.write_record(r / "nodir" / "x.csv",
+                                                                  jaxdea.read_record(r / "good.csv")),
      jaxdea.OutputError, "does not exist"),
     ("write over a folder", lambda r: jaxdea.save_params(r / "folder.json", jaxdea.TubeParams()), jaxdea.OutputError,
      "is a folder"),
     ("write unequal columns", lambda r: jaxdea.write_record(r / "u.csv", jaxdea.Record(
-        {"time_s": np.arange(3.0), "pressure_Pa": np.full(2, 1e4), "voltage_V": np.zeros(3), "radius_m": np.full(3, 0.0185)})),
+        {"time_s": np.arange(3.0), "pressure_Pa": np.full(2, 1e4), "voltage_V": np.zeros(3),
+         "radius_m": np.full(3, 0.0185)})),
      RecordError, "column pressure_Pa has shape (2,)"),
     # parameter files and parameters
     ("invalid JSON", lambda r: jaxdea.load_params(r / "bad.json"), RecordError, "line 2"),
@@ -498,7 +500,8 @@ def test_mat_round_trip_and_a_simulink_export(tmp_path):
     from scipy.io import savemat
 
     t = np.arange(200) * 1e-3
-    rec = jaxdea.Record({"time_s": t, "pressure_Pa": 14323.1 + 0.1 * np.sin(t), "voltage_V": 5e3 * np.minimum(t / 0.02, 1),
+    rec = jaxdea.Record({"time_s": t, "pressure_Pa": 14323.1 + 0.1 * np.sin(t),
+                         "voltage_V": 5e3 * np.minimum(t / 0.02, 1),
                          "radius_m": 0.0185 + 1e-5 * t, "current_A": 1e-6 * np.cos(t)},
                         metadata={"campaign": "theta2-step", "sample_rate_hz": "1000"})
     jaxdea.write_record(tmp_path / "r.mat", rec)

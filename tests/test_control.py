@@ -41,7 +41,8 @@ def test_matching_equation_on_random_states(getkey):
     ctl = IDAPBC(TUBE, R_B, P)  # constant target
     x_star = ctl.target_state(0.0)
     s = TUBE.state_scale()
-    xs = x_star[None, :] + jax.random.normal(getkey(), (20, TUBE.n_state)) * (s * jnp.array([1, 1, 1, 1, 1, 1, 0.3]))[None, :]
+    spread = s * jnp.array([1, 1, 1, 1, 1, 1, 0.3])
+    xs = x_star[None, :] + jax.random.normal(getkey(), (20, TUBE.n_state)) * spread[None, :]
 
     def both(x):
         f_cl = TUBE.vector_field(x, P, ctl.voltage(x, 0.0))

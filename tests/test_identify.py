@@ -192,7 +192,8 @@ def test_syringe_pressure_removes_the_sensor_noise():
     # within 4 of the regression's standard error, which the fits use as its prior row
     b_true = 1.0 / ((float(true_P[0]) + P_ATM) * float(rig.air_volume))
     assert 1e-4 < float(e.slope_std) < 1e-2, float(e.slope_std)
-    assert abs(float(e.gas[1]) / b_true - 1) < 4 * float(e.slope_std), (float(e.gas[1]) / b_true - 1, float(e.slope_std))
+    assert abs(float(e.gas[1]) / b_true - 1) < 4 * float(e.slope_std), (float(e.gas[1]) / b_true - 1,
+                                                                        float(e.slope_std))
     np.testing.assert_allclose(np.asarray(e.pressure), syringe_pressure(cr.record))
     with pytest.raises(jaxdea.JaxdeaError, match="pressure="):
         experiment_from_record(cr.record, pressure="filtered")

@@ -79,7 +79,8 @@ def test_lab_export_variants(tmp_path):
 
 
 def test_lab_export_with_own_header_names(tmp_path):
-    text = "# exported by: LabVIEW\nt [s];p [mmHg];U [kV];R [mm];I [uA]\n0,0;107,4;0,0;18,50;0,0\n0,001;107,4;0,25;18,51;12,5\n"
+    text = ("# exported by: LabVIEW\nt [s];p [mmHg];U [kV];R [mm];I [uA]\n0,0;107,4;0,0;18,50;0,0\n"
+            "0,001;107,4;0,25;18,51;12,5\n")
     p = write(tmp_path, text)
     rename = {"t [s]": "time_s", "p [mmHg]": "pressure_Pa", "U [kV]": "voltage_V", "R [mm]": "radius_m",
               "I [uA]": "current_A"}

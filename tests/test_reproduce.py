@@ -61,7 +61,8 @@ def test_the_report_is_filled_from_results_json_alone(run):
     written = (out / "report.md").read_text().splitlines()
     rebuilt = report(res).splitlines()
     timing = written.index("## Timing")
-    assert rebuilt[:timing] == [re.sub(r", \d+ s on ", f", {res['seconds']:.0f} s on ", line) for line in written[:timing]]
+    assert rebuilt[:timing] == [re.sub(r", \d+ s on ", f", {res['seconds']:.0f} s on ",
+                                       line) for line in written[:timing]]
     assert rebuilt[timing:-2] == written[timing:-1] and rebuilt[-2].startswith("| report |") and rebuilt[-1] == ""
 
 

@@ -89,7 +89,8 @@ def test_gradient_matches_finite_differences():
     h = 1e-4
     # all 2n perturbed runs in one vmapped call (one compilation)
     shifts = jnp.concatenate([jnp.eye(flat.size), -jnp.eye(flat.size)]) * h
-    vals = np.asarray(jax.jit(jax.vmap(lambda v: _scalar(jaxdea.from_log(unravel(v)), ts, opts)))(flat[None, :] + shifts))
+    scalar = jax.jit(jax.vmap(lambda v: _scalar(jaxdea.from_log(unravel(v)), ts, opts)))
+    vals = np.asarray(scalar(flat[None, :] + shifts))
     fd = (vals[: flat.size] - vals[flat.size:]) / (2 * h)
     scale = np.abs(fd).max()
     names = [f"{k}" for k in ("K1", "Ca", "Cb", "Cg", "eta0")] + [f"k{j}" for j in range(4)] + \

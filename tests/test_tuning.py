@@ -27,7 +27,8 @@ def test_cost30_matches_its_definition():
 @pytest.fixture(scope="module")
 def sweeps():
     sc = Scenario(duration=1.0)
-    return one_at_a_time_sweep(scenario=sc, shard=False), one_at_a_time_sweep(scenario=sc, keep_pressure=True, shard=False)
+    return (one_at_a_time_sweep(scenario=sc, shard=False),
+            one_at_a_time_sweep(scenario=sc, keep_pressure=True, shard=False))
 
 
 def test_fig14_eps_r_dominates_with_reset_prestretch(sweeps):

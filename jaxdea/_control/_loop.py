@@ -1,4 +1,7 @@
-"""The closed loop: in continuous time (`simulate_closed_loop`), and sampled on the rig (`SampledController`, `run_on_rig`: a law and an observer at the rig's rate); a step's metrics.
+"""The closed loop, in continuous time and on the rig, and a step's metrics.
+
+`simulate_closed_loop` runs a law in continuous time; `SampledController` and
+`run_on_rig` run a law and an observer at the rig's rate.
 """
 
 from __future__ import annotations

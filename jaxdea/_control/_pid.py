@@ -1,4 +1,6 @@
-"""The PID baseline: on the radius error, with output limits, anti-windup, a filtered derivative and an optional static feed-forward.
+"""The PID baseline on the radius error.
+
+Output limits, anti-windup, a filtered derivative and an optional static feed-forward.
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""The tuning's plants and limits: a batch of perturbed plants, the rig's limits, and each plant's loop and its terms (cost and soft peaks).
+"""The tuning's plants and limits, and each plant's loop and its terms.
+
+A batch of perturbed plants, the rig's limits, and per plant the loop's cost and the
+soft peaks of its constrained quantities.
 
 **Constraints.** On every plant of the batch and at every sample of the run:
 

@@ -98,9 +98,11 @@ class DesignedExperiment(eqx.Module):
     def describe(self) -> dict:
         return {
             "name": self.name, "campaign": self.campaign, "duration_s": self.duration,
-            "syringe": "blocked" if self.blocked else "prescribed", "interpolation": "smooth" if self.smooth else "linear",
+            "syringe": "blocked" if self.blocked else "prescribed",
+            "interpolation": "smooth" if self.smooth else "linear",
             "sample_rate_hz": self.sample_rate, "grid_points": self.grid_points, "free": list(self.free),
-            "pressure_knots": {"t_s": np.asarray(self.pressure_times).tolist(), "P_Pa": np.asarray(self.pressure).tolist()},
+            "pressure_knots": {"t_s": np.asarray(self.pressure_times).tolist(),
+                               "P_Pa": np.asarray(self.pressure).tolist()},
             "voltage_knots": {"t_s": np.asarray(self.voltage_times).tolist(), "u_V": np.asarray(self.voltage).tolist()},
         }
 

@@ -335,7 +335,8 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
     pull_P, pull_u = _pull_in_table(tube, P_max)
     coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
     coarse_prob = _problem(tube, params, prob.sensors, prob.rig, 1)
-    d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)), jnp.asarray([phys.index(t) for t in targets]),
+    d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)),
+                jnp.asarray([phys.index(t) for t in targets]),
                 coarse, tuple(free_idx), widths, criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
                 pull_P, pull_u, limits)
     z0 = _unconstrained(coarse, P_max, limits.max_voltage)

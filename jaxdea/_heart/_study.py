@@ -1,4 +1,7 @@
-"""What a beat is worth: its metrics against the inactive tube, the activation's timing by gradient, the study of hand-picked and optimised activations, and its figure and CSV.
+"""What a beat is worth, and the activation that saves the most.
+
+A beat's metrics against the inactive tube, the activation's timing by gradient, and the
+study of hand-picked and optimised activations with its CSV.
 """
 
 from __future__ import annotations
@@ -208,7 +211,8 @@ def heartbeat_study(rig: VirtualRig, *, heart: Heart | None = None, windkessel: 
     hand = Activation() if hand is None else hand
     say = progress or (lambda msg: None)
     say(f"heartbeat: {beats} beats at {float(heart.rate) * 60:.4g} bpm, stroke volume "
-        f"{float(heart.stroke_volume) / ML:.3g} mL, ejection {float(heart.t_ej) * 1e3:.0f} ms; inactive and hand-picked")
+        f"{float(heart.stroke_volume) / ML:.3g} mL, ejection {float(heart.t_ej) * 1e3:.0f} ms; inactive and "
+        "hand-picked")
     runs = {"inactive": simulate_heartbeat(rig, Activation.off(), beats, heart=heart, windkessel=wk),
             "hand-picked": simulate_heartbeat(rig, hand, beats, heart=heart, windkessel=wk)}
     acts = {"hand-picked": hand}

@@ -102,7 +102,8 @@ def validation_rmse(tube: Tube, records: Sequence[Record], *, max_step: float = 
     for rec in records:
         e = experiment_from_record(rec, fit_rate=None)
         R, i = eqx.filter_jit(replay)(tube, e, replay_substeps(e.ts, max_step))
-        row = {"record": rec.metadata.get("condition") or rec.path or "record", "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
+        row = {"record": rec.metadata.get("condition") or rec.path or "record",
+               "rmse_radius_m": float(jnp.sqrt(jnp.mean((R - e.radius) ** 2)))}
         if rec.has("current_A"):
             row["rmse_current_A"] = float(jnp.sqrt(jnp.mean((i - e.current) ** 2)))
         out.append(row)

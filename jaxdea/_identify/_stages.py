@@ -282,7 +282,8 @@ def _stage_experiments(stage, chosen, closed: bool) -> list:
     exps = [experiment_from_record(r, pressure="auto" if closed or r.metadata.get("syringe") != "blocked"
                                    else "syringe") for r in chosen]
     if stage == "rho":  # only the current window is fitted: replay up to its end, not the whole record
-        exps = [_truncate(e, int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
+        exps = [_truncate(e,
+                          int(np.flatnonzero(np.asarray(e.current_mask))[-1]) + 2) if np.any(np.asarray(e.current_mask))
                 else e for e in exps]
     return exps
 
@@ -310,7 +311,8 @@ class _StageProblem:
 
     def describe(self, n_records: int, loss: float) -> str:
         return (f"{self.stage}: {self.layout.size()} parameters"
-                + (f" and {self.n_off} pressure level(s)" if self.n_off else "") + (" and slope(s)" if self.n_sl else "")
+                + (f" and {self.n_off} pressure level(s)" if self.n_off else "")
+                + (" and slope(s)" if self.n_sl else "")
                 + (f", {self.n_rp} ramp pressure coefficient(s)" if self.n_rp else "")
                 + f", {n_records} record(s), start loss {loss:.4g}")
 
@@ -352,7 +354,8 @@ class _StageProblem:
         if layout.coordinates != "log":
             res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, layout.to_theta(prior_params),
                                                     prior_sigma, res.mask.size)
-        return cls(stage, layout, start, res_jit, jac_jit, jnp.concatenate([layout.to_theta(start.params), jnp.zeros(n_x)]),
+        return cls(stage, layout, start, res_jit, jac_jit, jnp.concatenate([layout.to_theta(start.params),
+                                                                            jnp.zeros(n_x)]),
                    layout.labels + off_labels, off_labels, np.concatenate([layout.scales(), np.ones(n_x)]), res.mask,
                    n_off, n_sl, n_rp, rec_names, ramps)
 

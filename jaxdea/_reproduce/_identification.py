@@ -1,4 +1,6 @@
-"""The campaigns on the rig, the staged identification and its comparison with the truth, Table 2, and the fits' figures.
+"""The campaigns on the rig, the staged identification and its comparison with the truth.
+
+Also Table 2 (validation) and the figures of the fits.
 """
 
 from __future__ import annotations
@@ -84,7 +86,8 @@ def _identification(recs, truth: TubeParams, s, say):
         "creep": {"orders": joint.summary(), "chosen_branches": joint.chosen, "theta2_orders": order.summary(),
                   "time_constants_true_s": sorted(tau_true.tolist()),
                   "time_constants_estimated_s": sorted(tau_est.tolist()),
-                  "k_estimated": np.asarray(tube.params.k).tolist(), "eta_estimated": np.asarray(tube.params.eta).tolist()},
+                  "k_estimated": np.asarray(tube.params.k).tolist(),
+                  "eta_estimated": np.asarray(tube.params.eta).tolist()},
         "stages": [f1.summary(), order.best.summary()] + ([f3.summary()] if s.rho_stage else [])
         + [f.summary() for f in joint.fits.values()],
         "undetermined": undetermined,
@@ -118,17 +121,20 @@ def _parameter_rows(truth: TubeParams, params: TubeParams, fit, held) -> tuple[d
             rows[k]["equivalent_truth"] = ref
             rows[k]["relative_error_to_truth"] = float(est[k] / true[k] - 1)
             rows[k]["note"] = ("compared with η0 + η of the true branches faster than the 1 ms sample interval "
-                               f"(branch {', '.join(str(i + 1) for i in red['folded_into_eta0'])}), which act as dashpots")
+                               f"(branch {', '.join(str(i + 1) for i in red['folded_into_eta0'])}), which act "
+                               "as dashpots")
     for name in ("k", "eta"):
         for j, v in enumerate(np.asarray(getattr(params, name))):
             lab = f"{name}{j + 1}"
             ref = float(red[name][j])
             std = stds.get(lab)
-            rows[lab] = {"truth": ref, "estimate": float(v), "relative_error": float(v / ref - 1) if np.isfinite(ref) else None,
+            rows[lab] = {"truth": ref, "estimate": float(v),
+                         "relative_error": float(v / ref - 1) if np.isfinite(ref) else None,
                          "relative_std_error": std, "held": False,
                          "determined": bool(lab not in undetermined and np.isfinite(ref)),
                          "equivalent_truth": ref, "tau_spread": float(red["tau_spread"][j]),
-                         "note": "true branches " + "+".join(str(i + 1) for i in red["groups"][j]) + " (k and η summed)"}
+                         "note": ("true branches " + "+".join(str(i + 1) for i in red["groups"][j])
+                                  + " (k and η summed)")}
     return rows, undetermined
 
 

@@ -67,12 +67,14 @@ def _paper_vs_jaxdea(res: dict) -> list[str]:
     for k in ("K1", "C1", "C2", "C3", "eps_r", "rho_s", "rho_p"):
         p = idn["parameters"][k]
         rows.append([f"Table 1 {k}", _fmt(p["table1"]), _fmt(p["estimate"]),
-                     f"{p['relative_error'] * 100:+.2f} %" + (" (held at the start value: not determined by these experiments)"
+                     f"{p['relative_error'] * 100:+.2f} %" + (" (held at the start value: not determined by "
+                                                              "these experiments)"
                                                               if p.get("held") else "" if p["determined"]
                                                               else " (not determined by the records)")])
     cr = idn["creep"]
     rows.append(["creep branches", "4 (time constants 0.67 ms, 0.21 s, 4.2 s, 4.4 s)",
-                 f"{cr['chosen_branches']} chosen by BIC: " + ", ".join(f"{t:.3g} s" for t in cr["time_constants_estimated_s"]),
+                 f"{cr['chosen_branches']} chosen by BIC: "
+                 + ", ".join(f"{t:.3g} s" for t in cr["time_constants_estimated_s"]),
                  "the two ~4 s branches cannot be told apart from these records" if cr["chosen_branches"] < 4 else ""])
     worst = max(t2["rows"], key=lambda r: r["rmse_radius_m"])
     rows.append(["Table 2 radius RMSE", "1.25e-6 … 6.34e-5 m",
@@ -82,7 +84,8 @@ def _paper_vs_jaxdea(res: dict) -> list[str]:
     rows.append(["tuned C_Q, δ", "2.9973e-7 F, 9.3064e4 Ω", f"{ch['C_Q']:.4g} F, {ch['delta']:.4g} Ω ({ch['method']})",
                  f"cost (30) on a {tun['scenario']['duration']:g} s horizon; the minimum is a long valley in C_Q·δ"])
     cert = all(v["certificate"]["strict_minimum"] for v in ida.values())
-    rows.append(["IDA-PBC stabilises 1.88 and 1.95 cm", "yes", _fmt(cert and all(v["metrics"]["stable"] for v in ida.values())),
+    rows.append(["IDA-PBC stabilises 1.88 and 1.95 cm", "yes",
+                 _fmt(cert and all(v["metrics"]["stable"] for v in ida.values())),
                  "certificate: strict minimum of H_d at both targets" if cert else "certificate fails"])
     rows.append(["C_Q ×3 → slower, lower peak voltage (Fig. 11)", "yes",
                  f"slower: {_fmt(cq['larger_C_Q_slower'])}, lower peak: {_fmt(cq['larger_C_Q_lower_peak'])}", ""])
@@ -94,54 +97,68 @@ def _paper_vs_jaxdea(res: dict) -> list[str]:
     rows.append(["most sensitive parameter (Fig. 14)", "ε_r", sw["most_sensitive"],
                  "pressure re-set to the same pre-stretch radius for each plant"])
     errs = [r["observer"]["static_error_m"] for r in ob["runs"].values()]
-    rows.append(["static error of the observer loop (Fig. 17)", "visible", f"{min(errs) * 1e6:+.0f} … {max(errs) * 1e6:+.0f} µm",
+    rows.append(["static error of the observer loop (Fig. 17)", "visible", f"{min(errs) * 1e6:+.0f} … "
+                                                                           f"{max(errs) * 1e6:+.0f} µm",
                  "second tube ±10 %, controller and observer on the identified model"])
     L += _table(["quantity / claim", "paper", "jaxdea", "note"], rows) + [""]
     return L
+
+
+def _identification_method(idn: dict) -> str:
+    """How the identification ran, in one paragraph."""
+    jacobian = ("through the integrator's frozen Jacobian, the same residuals and optimum, no second derivatives "
+                "of H" if idn.get("jacobian") == "frozen" else "the exact derivative of the discrete replay")
+    return ("Staged fit through the simulation from `default_start()` (Table 1 × 1.2 / 0.8, not the truth): Θ1, Θ2 "
+            "(model order by BIC), ρ, then a joint refinement of all parameters on all records for each number of "
+            "creep branches (the order chosen again there by BIC; log coordinates, then a polish in linear "
+            "ones); a weak prior centred on the start for every stage; forward-mode "
+            f"Jacobians ({idn.get('jacobian', 'exact')}: {jacobian}), MINPACK Levenberg–Marquardt, "
+            f"{idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
+            "their gas law fitted to the record's pressure and radius samples: in Θ2 and ρ evaluated at the measured "
+            "radius (an input), in the joint refinement closed on the simulated radius as on the rig, with each "
+            "record's pressure level and the law's slope fitted as nuisance parameters (their σ from the pressure "
+            "sensor and the law's regression); the Θ1 ramp "
+            "with its smoothed pressure (the sensor noise would otherwise enter as input noise). Standard errors: "
+            "Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
+            "prior that keeps undetermined parameters in place is left out of them). "
+            "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.")
+
+
+def _parameter_row(k: str, p: dict) -> list:
+    truth = _fmt(p["truth"])
+    if k == "eta0" and "equivalent_truth" in p:
+        truth += f" (equivalent {_fmt(p['equivalent_truth'])})"
+    error = "—" if p["relative_error"] is None else f"{p['relative_error'] * 100:+.3f} %"
+    ratio = ("—" if not p["relative_error"] or not p["relative_std_error"]
+             else f"{p['relative_error'] / p['relative_std_error']:+.2f}")
+    return [k, truth, _fmt(p["estimate"]), error, _fmt(p["relative_std_error"]), ratio, _fmt(p["determined"]),
+            p.get("note", "")]
+
+
+def _order_rows(orders: dict) -> list:
+    return [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]] for n, o in orders["orders"].items()]
 
 
 def _identification(res: dict) -> list[str]:
     """The identification's method, its parameters against the truth, the model order (Figs. 5–7)."""
     idn = res["identification"]
     cr = idn["creep"]
-    L = []
-    L += ["## Identification (Figs. 5–7)", "",
-          f"Staged fit through the simulation from `default_start()` (Table 1 × 1.2 / 0.8, not the truth): Θ1, Θ2 "
-          f"(model order by BIC), ρ, then a joint refinement of all parameters on all records for each number of "
-          f"creep branches (the order chosen again there by BIC; log coordinates, then a polish in linear "
-          f"ones); a weak prior centred on the start for every stage; forward-mode "
-          f"Jacobians ({idn.get('jacobian', 'exact')}: " + ("through the integrator's frozen Jacobian, the same residuals "
-          "and optimum, no second derivatives of H" if idn.get('jacobian') == "frozen" else "the exact derivative of the "
-          "discrete replay") + f"), MINPACK Levenberg–Marquardt, {idn['seconds']:.0f} s. Blocked-syringe records are replayed with "
-          "their gas law fitted to the record's pressure and radius samples: in Θ2 and ρ evaluated at the measured "
-          "radius (an input), in the joint refinement closed on the simulated radius as on the rig, with each "
-          "record's pressure level and the law's slope fitted as nuisance parameters (their σ from the pressure "
-          "sensor and the law's regression); the Θ1 ramp "
-          "with its smoothed pressure (the sensor noise would otherwise enter as input noise). Standard errors: Gauss–Newton at the sensors' noise, joint stage, from the records alone (the weak "
-          "prior that keeps undetermined parameters in place is left out of them). "
-          "C1, C2, C3 are fitted as Cα, Cβ, Cγ; their standard errors follow by the delta method.", ""]
-    rows = [[k, _fmt(p["truth"]) + (f" (equivalent {_fmt(p['equivalent_truth'])})" if k == "eta0" and "equivalent_truth" in p
-                                      else ""), _fmt(p["estimate"]),
-             "—" if p["relative_error"] is None else f"{p['relative_error'] * 100:+.3f} %",
-             _fmt(p["relative_std_error"]),
-             "—" if not p["relative_error"] or not p["relative_std_error"] else f"{p['relative_error'] / p['relative_std_error']:+.2f}",
-             _fmt(p["determined"]), p.get("note", "")] for k, p in idn["parameters"].items()]
+    L = ["## Identification (Figs. 5–7)", "", _identification_method(idn), ""]
     L += _table(["parameter", "truth (Table 1)", "identified", "error", "rel. std. error", "error / std. error",
-                 "determined", "compared with"], rows) + [""]
+                 "determined", "compared with"], [_parameter_row(k, p) for k, p in idn["parameters"].items()]) + [""]
     L += ([] if cr["chosen_branches"] >= len(cr["time_constants_true_s"]) else
           ["The model has fewer creep branches than the tube: η0 is compared with η0 plus the η of the true "
-          "branches faster than the 1 ms sample interval (at the records' time scales such a branch is a dashpot "
-          "in parallel with η0), each fitted branch with the sum of the true branches nearest to it in τ (parallel "
-          "branches of equal τ add exactly; `reduced_truth`).", ""])
+           "branches faster than the 1 ms sample interval (at the records' time scales such a branch is a dashpot "
+           "in parallel with η0), each fitted branch with the sum of the true branches nearest to it in τ (parallel "
+           "branches of equal τ add exactly; `reduced_truth`).", ""])
     L += ["Model order, chosen on the joint refinement (every parameter free, all records):", ""]
-    L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
-                [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]] for n, o in cr["orders"]["orders"].items()])
+    L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"], _order_rows(cr["orders"]))
     if "theta2_orders" in cr:
-        L += ["", "and on stage Θ2 alone (the elastic constants held at Θ1's, whose ramp fit carries the start's creep):", ""]
-        L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"],
-                    [[n, o["loss"], o["rms_weighted_residual"], o["aic"], o["bic"]]
-                     for n, o in cr["theta2_orders"]["orders"].items()])
-    L += ["", f"Not determined by these records (relative standard error above 10 %): {', '.join(idn['undetermined']) or 'none'}.",
+        L += ["", "and on stage Θ2 alone (the elastic constants held at Θ1's, whose ramp fit carries the "
+                  "start's creep):", ""]
+        L += _table(["branches", "loss", "rms residual [σ]", "AIC", "BIC"], _order_rows(cr["theta2_orders"]))
+    L += ["", f"Not determined by these records (relative standard error above 10 %): "
+              f"{', '.join(idn['undetermined']) or 'none'}.",
           "", f"![Θ1]({FIGURES['fig05']})", "", f"![Θ2]({FIGURES['fig06']})", "", f"![ρ]({FIGURES['fig07']})", ""]
     return L
 
@@ -165,8 +182,10 @@ def _idapbc(res: dict) -> list[str]:
     ida, cq = res["idapbc"], res["cq_delta"]
     L = []
     L += ["## IDA-PBC on the identified model (Figs. 10, 11)", ""]
-    L += _table(["target", "strict minimum", "H_d(x*) [J]", "u* [V]", "rise [s]", "peak [kV]", "error at end [µm]", "stable"],
-                [[k, v["certificate"]["strict_minimum"], v["certificate"]["H_d_at_target_J"], v["certificate"]["u_star_V"],
+    L += _table(["target", "strict minimum", "H_d(x*) [J]", "u* [V]", "rise [s]", "peak [kV]", "error at end "
+                                                                                               "[µm]", "stable"],
+                [[k, v["certificate"]["strict_minimum"], v["certificate"]["H_d_at_target_J"],
+                  v["certificate"]["u_star_V"],
                   v["metrics"]["rise_time_s"], v["metrics"]["peak_voltage_V"] / 1e3, v["final_error_m"] * 1e6,
                   v["metrics"]["stable"]] for k, v in ida.items()])
     L += ["", "Continuous-time loops on the identified model (as the paper's Fig. 10 on its model); the error at "
@@ -185,7 +204,8 @@ def _tuning(res: dict) -> list[str]:
     g, nm = tun["gradient"], tun["nelder-mead"]
     L += ["## Tuning C_Q and δ (Fig. 12)", "",
           f"Cost (30) at 1.95 cm, {tun['scenario']['duration']:g} s horizon, from C_Q = {tun['start']['C_Q']:.4g} F, "
-          f"δ = {tun['start']['delta']:.4g} Ω (3× the paper's). A gradient costs {tun['gradient_cost_ratio']:.1f} forward runs.", ""]
+          f"δ = {tun['start']['delta']:.4g} Ω (3× the paper's). A gradient costs "
+          f"{tun['gradient_cost_ratio']:.1f} forward runs.", ""]
     L += _table(["method", "cost", "C_Q [F]", "δ [Ω]", "forward-run equivalents", "seconds"],
                 [[m, r["cost"], r["C_Q"], r["delta"], r["forward_evaluations"], r["seconds"]]
                  for m, r in (("gradient (L-BFGS)", g), ("Nelder–Mead (scipy)", nm))])
@@ -209,7 +229,8 @@ def _deployable(res: dict) -> list[str]:
           f"amplifier's 10 kV on every plant, {dep['scenario']['duration']:g} s horizon, from the paper's point "
           "(a log barrier and L-BFGS; `docs/tuning-robustness.md`).", ""]
     L += _table(["gains", "C_Q [F]", "δ [Ω]"] + [f"{t}: {c}" for t in dep["targets"] for c in ("cost", "tripped")],
-                [[k, g["C_Q"], g["delta"]] + [v for t in dep["targets"].values() for v in (t[k]["cost"], t[k]["tripped"])]
+                [[k, g["C_Q"], g["delta"]] + [v for t in dep["targets"].values() for v in (t[k]["cost"],
+                                                                                           t[k]["tripped"])]
                  for k, g in dep["gains"].items()])
     L += ["", f"On a fresh {dep['check_plants']} at 1.95 cm:", ""]
     L += _table(["gains", "cost p50", "cost p95", "worst steady-state error [µm]", "tripped [%]", "unstable [%]",
@@ -226,7 +247,8 @@ def _pid(res: dict) -> list[str]:
     L = []
     best = pid["best_pid_at_1.88"]
     L += ["## PID vs IDA-PBC on the rig (Fig. 13)", "",
-          f"{pid['n_gain_sets']} PID gain sets (k_i = 30 k_p) on the rig at 1 kHz, {res['settings']['rig_duration']:g} s; "
+          f"{pid['n_gain_sets']} PID gain sets (k_i = 30 k_p) on the rig at 1 kHz, "
+          f"{res['settings']['rig_duration']:g} s; "
           f"stable at 1.88 cm: {pid['stable_counts']['1.88cm']}, at 1.95 cm: {pid['stable_counts']['1.95cm']}; "
           f"stable at 1.88 but not at 1.95 cm: {len(pid['stable_at_1.88_lost_at_1.95'])}."
           + (f" The lowest-ITAE PID at 1.88 cm (k_p {best['kp']:.3g}, k_d {best['kd']:.3g}) is "
@@ -245,8 +267,10 @@ def _sweep(res: dict) -> list[str]:
     sw = res["sweep"]
     L = []
     L += ["## Robustness to ±10 % (Fig. 14)", "",
-          f"All {len(sw['labels'])} plants in one vmapped call, {sw['scenario']['duration']:g} s horizon; most sensitive: "
-          f"**{sw['most_sensitive']}**; all stable: {_fmt(sw['all_stable'])}; all below 80 V/µm: {_fmt(sw['all_below_breakdown'])}.", ""]
+          f"All {len(sw['labels'])} plants in one vmapped call, {sw['scenario']['duration']:g} s horizon; "
+          f"most sensitive: "
+          f"**{sw['most_sensitive']}**; all stable: {_fmt(sw['all_stable'])}; all below 80 V/µm: "
+          f"{_fmt(sw['all_below_breakdown'])}.", ""]
     L += _table(["plant", "steady-state error [µm]", "peak [kV]", "stable"],
                 [[lab, e * 1e6, v / 1e3, st] for lab, e, v, st in zip(sw["labels"], sw["steady_state_error_m"],
                                                                           sw["peak_voltage_V"], sw["stable"])]
@@ -262,7 +286,8 @@ def _observer(res: dict) -> list[str]:
     L = []
     L += ["## Observer-based loop on a second tube (Fig. 17)", "",
           f"A second tube (every parameter within ±10 % of Table 1, seed {res['seed']} + 17), pre-stretched to "
-          f"{ob['prestretch_m'] * 100:.3f} cm at {ob['pressure_Pa'] / MMHG:.1f} mmHg; IDA-PBC and the Luenberger observer "
+          f"{ob['prestretch_m'] * 100:.3f} cm at {ob['pressure_Pa'] / MMHG:.1f} mmHg; IDA-PBC and the "
+          f"Luenberger observer "
           "on the identified model, 1 s references.", ""]
     L += _table(["step", "static error, observer [µm]", "static error, true state [µm]", "peak [kV]", "stable",
                  "breakdown guard"],
@@ -279,7 +304,8 @@ def _nonlinear_observer(res: dict) -> list[str]:
     ob = res["observer"]
     L = []
     L += ["## Beyond the paper: a nonlinear observer", "",
-          "An extended Kalman filter on the PH model (radius and current, 1 kHz) with one more state, a pressure offset "
+          "An extended Kalman filter on the PH model (radius and current, 1 kHz) with one more state, a "
+          "pressure offset "
           "that lumps whatever the model gets wrong as a force on the pressure port; IDA-PBC uses "
           "Q*(r*, P + ΔP̂) and also balances the estimated creep forces (the creep residue of Remark 6). Same tube, "
           "noise and references as above; static error over the last 10 % of the run.", ""]
@@ -318,7 +344,8 @@ def _heartbeat(res: dict) -> list[str]:
     L += ["## Beyond the paper: the heartbeat", "",
           f"The Table 1 tube at the aortic root of a three-element Windkessel (Z_c {w['Z_c_mmHg_s_per_mL']:.3g}, "
           f"R_p {w['R_p_mmHg_s_per_mL']:.3g} mmHg·s/mL, C {w['compliance_mL_per_mmHg']:.3g} mL/mmHg), ventricle at "
-          f"{h['rate_bpm']:.0f} bpm, stroke volume {h['stroke_volume_mL']:.0f} mL, ejection {h['ejection_time_s'] * 1e3:.0f} ms; "
+          f"{h['rate_bpm']:.0f} bpm, stroke volume {h['stroke_volume_mL']:.0f} mL, ejection "
+          f"{h['ejection_time_s'] * 1e3:.0f} ms; "
           f"{hb['beats']} beats on the rig (1 kHz, amplifier, breakdown guard), last beat against the inactive tube "
           f"(heart work {ina['heart_work_J'] * 1e3:.0f} mJ, systolic {ina['systolic_Pa'] / MMHG:.1f}, end-diastolic "
           f"{ina['end_diastolic_Pa'] / MMHG:.1f} mmHg). "

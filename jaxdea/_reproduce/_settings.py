@@ -81,7 +81,8 @@ class Settings:
 
     @staticmethod
     def quick() -> Settings:
-        return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=15, rho_stage=False, loop_duration=1.0, tune_duration=1.0,
+        return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=15, rho_stage=False,
+                        loop_duration=1.0, tune_duration=1.0,
                         tune_steps=30, deploy_duration=1.0, deploy_steps=8, deploy_batch=0, deploy_check=100,
                         pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
                         rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,

@@ -1,4 +1,7 @@
-"""The control studies on the identified model: the IDA-PBC certificates, C_Q and δ, the tuning, the PID on the rig, the sweep, the observer loops and the pressure step.
+"""The control studies on the identified model.
+
+The IDA-PBC certificates, C_Q and δ, the tuning, the PID on the rig, the sweep, the
+observer loops and the pressure step.
 """
 
 from __future__ import annotations

@@ -101,12 +101,14 @@ def _sharded_vmap(member, batch, args, *, shard: bool = True):
     if not shard or len(devices) == 1:
         return _vmapped(member, batch, args)
     pad = (-n) % len(devices)
-    padded = jax.tree_util.tree_map(lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], pad, axis=0)]),
+    padded = jax.tree_util.tree_map(lambda a: np.concatenate([np.asarray(a),
+                                                              np.repeat(np.asarray(a)[-1:], pad, axis=0)]),
                                     batch)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec("batch")
     sharding = jax.sharding.NamedSharding(mesh, spec)
-    placed = jax.tree_util.tree_map(lambda a: jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx]), padded)
+    placed = jax.tree_util.tree_map(lambda a: jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx]),
+                                    padded)
     out = _sharded(member, placed, args, mesh)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils

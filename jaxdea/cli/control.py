@@ -49,7 +49,8 @@ def register(sub) -> None:
                    help="starting radius at u = 0 (sets the pressure; default 1.85cm)")
     p.add_argument("--rise", type=_positive("time"), default=units.parse("0.3s"), help="rise of the reference")
     p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the reference (default 0s)")
-    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"), help="length of the run (default 3s)")
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("3s"),
+                   help="length of the run (default 3s)")
     p.add_argument("--cq", type=_si_or_unit("capacitance"), default=PAPER_CQ, help="IDA-PBC C_Q [F] (or e.g. 299.73nF)")
     p.add_argument("--delta", type=_si_or_unit("resistance"), default=PAPER_DELTA, help="IDA-PBC delta [Ohm]")
     p.add_argument("--kp", type=_number(minimum=0.0), default=3e7, help="PID proportional gain [V/m]")

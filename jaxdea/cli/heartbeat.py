@@ -39,7 +39,8 @@ def register(sub) -> None:
         "  jaxdea heartbeat --rate 100bpm --beats 10 --optimize --steps 30 --out heart100",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("75bpm"), help="heart rate (default 75bpm)")
+    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("75bpm"),
+                   help="heart rate (default 75bpm)")
     p.add_argument("--stroke-volume", type=_positive("volume"), default=None,
                    help="default: 5.25 L/min divided by the rate (70mL at 75bpm)")
     p.add_argument("--beats", type=_number(minimum=1, integer=True), default=10, help="number of beats (default 10)")
@@ -52,7 +53,8 @@ def register(sub) -> None:
     p.add_argument("--rise", type=_positive("time"), default=units.parse("20ms"), help="ramp up (default 20ms)")
     p.add_argument("--fall", type=_positive("time"), default=units.parse("20ms"), help="ramp down (default 20ms)")
     p.add_argument("--optimize", action="store_true", help="also optimise the timing and amplitude by gradient")
-    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of --optimize (default 30)")
+    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=30, help="Adam steps of "
+                                                                                      "--optimize (default 30)")
     p.add_argument("--params", "--tube", dest="tube", metavar="FILE",
                    help="the tube's parameter file (JSON); default Table 1")
     add_output(p, "DIR", "folder for the study's JSON, CSV and figure")

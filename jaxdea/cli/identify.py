@@ -207,7 +207,8 @@ def _say_results(fits, rows, weights):
                   "wrong, and its standard errors are not to be trusted", file=sys.stderr)
     if noise_free:
         print(f"noise-free records: the {fits[-1].stage} stage's rms residual is {rms[-1]:.3g} × the weights' σ "
-              f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit estimates it")
+              f"({sigma_radius * 1e9:.3g} nm, {sigma_current * 1e9:.3g} nA), the records' noise as the fit "
+              f"estimates it")
     for row in rows:
         print(f"validation {row['record']}: RMSE radius {row['rmse_radius_m'] * 1e6:.3f} µm")
 

@@ -12,7 +12,8 @@ from ._args import add_output, add_seed
 def register(sub) -> None:
     p = sub.add_parser(
         "reproduce",
-        help="the paper's whole workflow on the virtual rig: campaigns, identification, control, tuning, robustness, report",
+        help="the paper's whole workflow on the virtual rig: campaigns, identification, control, tuning, "
+             "robustness, report",
         description="Run the paper's workflow end to end on the built-in virtual rig (Table 1 tube, default sensor "
         "noise): Θ1/Θ2/validation campaigns → staged identification → Table 2 → IDA-PBC certificates → tuning of "
         "C_Q, δ (gradient and Nelder–Mead) → PID comparison → ±10 %% robustness → observer loop on a second tube. "
@@ -36,12 +37,14 @@ def run(args) -> int:
     res = reproduce(args.out, quick=args.quick, seed=args.seed, overwrite=args.force,
                     progress=lambda msg: print(f"[jaxdea] {msg}", file=sys.stderr, flush=True))
     idn = res["identification"]["parameters"]
-    print(f"identified eps_r {idn['eps_r']['relative_error'] * 100:+.3f} %, C1 {idn['C1']['relative_error'] * 100:+.3f} %, "
+    print(f"identified eps_r {idn['eps_r']['relative_error'] * 100:+.3f} %, C1 "
+          f"{idn['C1']['relative_error'] * 100:+.3f} %, "
           f"rho_s {idn['rho_s']['relative_error'] * 100:+.3f} % from the truth; "
           f"{res['identification']['creep']['chosen_branches']} creep branch(es) chosen")
     worst = max(r["rmse_radius_m"] for r in res["table2"]["rows"])
     print(f"validation radius RMSE <= {worst:.3g} m; certificates: "
           + ", ".join(f"{k} {'strict minimum' if v['certificate']['strict_minimum'] else 'FAILS'}"
                       for k, v in res["idapbc"].items()))
-    print(f"wrote {os.path.join(args.out, 'report.md')} (and report.html, results.json, figures) in {res['seconds']:.0f} s")
+    print(f"wrote {os.path.join(args.out, 'report.md')} (and report.html, results.json, figures) in "
+          f"{res['seconds']:.0f} s")
     return 0

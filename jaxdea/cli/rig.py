@@ -59,7 +59,8 @@ def run(args) -> int:
         from .._design import read_campaign
 
         if not args.file:
-            raise JaxdeaError("'jaxdea rig design' needs the campaign file: jaxdea rig design D/campaign.json --out DIR")
+            raise JaxdeaError("'jaxdea rig design' needs the campaign file: jaxdea rig design D/campaign.json "
+                              "--out DIR")
         designed = read_campaign(args.file)
         conds = [e.condition() for e in designed]
     elif args.file:
@@ -91,7 +92,8 @@ def run(args) -> int:
         line = (f"{r.condition.name}: R {s['radius_cm'][0]:.4f}-{s['radius_cm'][1]:.4f} cm, "
                 f"P {s['pressure_mmHg'][0]:.2f}-{s['pressure_mmHg'][1]:.2f} mmHg")
         if not r.condition.campaign.startswith("theta1"):
-            line += f", C {s['C_nF'][0]:.2f}-{s['C_nF'][1]:.2f} nF, R_s {s['Rs_kOhm'][0]:.1f}-{s['Rs_kOhm'][1]:.1f} kOhm"
+            line += (f", C {s['C_nF'][0]:.2f}-{s['C_nF'][1]:.2f} nF, "
+                     f"R_s {s['Rs_kOhm'][0]:.1f}-{s['Rs_kOhm'][1]:.1f} kOhm")
         if s["breakdown_trips"]:
             line += f", BREAKDOWN GUARD at {s['breakdown_time_s']:.4g} s"
         print(line)

@@ -29,7 +29,8 @@ def register(sub) -> None:
         description="Simulate the tube from the u = 0 equilibrium at the given pressure, with a "
         "rate-limited voltage step (or replay a record's pressure and voltage), and write a record "
         "sampled at --rate plus a PNG of radius, voltage and current next to it.",
-        epilog="example:\n  jaxdea simulate --pressure 107.4mmHg --voltage 5kV --rise 20ms --duration 10s --out run.csv",
+        epilog="example:\n  jaxdea simulate --pressure 107.4mmHg --voltage 5kV --rise 20ms --duration 10s "
+               "--out run.csv",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--pressure", type=_quantity("pressure"), default=units.parse("107.4mmHg"),
@@ -39,8 +40,10 @@ def register(sub) -> None:
     p.add_argument("--rise", type=_positive("time"), default=units.parse("20ms"),
                    help="rise time of the step (default 20ms; a rate-limited step, as an amplifier gives)")
     p.add_argument("--step-at", type=_nonnegative("time"), default=0.0, help="start of the step (default 0s)")
-    p.add_argument("--duration", type=_positive("time"), default=units.parse("10s"), help="length of the run (default 10s)")
-    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate (default 1kHz)")
+    p.add_argument("--duration", type=_positive("time"), default=units.parse("10s"), help="length of the run "
+                                                                                          "(default 10s)")
+    p.add_argument("--rate", type=_positive("frequency"), default=units.parse("1kHz"), help="sample rate "
+                                                                                            "(default 1kHz)")
     p.add_argument("--params", metavar="FILE", help="parameter file (JSON, SPEC §7); default Table 1")
     p.add_argument("--inputs", metavar="RECORD", help="replay this record's pressure and voltage (and times)")
     _add_record_options(p)

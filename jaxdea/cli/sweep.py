@@ -31,7 +31,8 @@ def register(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--spread", type=_percent, default=0.1, help="each parameter's error (default 10%%)")
-    p.add_argument("--samples", type=_number(minimum=0, integer=True), default=0, help="Monte-Carlo joint perturbations (0: none)")
+    p.add_argument("--samples", type=_number(minimum=0, integer=True), default=0, help="Monte-Carlo joint "
+                                                                                       "perturbations (0: none)")
     add_seed(p, "the Monte Carlo's draws")
     p.add_argument("--target", type=_positive("length"), default=units.parse("1.95cm"),
                    help="the controller's target radius (default 1.95cm)")
@@ -82,7 +83,8 @@ def _sweep(args, paths, lead) -> int:
         print(f"{out['labels'][j]:14s}: steady-state error {m['steady_state_error_m'][j] * 1e6:8.1f} µm, "
               f"peak {m['peak_voltage_V'][j] / 1e3:.3f} kV, start {m['start_radius_m'][j] * 100:.4f} cm")
     print(f"nominal: {float(out['nominal']['steady_state_error_m']) * 1e6:.1f} µm; most sensitive: "
-          f"{out['labels'][order[0]].split()[0]} ({'nominal pressure kept' if args.keep_pressure else 'pressure re-set to the same start radius'})")
+          f"{out['labels'][order[0]].split()[0]} "
+          f"({'nominal pressure kept' if args.keep_pressure else 'pressure re-set to the same start radius'})")
     result = {"scenario": sc.__dict__, "spread": args.spread, "keep_pressure": args.keep_pressure,
               "fig14": {"labels": out["labels"], **{k: v.tolist() for k, v in m.items()}},
               "nominal": {k: v.tolist() for k, v in out["nominal"].items()}}
@@ -103,7 +105,8 @@ def _sweep(args, paths, lead) -> int:
                                  "fraction_stable_below_breakdown": float(np.mean(ok)), "summary": summary}
         print(f"Monte Carlo: {args.samples} loops in {dt:.1f} s ({dt / args.samples * 1e3:.2f} ms per loop); "
               f"{np.mean(ok) * 100:.2f} % stable and below the breakdown field; steady-state error "
-              f"p5-p95 {summary['steady_state_error_m']['p5'] * 1e6:.1f}-{summary['steady_state_error_m']['p95'] * 1e6:.1f} µm")
+              f"p5-p95 {summary['steady_state_error_m']['p5'] * 1e6:.1f}-"
+              f"{summary['steady_state_error_m']['p95'] * 1e6:.1f} µm")
         if lead:
             plot_monte_carlo(paths[2], mc, args.spread, overwrite=args.force)
     if args.sensitivities:
