@@ -224,6 +224,23 @@ class VirtualRig(eqx.Module):
         tripped = tripped | (field > self.breakdown_field)
         return jnp.where(tripped, 0.0, u), field, tripped
 
+    # --- one sample of a sampled loop ---------------------------------------------
+    def actuate(self, command, u_prev, x, tripped):
+        """The voltage of one sample: the amplifier's response to `command` (in the
+        amplifier's input units) from the voltage `u_prev` it held, then the breakdown
+        guard at the state `x`. Every sampled loop (the rig's runs, the heartbeat) applies
+        its voltage through this. Returns the voltage applied, the field and whether the
+        guard has tripped."""
+        return self.guard(self.amplifier(command, u_prev, self.dt), x, tripped)
+
+    def hold(self, rhs, t, z, u, *, substeps: int | None = None, linalg: str = "unrolled"):
+        """The scaled state `z` at the next sample, the voltage `u` held over the sample
+        (zero-order hold): `substeps` (default the rig's) steps of the rig's Rosenbrock
+        method on `rhs(t, z, u)`. `linalg="lapack"` for a loop that is differentiated in
+        reverse mode."""
+        n = self.substeps if substeps is None else substeps
+        return rosenbrock_integrate(rhs, t, z, self.dt / n, n, u, self.method, linalg=linalg)
+
     def blocked_pressure(self, r, r_block, P_block):
         """Pressure of the blocked syringe when the tube is at `r`, blocked at
         `(r_block, P_block)`: isothermal air, $(P + P_{atm})(V_a + \\Delta V) =
@@ -266,7 +283,6 @@ class VirtualRig(eqx.Module):
 def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, t0):
     tube = rig.tube
     dt = rig.dt
-    h = dt / rig.substeps
     scale = tube.state_scale()
     P0 = pressure(t0)
     if x0 is None:
@@ -299,11 +315,10 @@ def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, 
         y = Measurement(t, rig.radius_sensor(R_true, z[0]), rig.pressure_sensor(P_true, z[1]), u_prev,
                         i_before, x)
         c_state, command = controller(c_state, y, rig)
-        u = rig.amplifier(command, u_prev, dt)
-        u, field, tripped = rig.guard(u, x, tripped)
+        u, field, tripped = rig.actuate(command, u_prev, x, tripped)
         i_true = tube.current(x, u)
         i_meas = rig.current_sensor(i_true, z[2])
-        z_next = rosenbrock_integrate(rhs, t, x / scale, h, rig.substeps, u, rig.method)
+        z_next = rig.hold(rhs, t, x / scale, u)
         out = (y.radius, y.pressure, u, i_meas, command, x, R_true, P_true, i_true, tripped, c_state)
         return (z_next * scale, u, tripped, c_state), out
 

@@ -81,6 +81,18 @@ def test_ten_beats_without_trips_and_periodic(runs, bpm):
     assert 0.01 < m["electrical_energy_J"][-1] < 1.0
 
 
+def test_the_heartbeat_drives_the_tube_through_the_rigs_amplifier(runs):
+    """The rig's sample: a slew-rate-limited amplifier holds the heartbeat's voltage to
+    its rate, and the fast edges of the hand-picked activation are slowed, not skipped."""
+    h, _, fast = runs[75]
+    rate = 1e5  # V/s, below what 4.5 kV edges of 20 ms ask for
+    slow = simulate_heartbeat(jaxdea.VirtualRig(amplifier=jaxdea.Amplifier(slew_rate=rate)), HAND, 10, heart=h)
+    du = np.abs(np.diff(np.asarray(slow.voltage)))
+    assert np.max(du) <= rate * RIG.dt * (1 + 1e-9)
+    assert np.max(np.abs(np.diff(np.asarray(fast.voltage)))) > 2 * rate * RIG.dt
+    assert float(np.max(slow.voltage)) == pytest.approx(float(np.max(fast.voltage)), rel=1e-6)
+
+
 def test_inactive_tube_uses_no_energy(runs):
     h, off, _ = runs[75]
     assert float(jnp.max(jnp.abs(off.voltage))) == 0.0

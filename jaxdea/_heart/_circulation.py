@@ -9,7 +9,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._errors import HeartError
-from .._integrate import rosenbrock_integrate
 from .._misc import is_traced
 from .._model import Tube
 from .._rig import VirtualRig
@@ -215,17 +214,16 @@ def _heartbeat(rig, activation, heart, wk, n, substeps, x0):
         return jnp.concatenate([dx / s, (dPc / Ps)[None]])
 
     def sample(carry, k):
-        z, tripped = carry
+        z, u_prev, tripped = carry
         t = k * dt
         x = z[:N] * s
-        u = rig.amplifier(activation(t, heart) / rig.amplifier.gain, 0.0, dt)
-        u, field, tripped = rig.guard(u, x, tripped)
+        u, field, tripped = rig.actuate(activation(t, heart) / rig.amplifier.gain, u_prev, x, tripped)
         # LAPACK: the timing optimisation differentiates this loop in reverse mode
-        z_next = rosenbrock_integrate(rhs, t, z, dt / substeps, substeps, u, linalg="lapack")
-        return (z_next, tripped), (z, u, field, tripped)
+        z_next = rig.hold(rhs, t, z, u, substeps=substeps, linalg="lapack")
+        return (z_next, u, tripped), (z, u, field, tripped)
 
     z0 = jnp.concatenate([x_init / s, jnp.asarray(Pc_init / Ps)[None]])
-    _, (zs, us, fields, tripped) = jax.lax.scan(sample, (z0, jnp.zeros((), bool)), jnp.arange(n))
+    _, (zs, us, fields, tripped) = jax.lax.scan(sample, (z0, jnp.zeros(()), jnp.zeros((), bool)), jnp.arange(n))
     ts = jnp.arange(n) * dt
     xs, Pc = zs[:, :N] * s[None, :], zs[:, N] * Ps
     Qv = jax.vmap(heart.flow)(ts)
