@@ -94,6 +94,7 @@ from ._inputs import rate_limited_step as rate_limited_step
 from ._law import AbstractLaw as AbstractLaw  # noqa: E402
 from ._model import Kinematics as Kinematics  # noqa: E402
 from ._model import Tube as Tube
+from ._model_observer import ModelObserver as ModelObserver  # noqa: E402
 from ._observe import EKF as EKF
 from ._observe import AbstractObserver as AbstractObserver
 from ._observe import Luenberger as Luenberger
@@ -171,6 +172,7 @@ __all__ = [
     "Luenberger",
     "Minimum",
     "Minpack",
+    "ModelObserver",
     "monte_carlo",
     "OpenLoop",
     "OptimistixLM",

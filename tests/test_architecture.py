@@ -11,7 +11,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "jaxdea"
 LAYERS = [
     {"constants", "_errors", "_misc", "_plot", "_params", "_model", "_statics", "_inputs", "units"},
     {"_linalg", "_integrate", "_rodas", "_simulate", "_xla", "_cache"},
-    {"_rig", "_law", "_control", "_feedforward", "_observe", "_identify", "_heart", "_records", "_matfile"},
+    {"_rig", "_law", "_control", "_feedforward", "_observe", "_model_observer", "_identify", "_heart", "_records",
+     "_matfile"},
     {"_tuning", "_deploy", "_campaigns", "_design"},
     {"cli", "_reproduce", "__init__", "__main__"},
 ]
