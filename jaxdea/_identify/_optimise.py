@@ -31,7 +31,7 @@ STOP_DECREMENT = 1e-2
 def _scipy_lsq(res, jac, theta0, method, max_steps, history, progress, stage, tol=None):
     """MINPACK's Levenberg–Marquardt (`method="lm"`) or scipy's trust-region reflective
     (`"trf"`), fed the exact Jacobian by forward mode through the replay, variables
-    scaled by the Jacobian's columns (see `LevenbergMarquardt` for optimistix's)."""
+    scaled by the Jacobian's columns (`_lm` says why optimistix's is not the default)."""
     import scipy.optimize
 
     tol = STOP_DECREMENT if tol is None else tol
@@ -132,7 +132,8 @@ def _lm(res, jac, theta0, max_steps, rtol, history, progress, stage, tol=None):
     Jacobian's singular values spread over many decades (Θ1) a first undamped
     Gauss–Newton step can jump far in log space, and a trust region then spends rejected
     steps, each with a new Jacobian, to come back; this loop's damping keeps the steps
-    short from the start, and it stops on the Gauss–Newton decrement.
+    short from the start, and it stops on the Gauss–Newton decrement. `benchmarks/bench_optimisers.py`
+    sets MINPACK's, this one and optimistix's side by side.
     """
     theta = jnp.asarray(theta0)
     r = res(theta)
