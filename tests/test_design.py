@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdea import Tube, VirtualRig, cli
+from jaxdea import ParameterError, Tube, VirtualRig, cli
 from jaxdea._design import (
     DesignedExperiment,
     DesignLimits,
@@ -183,12 +183,14 @@ def test_the_design_gradient_matches_central_differences(problem):
 
 
 def test_a_design_lowers_the_targets_errors_within_the_limits(tube):
-    """A few steps of the design lower the targets' summed relative variances (the A
-    criterion) on the experiments' own grids, from those of the layout it starts from."""
+    """A few steps of the design (Adam, then L-BFGS) lower the targets' summed relative
+    variances (the A criterion) on the experiments' own grids, from those of the layout it
+    starts from; L-BFGS's line search lowers the objective at every iteration."""
     layout = design_layout(140.0, tube)
-    res = design_campaign(tube, layout, ["K1", "C3"], steps=6, starts=1)
+    res = design_campaign(tube, layout, ["K1", "C3"], steps=2, polish=4, starts=1)
     trace = res.history[0]
     assert trace[-1] < trace[0]
+    assert len(trace) > 3 and all(b < a for a, b in zip(trace[2:], trace[3:])), trace
     assert all(0 <= p < 1 for p in res.peaks)
     se, se0 = res.information.relative_std(), fisher_information(tube, layout).relative_std()
     assert se["K1"] ** 2 + se["C3"] ** 2 < 0.8 * (se0["K1"] ** 2 + se0["C3"] ** 2), (se, se0)
@@ -197,6 +199,8 @@ def test_a_design_lowers_the_targets_errors_within_the_limits(tube):
         assert float(jnp.max(e.pressure)) <= 0.95 * P_lim and float(jnp.max(e.voltage)) <= 1e4
     with pytest.raises(Exception, match="targets"):
         design_campaign(tube, layout, ["K9"], steps=1, starts=1)
+    with pytest.raises(ParameterError, match="polish = -1"):
+        design_campaign(tube, layout, ["K1"], polish=-1)
 
 
 def test_a_campaign_file_runs_on_the_rig(tmp_path, tube):
@@ -242,8 +246,8 @@ def test_a_campaign_file_runs_on_the_rig(tmp_path, tube):
 
 def test_design_cli_writes_the_campaign_errors_and_figure(tmp_path, capsys):
     out = tmp_path / "D"
-    rc = cli.main(["design", "--params", "K1,C3", "--budget", "140s", "--starts", "1", "--steps", "3",
-                   "--out", str(out)])
+    rc = cli.main(["design", "--params", "K1,C3", "--budget", "140s", "--starts", "1", "--steps", "2",
+                   "--polish", "2", "--out", str(out)])
     assert rc == 0
     res = json.loads((out / "design.json").read_text())
     for k in ("relative_std_error", "paper_relative_std_error", "with_axial_force_sensor",

@@ -10,9 +10,11 @@ voltage in the amplifier's range) through a logistic map, and two constraints al
 designed experiment are held by a log barrier: the peak field $u/h_a$ (a soft maximum)
 below `DesignLimits.max_field`, and the voltage below `DesignLimits.pull_in_margin` of the
 pull-in voltage at the same pressure (prescribed syringe: a blocked one is stiffer, so
-this is conservative). optax's Adam minimises criterion + barrier from several starts
-(seeded); a step that leaves the feasible set or blows up is refused and the step size
-halved. `design_campaign` returns the best design and the history of every start.
+this is conservative). From several starts (seeded), optax's Adam explores criterion +
+barrier and L-BFGS with a backtracking line search converges from where Adam stopped (the
+criterion has several local optima, and L-BFGS alone stops in the nearest); a step that
+leaves the feasible set or blows up is refused, and the step is halved. `design_campaign`
+returns the best design and the history of every start.
 """
 
 from __future__ import annotations
@@ -254,60 +256,120 @@ class DesignResult:
         return out
 
 
-def _adam_from_starts(z0, d: _Design, starts: int, steps: int, learning_rate: float, seed: int, progress):
-    """optax's Adam from `z0` and from `starts - 1` perturbed starts drawn from `seed`; a
-    step that leaves the feasible set or blows up is refused and the step size halved.
-    Returns the best point, its constraints' peaks and each start's objective history."""
-    say = progress or (lambda _msg: None)
+def _adam(z, d: _Design, steps: int, learning_rate: float, say):
+    """optax's Adam from `z`; a step that leaves the feasible set or blows up is refused
+    and the step size halved. Returns the last point, its value, its constraints' peaks
+    and the objective's history."""
+    value, g, (_, peaks) = _value_and_grad(z, d)
+    lr = learning_rate
+    opt = optax.adam(lr)
+    state = opt.init(z)
+    trace = [float(value)]
+    for k in range(steps):
+        updates, new_state = opt.update(g, state, z)
+        z_new = optax.apply_updates(z, updates)
+        v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
+        if np.isfinite(float(v_new)):
+            z, value, g, state, peaks = z_new, v_new, g_new, new_state, p_new
+        else:  # outside the feasible set or blown up: refuse the step, halve the step size
+            lr *= 0.5
+            opt = optax.adam(lr)
+            state = opt.init(z)
+        trace.append(float(value))
+        if (k + 1) % 10 == 0:
+            say(f"step {k + 1}/{steps}: objective {float(value):.4f}")
+    return z, float(value), peaks, trace
+
+
+def _lbfgs(z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7):
+    """L-BFGS from `z` (the two-loop recursion on the last `memory` curvature pairs) with a
+    backtracking line search: the full step, halved until it stays in the feasible set
+    and meets the sufficient decrease. Every trial is one value-and-gradient pass, so the
+    gradient of the accepted point comes with it. Stops when the predicted decrease falls
+    below `tol`, when no halving is accepted, or after `steps` iterations."""
+    from .._tuning import _lbfgs_direction
+
+    value, g, (_, peaks) = _value_and_grad(z, d)
+    value, g = float(value), np.asarray(g)
+    pairs: list = []
+    trace = [value]
+    for k in range(steps):
+        direction = _lbfgs_direction(g, pairs)
+        slope = float(g @ direction)
+        if not slope < 0:  # not a descent direction: drop the memory
+            pairs = []
+            direction = _lbfgs_direction(g, pairs)
+            slope = float(g @ direction)
+        if -slope < tol:
+            break
+        t = 1.0
+        for _ in range(halvings):
+            z_new = z + t * jnp.asarray(direction)
+            v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
+            if np.isfinite(float(v_new)) and float(v_new) <= value + 1e-4 * t * slope:
+                break
+            t *= 0.5
+        else:
+            say(f"iteration {k + 1}: no step along the search direction lowers the objective")
+            break
+        g_new = np.asarray(g_new)
+        s, y = np.asarray(z_new - z), g_new - g
+        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):  # keep the curvature pair only if positive
+            pairs = (pairs + [(s, y)])[-memory:]
+        z, value, g, peaks = z_new, float(v_new), g_new, p_new
+        trace.append(value)
+        if (k + 1) % 10 == 0:
+            say(f"iteration {k + 1}/{steps}: objective {value:.4f}")
+    return z, value, peaks, trace
+
+
+def _from_starts(z0, d: _Design, starts: int, steps: int, polish: int, learning_rate: float, seed: int,
+                 progress):
+    """`steps` Adam steps, then at most `polish` L-BFGS iterations, from `z0` and from
+    `starts - 1` starts perturbed from it, drawn from `seed`. Returns the best point, its
+    constraints' peaks and each start's objective history."""
     key = jax.random.key(seed)
     best, best_value, best_peaks, history = z0, np.inf, None, []
     for s in range(starts):
+        def say(msg, s=s):
+            if progress:
+                progress(f"start {s + 1}/{starts}, {msg}")
+
         z = z0 if s == 0 else z0 + 0.5 * jax.random.normal(jax.random.fold_in(key, s), z0.shape)
-        value, g, (_, peaks) = _value_and_grad(z, d)
         tries = 0
-        while not np.isfinite(float(value)) and tries < 8:  # pull a perturbed start back towards the feasible one
-            z = 0.5 * (z + z0)
-            value, g, (_, peaks) = _value_and_grad(z, d)
+        while not np.isfinite(float(_value_and_grad(z, d)[0])) and tries < 8:
+            z = 0.5 * (z + z0)  # pull a perturbed start back towards the feasible one
             tries += 1
-        lr = learning_rate
-        opt = optax.adam(lr)
-        state = opt.init(z)
-        trace = [float(value)]
-        for k in range(steps):
-            updates, new_state = opt.update(g, state, z)
-            z_new = optax.apply_updates(z, updates)
-            v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
-            if np.isfinite(float(v_new)):
-                z, value, g, state, peaks = z_new, v_new, g_new, new_state, p_new
-            else:  # outside the feasible set or blown up: refuse the step, halve the step size
-                lr *= 0.5
-                opt = optax.adam(lr)
-                state = opt.init(z)
-            trace.append(float(value))
-            if progress and (k + 1) % 10 == 0:
-                say(f"start {s + 1}/{starts}, step {k + 1}/{steps}: objective {float(value):.4f}")
+        z, value, peaks, trace = _adam(z, d, steps, learning_rate, lambda m: say("Adam " + m))
+        if polish:
+            z, value, peaks, more = _lbfgs(z, d, polish, lambda m: say("L-BFGS " + m))
+            trace += more[1:]
         history.append(trace)
-        if float(value) < best_value:
-            best, best_value, best_peaks = z, float(value), peaks
+        if value < best_value:
+            best, best_value, best_peaks = z, value, peaks
     return best, best_peaks, history
 
 
 def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets: Sequence[str], *,
                     criterion: str = "A", params: Sequence[str] = STAGE_PARAMS["joint"],
                     limits: DesignLimits | None = None, sensors: Sensors | None = None,
-                    rig: VirtualRig | None = None, steps: int = 60, starts: int = 3, learning_rate: float = 0.2,
-                    seed: int = 0, design_grid: int = 121, substeps: int = 2,
+                    rig: VirtualRig | None = None, steps: int = 100, polish: int = 100, starts: int = 3,
+                    learning_rate: float = 0.2, seed: int = 0, design_grid: int = 121, substeps: int = 2,
                     progress: Callable[[str], None] | None = None) -> DesignResult:
     """Move the free knots of `campaign` (see `design_layout`) to minimise `criterion` on
     the relative variances of `targets` (physical names, e.g. `["K1", "C3"]`) at `tube`,
     within `limits`; `starts` starts (the campaign's own, then perturbed ones drawn from
-    `seed`), `steps` Adam steps each, on replays of `design_grid` points (one RODAS4 step
-    each) per designed experiment. The result's information is then computed on each
-    experiment's own grid with `substeps` steps per interval."""
+    `seed`), each `steps` steps of optax's Adam at `learning_rate`, which explores, then at
+    most `polish` iterations of L-BFGS with a backtracking line search, which converges;
+    on replays of `design_grid` points (one RODAS4 step each) per designed experiment.
+    The result's information is then computed on each experiment's own grid with
+    `substeps` steps per interval."""
     t_start = time.perf_counter()
     limits = DesignLimits() if limits is None else limits
     if criterion not in CRITERIA:
         raise ParameterError(f"criterion {criterion!r}: choose from {', '.join(CRITERIA)}")
+    if steps < 0 or polish < 0 or starts < 1:
+        raise ParameterError(f"steps = {steps} and polish = {polish} must be >= 0, starts = {starts} >= 1")
     prob = _problem(tube, params, sensors, rig, substeps)
     phys = _physical_labels(tube.params, prob.layout.names)
     missing = [t for t in targets if t not in phys]
@@ -340,7 +402,7 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
                 coarse, tuple(free_idx), widths, criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
                 pull_P, pull_u, limits)
     z0 = _unconstrained(coarse, P_max, limits.max_voltage)
-    best, best_peaks, history = _adam_from_starts(z0, d, starts, steps, learning_rate, seed, progress)
+    best, best_peaks, history = _from_starts(z0, d, starts, steps, polish, learning_rate, seed, progress)
     knots = _knots(best, d)
     out = list(campaign)
     for i, (P, u) in zip(free_idx, knots):

@@ -35,8 +35,10 @@ def register(sub) -> None:
                    help="A: sum of the targets' relative variances (default); D: their covariance's log "
                         "determinant; E: its largest eigenvalue")
     p.add_argument("--starts", type=_number(minimum=1, integer=True), default=3, help="starts (default 3)")
-    p.add_argument("--steps", type=_number(minimum=1, integer=True), default=60, help="Adam steps per start "
-                   "(default 60)")
+    p.add_argument("--steps", type=_number(minimum=0, integer=True), default=100,
+                   help="Adam steps per start, which explore (default 100)")
+    p.add_argument("--polish", type=_number(minimum=0, integer=True), default=100,
+                   help="L-BFGS iterations after them, at most, which converge (default 100; 0: none)")
     p.add_argument("--max-field", type=_positive("field"), default=units.parse("72V/um"),
                    help="peak electric field (default 72V/um, 0.9x the film's 80V/um)")
     p.add_argument("--threshold", type=_percent, default=0.1,
@@ -77,9 +79,10 @@ def run(args) -> int:
     layout = design_layout(args.budget, tube)
     limits = DesignLimits(max_field=args.max_field)
     _progress(f"designing {', '.join(args.params)} ({args.criterion}) within {args.budget:g} s: "
-              f"{args.starts} start(s) x {args.steps} steps")
+              f"{args.starts} start(s) x ({args.steps} Adam steps + at most {args.polish} L-BFGS iterations)")
     res = design_campaign(tube, layout, args.params, criterion=args.criterion, limits=limits, rig=rig,
-                          steps=args.steps, starts=args.starts, seed=args.seed, progress=_progress)
+                          steps=args.steps, polish=args.polish, starts=args.starts, seed=args.seed,
+                          progress=_progress)
     _progress("information of the paper's campaigns, and of the design with an axial-force sensor")
     paper_runs = paper_campaign(tube)
     paper = fisher_information(tube, paper_runs, rig=rig)
