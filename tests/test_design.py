@@ -7,23 +7,26 @@ syringe), the design's value and gradient, shared by the tests and the CLI run."
 import dataclasses
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdea import ParameterError, Tube, VirtualRig, cli
+from jaxdea import ParameterError, Tube, VirtualRig, cli, perturbed_tube
 from jaxdea._design import (
     DesignedExperiment,
     DesignLimits,
     Sensors,
     _Design,
+    _design_problem,
     _fixed_rows,
     _inputs,
     _n_nuisances,
     _nuisance_rows,
     _problem,
     _pull_in_table,
+    _stack,
     _unconstrained,
     _value_and_grad,
     design_campaign,
@@ -154,8 +157,9 @@ def problem(tube, paper):
     P_max = 0.95 * P_lim
     pP, pu = _pull_in_table(tube, P_max)
     coarse = tuple(dataclasses.replace(e, grid_points=121) for e in layout[:2])
-    d = _Design(prob, fixed, jnp.asarray(paper.to_physical), jnp.asarray([phys.index("K1"), phys.index("C3")]),
-                coarse, (0, 1), widths, "A", jnp.asarray(P_max), jnp.asarray(1e4), pP, pu, DesignLimits())
+    d = _Design(prob, _stack([tube]), fixed[None], jnp.asarray(paper.to_physical)[None],
+                jnp.asarray([phys.index("K1"), phys.index("C3")]), coarse, (0, 1), widths, "A", jnp.asarray(P_max),
+                jnp.asarray(1e4), pP[None], pu[None], DesignLimits())
     return layout, d, _unconstrained(coarse, P_max, 1e4)
 
 
@@ -180,6 +184,31 @@ def test_the_design_gradient_matches_central_differences(problem):
         h = 1e-4
         fd = (float(_value_and_grad(z.at[j].add(h), d)[0]) - float(_value_and_grad(z.at[j].add(-h), d)[0])) / (2 * h)
         assert abs(float(g[j]) - fd) <= 1e-5 * max(abs(fd), 0.1 * float(jnp.max(jnp.abs(g)))), (j, float(g[j]), fd)
+
+
+def test_a_bayesian_design_averages_the_criterion_and_holds_the_limits_on_every_tube(tube):
+    """Over a prior of two tubes the criterion is the mean of each tube's, and each
+    constraint's peak the larger of the two: a problem of one tube twice over gives that
+    tube's own values (the same compiled objective)."""
+    ta, tb = (perturbed_tube(jax.random.key(k), 0.1, tube) for k in (1, 2))
+    layout = design_layout(140.0, tube)
+    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 2)
+
+    def problem(prior):
+        d, _ = _design_problem(tube, layout, ["K1", "C3"], criterion="A", params=STAGE_PARAMS["joint"],
+                               limits=DesignLimits(), prob=prob, design_grid=121, prior=prior, say=lambda _m: None)
+        return d
+
+    both, only_a, only_b = problem([ta, tb]), problem([ta, ta]), problem([tb, tb])
+    assert float(both.P_max) == min(float(only_a.P_max), float(only_b.P_max))  # the lower limit point's box
+    only_a, only_b = (eqx.tree_at(lambda d: d.P_max, d, both.P_max) for d in (only_a, only_b))
+    z = _unconstrained(both.free, float(both.P_max), 1e4)
+    (crit, peaks), (crit_a, peaks_a), (crit_b, peaks_b) = (_value_and_grad(z, d)[2] for d in (both, only_a, only_b))
+    assert abs(float(crit_a) - float(crit_b)) > 1e-3  # the tubes differ in what the campaign says of them
+    assert float(crit) == pytest.approx(0.5 * (float(crit_a) + float(crit_b)), rel=1e-12, abs=1e-12)
+    assert np.array_equal(np.asarray(peaks), np.maximum(np.asarray(peaks_a), np.asarray(peaks_b)))
+    with pytest.raises(ParameterError, match="prior"):
+        problem([])
 
 
 def test_a_design_lowers_the_targets_errors_within_the_limits(tube):
@@ -247,13 +276,16 @@ def test_a_campaign_file_runs_on_the_rig(tmp_path, tube):
 def test_design_cli_writes_the_campaign_errors_and_figure(tmp_path, capsys):
     out = tmp_path / "D"
     rc = cli.main(["design", "--params", "K1,C3", "--budget", "140s", "--starts", "1", "--steps", "2",
-                   "--polish", "2", "--out", str(out)])
+                   "--polish", "2", "--prior", "10%", "--prior-samples", "2", "--out", str(out)])
     assert rc == 0
     res = json.loads((out / "design.json").read_text())
     for k in ("relative_std_error", "paper_relative_std_error", "with_axial_force_sensor",
               "information_per_experiment", "constraint_peaks", "undetermined_by_design"):
         assert k in res, k
     assert res["with_axial_force_sensor"]["relative_std_error"]["K1"] < res["relative_std_error"]["K1"]
+    assert res["prior_tubes"] == 2  # a Bayesian design: the errors at each of the prior's tubes
+    K1 = res["prior_relative_std_error"]["K1"]
+    assert 0 < K1["mean"] <= K1["largest"] and K1["largest"] != res["relative_std_error"]["K1"]
     assert (out / "design.png").stat().st_size > 0
     camp = read_campaign(str(out / "campaign.json"))
     assert abs(sum(e.duration for e in camp) - 140.0) < 1e-9

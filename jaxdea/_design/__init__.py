@@ -48,12 +48,14 @@ from ._optimal import DesignLimits as DesignLimits
 from ._optimal import DesignResult as DesignResult
 from ._optimal import _criterion_of as _criterion_of
 from ._optimal import _Design as _Design
+from ._optimal import _design_problem as _design_problem
 from ._optimal import _fixed_rows as _fixed_rows
 from ._optimal import _free_block as _free_block
 from ._optimal import _knots as _knots
 from ._optimal import _objective as _objective
 from ._optimal import _offsets as _offsets
 from ._optimal import _pull_in_table as _pull_in_table
+from ._optimal import _stack as _stack
 from ._optimal import _unconstrained as _unconstrained
 from ._optimal import _value_and_grad as _value_and_grad
 from ._optimal import design_campaign as design_campaign

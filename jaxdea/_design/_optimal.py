@@ -107,11 +107,15 @@ def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
 
 
 class _Design(eqx.Module):
-    """The fixed part of a design problem: what the objective closes over."""
+    """The fixed part of a design problem: what the objective closes over. The tubes the
+    criterion is averaged over (one: the nominal; several: a prior sample) are stacked
+    along a leading axis, with what depends on them: the factors of the experiments that
+    are not designed, the map to the physical parameters and the pull-in tables."""
 
-    prob: _Problem
-    fixed: jax.Array  # the stacked factors of the experiments that are not designed
-    to_physical: jax.Array
+    prob: _Problem  # the nominal tube's: sensors, rig, layout
+    tubes: Tube
+    fixed: jax.Array  # [tube, ...] the stacked factors of the experiments that are not designed
+    to_physical: jax.Array  # [tube, P, p]
     targets: jax.Array  # indices into the physical parameters
     free: tuple  # DesignedExperiment per free slot
     slots: tuple[int, ...] = eqx.field(static=True)
@@ -119,9 +123,13 @@ class _Design(eqx.Module):
     criterion: str = eqx.field(static=True)
     P_max: jax.Array
     u_max: jax.Array
-    pull_in_P: jax.Array
-    pull_in_u: jax.Array
+    pull_in_P: jax.Array  # [tube, n]
+    pull_in_u: jax.Array  # [tube, n]
     limits: DesignLimits = eqx.field(static=True)
+
+
+def _stack(trees: Sequence):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def _offsets(widths: Sequence[int]) -> tuple[int, ...]:
@@ -178,38 +186,48 @@ def _criterion_of(cov, targets, kind: str):
     return jnp.log(jnp.linalg.eigvalsh(C)[-1])
 
 
-def _free_block(inp: _Inputs, d: _Design):
+def _free_block(inp: _Inputs, prob: _Problem, pull_P, pull_u, limits: DesignLimits):
     """A designed experiment's rows (its J and its nuisances' priors) and its
     constraints' soft peaks (field, pull-in), in units of their limits."""
-    B, (tube, xs, ts, u) = _block(inp, d.prob)
+    B, (tube, xs, ts, u) = _block(inp, prob)
     ha = jax.vmap(lambda x: tube.kinematics(x[0]).ha)(xs)
     P, _ = _signals(inp, ts)
-    field = u / ha / d.limits.max_field
-    pull = u / (d.limits.pull_in_margin * jnp.interp(P, d.pull_in_P, d.pull_in_u))
-    tau = d.limits.sharpness
+    field = u / ha / limits.max_field
+    pull = u / (limits.pull_in_margin * jnp.interp(P, pull_P, pull_u))
+    tau = limits.sharpness
     return B, jnp.stack([tau * jax.nn.logsumexp(field / tau), tau * jax.nn.logsumexp(pull / tau)])
 
 
-def _objective(z, d: _Design):
-    """criterion + barrier (+∞ outside the feasible set), the criterion and the
-    constraints' soft peaks."""
-    p = d.prob.layout.size()
-    inputs = [_inputs(e, P, u) for e, (P, u) in zip(d.free, _knots(z, d))]
+def _at_tube(inputs, d: _Design, tube, fixed, to_physical, pull_P, pull_u):
+    """The criterion and the constraints' soft peaks of the free experiments' `inputs` at
+    one tube."""
+    prob = eqx.tree_at(lambda q: q.tube, d.prob, tube)
+    p = prob.layout.size()
     # experiments of one syringe and grid are replayed together (one trace, vmapped)
     groups: dict = {}
     for i, inp in enumerate(inputs):
         groups.setdefault((inp.blocked, inp.n_grid), []).append(i)
     blocks, peaks = [None] * len(inputs), [None] * len(inputs)
     for members in groups.values():
-        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[inputs[i] for i in members])
-        B, pk = jax.vmap(lambda inp: _free_block(inp, d))(stacked)
+        B, pk = jax.vmap(lambda inp: _free_block(inp, prob, pull_P, pull_u, d.limits))(
+            _stack([inputs[i] for i in members]))
         for j, i in enumerate(members):
             blocks[i], peaks[i] = B[j], pk[j]
     off = _offsets(d.widths)
-    rows = jnp.concatenate([d.fixed] + [_placed(B, p, off[i], sum(d.widths)) for B, i in zip(blocks, d.slots)])
-    crit = _criterion_of(_physical_covariance(rows, p, d.to_physical), d.targets, d.criterion)
-    peaks = jnp.concatenate(peaks)
-    ok = jnp.all(peaks < 1.0) & jnp.isfinite(crit)
+    rows = jnp.concatenate([fixed] + [_placed(B, p, off[i], sum(d.widths)) for B, i in zip(blocks, d.slots)])
+    crit = _criterion_of(_physical_covariance(rows, p, to_physical), d.targets, d.criterion)
+    return crit, jnp.concatenate(peaks)
+
+
+def _objective(z, d: _Design):
+    """criterion + barrier (+∞ outside the feasible set), the criterion and the
+    constraints' soft peaks. Over several tubes, the criterion is their mean and each
+    peak their largest: every tube stays within the limits."""
+    inputs = [_inputs(e, P, u) for e, (P, u) in zip(d.free, _knots(z, d))]
+    crits, peaks = jax.vmap(lambda *at: _at_tube(inputs, d, *at))(d.tubes, d.fixed, d.to_physical, d.pull_in_P,
+                                                                   d.pull_in_u)
+    crit, peaks = jnp.mean(crits), jnp.max(peaks, axis=0)
+    ok = jnp.all(peaks < 1.0) & jnp.all(jnp.isfinite(crits))
     barrier = -d.limits.barrier * jnp.sum(jnp.log(jnp.where(ok, 1.0 - peaks, 1.0)))
     return jnp.where(ok, crit + barrier, jnp.inf), (crit, peaks)
 
@@ -226,8 +244,10 @@ def _value_and_grad(z, d: _Design):
 
 @dataclasses.dataclass
 class DesignResult:
-    """A designed campaign: its experiments, its information and the paper's, the
-    criterion's history per start, and the constraints' peaks (in units of their limits)."""
+    """A designed campaign: its experiments, its information at the nominal tube and the
+    paper's, the criterion's history per start, the constraints' peaks (in units of their
+    limits, the largest over the tubes) and, for a Bayesian design, its information at
+    each tube of the prior."""
 
     campaign: tuple
     information: Information
@@ -237,6 +257,7 @@ class DesignResult:
     history: list[list[float]]
     peaks: list[float]
     seconds: float
+    prior_information: list[Information] | None = None
 
     def summary(self) -> dict:
         ours = self.information.relative_std()
@@ -253,6 +274,12 @@ class DesignResult:
         }
         if self.reference is not None:
             out["paper_relative_std_error"] = self.reference.relative_std()
+        if self.prior_information:
+            per_tube = [info.relative_std() for info in self.prior_information]
+            out["prior_relative_std_error"] = {
+                k: {"mean": float(np.mean([r[k] for r in per_tube])),
+                    "largest": float(np.max([r[k] for r in per_tube]))} for k in per_tube[0]}
+            out["prior_tubes"] = len(per_tube)
         return out
 
 
@@ -350,11 +377,56 @@ def _from_starts(z0, d: _Design, starts: int, steps: int, polish: int, learning_
     return best, best_peaks, history
 
 
+def _design_problem(tube: Tube, campaign: tuple, targets: Sequence[str], *, criterion: str, params: Sequence[str],
+                    limits: DesignLimits, prob: _Problem, design_grid: int, prior: Sequence[Tube] | None, say):
+    """The design problem (`_Design`) of `campaign`'s free experiments, on their coarse
+    grids, over `tube` or the tubes of `prior`; and the free experiments' indices."""
+    if criterion not in CRITERIA:
+        raise ParameterError(f"criterion {criterion!r}: choose from {', '.join(CRITERIA)}")
+    phys = _physical_labels(tube.params, prob.layout.names)
+    missing = [t for t in targets if t not in phys]
+    if missing or not targets:
+        raise ParameterError(f"targets {missing or list(targets)} are not among the fitted parameters {phys}")
+    free_idx = [i for i, e in enumerate(campaign) if e.free]
+    if not free_idx:
+        raise ParameterError("no experiment of the campaign has free knots (DesignedExperiment.free)")
+    tubes = [tube] if prior is None else list(prior)
+    if not tubes or any(t.n_branches != tube.n_branches for t in tubes):
+        raise ParameterError(f"prior: give at least one tube, each with the nominal tube's {tube.n_branches} "
+                             "creep branches")
+    P_lim = min(limit_point(t)[1] for t in tubes)
+    P_max = limits.pressure_fraction * P_lim
+    for e in campaign:
+        P_top, u_top = float(np.max(np.asarray(e.pressure))), float(np.max(np.asarray(e.voltage)))
+        if P_top > P_max or u_top > limits.max_voltage:
+            raise ParameterError(f"experiment {e.name!r} starts outside the boxes: pressure up to {P_top / MMHG:.1f} "
+                                 f"mmHg (at most {P_max / MMHG:.1f}), voltage up to {u_top:.0f} V "
+                                 f"(at most {limits.max_voltage:.0f})")
+    lowest = " (the lowest of the prior)" if prior is not None else ""
+    fixed_names = ", ".join(campaign[i].name for i in range(len(campaign)) if i not in free_idx) or "none"
+    say(f"limit point {P_lim / MMHG:.1f} mmHg{lowest}: pressures up to {P_max / MMHG:.1f} mmHg; information of "
+        f"the fixed experiments ({fixed_names})")
+    p = prob.layout.size()
+    widths = tuple(_n_nuisances(e) for e in campaign)
+    at = [eqx.tree_at(lambda q: q.tube, prob, t) for t in tubes]
+    fixed = jnp.stack([_fixed_rows({i: _block_jit(_inputs(e), a) for i, e in enumerate(campaign) if i not in free_idx},
+                                   p, widths) for a in at])
+    pull = [_pull_in_table(t, P_max) for t in tubes]
+    coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
+    to_physical = jnp.asarray(np.stack([_to_physical(a, phys) for a in at]))
+    d = _Design(_problem(tube, params, prob.sensors, prob.rig, 1), _stack(tubes), fixed, to_physical,
+                jnp.asarray([phys.index(t) for t in targets]), coarse, tuple(free_idx), widths, criterion,
+                jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
+                jnp.stack([P for P, _ in pull]), jnp.stack([u for _, u in pull]), limits)
+    return d, free_idx
+
+
 def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets: Sequence[str], *,
                     criterion: str = "A", params: Sequence[str] = STAGE_PARAMS["joint"],
                     limits: DesignLimits | None = None, sensors: Sensors | None = None,
                     rig: VirtualRig | None = None, steps: int = 100, polish: int = 100, starts: int = 3,
                     learning_rate: float = 0.2, seed: int = 0, design_grid: int = 121, substeps: int = 2,
+                    prior: Sequence[Tube] | None = None,
                     progress: Callable[[str], None] | None = None) -> DesignResult:
     """Move the free knots of `campaign` (see `design_layout`) to minimise `criterion` on
     the relative variances of `targets` (physical names, e.g. `["K1", "C3"]`) at `tube`,
@@ -363,52 +435,32 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
     most `polish` iterations of L-BFGS with a backtracking line search, which converges;
     on replays of `design_grid` points (one RODAS4 step each) per designed experiment.
     The result's information is then computed on each experiment's own grid with
-    `substeps` steps per interval."""
+    `substeps` steps per interval.
+
+    `prior`: tubes to average the criterion over instead of `tube` alone (a Bayesian
+    design, e.g. `perturbed_tube` draws); the limits then hold for every one of them,
+    and the result carries the information at each (`DesignResult.prior_information`)."""
     t_start = time.perf_counter()
     limits = DesignLimits() if limits is None else limits
-    if criterion not in CRITERIA:
-        raise ParameterError(f"criterion {criterion!r}: choose from {', '.join(CRITERIA)}")
     if steps < 0 or polish < 0 or starts < 1:
         raise ParameterError(f"steps = {steps} and polish = {polish} must be >= 0, starts = {starts} >= 1")
-    prob = _problem(tube, params, sensors, rig, substeps)
-    phys = _physical_labels(tube.params, prob.layout.names)
-    missing = [t for t in targets if t not in phys]
-    if missing or not targets:
-        raise ParameterError(f"targets {missing or list(targets)} are not among the fitted parameters {phys}")
     say = progress or (lambda _msg: None)
     campaign = tuple(campaign)
-    free_idx = [i for i, e in enumerate(campaign) if e.free]
-    if not free_idx:
-        raise ParameterError("no experiment of the campaign has free knots (DesignedExperiment.free)")
-    _, P_lim = limit_point(tube)
-    P_max = limits.pressure_fraction * P_lim
-    for e in campaign:
-        P_top, u_top = float(np.max(np.asarray(e.pressure))), float(np.max(np.asarray(e.voltage)))
-        if P_top > P_max or u_top > limits.max_voltage:
-            raise ParameterError(f"experiment {e.name!r} starts outside the boxes: pressure up to {P_top / MMHG:.1f} "
-                                 f"mmHg (at most {P_max / MMHG:.1f}), voltage up to {u_top:.0f} V "
-                                 f"(at most {limits.max_voltage:.0f})")
-    say(f"limit point {P_lim / MMHG:.1f} mmHg: pressures up to {P_max / MMHG:.1f} mmHg; information of the fixed "
-        f"experiments ({', '.join(campaign[i].name for i in range(len(campaign)) if i not in free_idx) or 'none'})")
-    p = prob.layout.size()
-    widths = tuple(_n_nuisances(e) for e in campaign)
-    fixed = _fixed_rows({i: _block_jit(_inputs(e), prob) for i, e in enumerate(campaign) if i not in free_idx}, p,
-                        widths)
-    pull_P, pull_u = _pull_in_table(tube, P_max)
-    coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
-    coarse_prob = _problem(tube, params, prob.sensors, prob.rig, 1)
-    d = _Design(coarse_prob, fixed, jnp.asarray(_to_physical(prob, phys)),
-                jnp.asarray([phys.index(t) for t in targets]),
-                coarse, tuple(free_idx), widths, criterion, jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
-                pull_P, pull_u, limits)
-    z0 = _unconstrained(coarse, P_max, limits.max_voltage)
+    prob = _problem(tube, params, sensors, rig, substeps)
+    d, free_idx = _design_problem(tube, campaign, targets, criterion=criterion, params=params, limits=limits,
+                                  prob=prob, design_grid=design_grid, prior=prior, say=say)
+    z0 = _unconstrained(d.free, float(d.P_max), limits.max_voltage)
     best, best_peaks, history = _from_starts(z0, d, starts, steps, polish, learning_rate, seed, progress)
-    knots = _knots(best, d)
     out = list(campaign)
-    for i, (P, u) in zip(free_idx, knots):
+    for i, (P, u) in zip(free_idx, _knots(best, d)):
         out[i] = dataclasses.replace(campaign[i], pressure=P, voltage=u)
     out = tuple(out)
     say("information of the designed campaign on the experiments' own grids")
     info = fisher_information(tube, out, params=params, sensors=prob.sensors, rig=prob.rig, substeps=substeps)
+    prior_info = None
+    if prior is not None:
+        say(f"information of the designed campaign at each of the {len(prior)} tubes of the prior")
+        prior_info = [fisher_information(t, out, params=params, sensors=prob.sensors, rig=prob.rig, substeps=substeps)
+                      for t in prior]
     return DesignResult(out, info, None, list(targets), criterion, history, [float(x) for x in np.asarray(best_peaks)],
-                        time.perf_counter() - t_start)
+                        time.perf_counter() - t_start, prior_info)

@@ -24,7 +24,8 @@ def register(sub) -> None:
         "campaigns and with an axial-force sensor added; the information per experiment) and OUT/design.png.",
         epilog="examples:\n  jaxdea design --params K1,C3 --budget 140s --out D\n"
                "  jaxdea rig design D/campaign.json --out D/records --seed 1\n"
-               "  jaxdea design --params C3 --criterion D --starts 1 --steps 20 --out quick-design",
+               "  jaxdea design --params C3 --criterion D --starts 1 --steps 20 --out quick-design\n"
+               "  jaxdea design --params K1,C3 --prior 10% --prior-samples 4 --starts 1 --out bayes",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--params", default="K1,C3", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
@@ -45,9 +46,15 @@ def register(sub) -> None:
                    help="a parameter is determined when its relative standard error is below this (default 10%%)")
     p.add_argument("--axial-noise", type=_positive("force"), default=units.parse("1mN"),
                    help="noise of the axial-force sensor whose effect is predicted beside (default 1mN)")
+    p.add_argument("--prior", type=_percent, metavar="SPREAD",
+                   help="a Bayesian design: average the criterion over tubes whose every parameter is drawn "
+                        "uniformly within +-SPREAD of the nominal tube's (e.g. 10%%), drawn from --seed; the limits "
+                        "hold for every one of them")
+    p.add_argument("--prior-samples", type=_number(minimum=1, integer=True), default=4,
+                   help="tubes drawn for --prior (default 4)")
     p.add_argument("--tube", metavar="FILE", help="the nominal tube's parameter file (JSON); default Table 1")
     add_output(p, "DIR", "folder for campaign.json, design.json and design.png (created if missing)")
-    add_seed(p, "the perturbed starts")
+    add_seed(p, "the perturbed starts and the prior's tubes")
     p.set_defaults(func=run)
 
 
@@ -55,6 +62,7 @@ def run(args) -> int:
     import jax
     import numpy as np
 
+    from .._campaigns import perturbed_tube
     from .._design import (
         DesignLimits,
         Sensors,
@@ -78,10 +86,15 @@ def run(args) -> int:
     rig = VirtualRig(tube=tube)
     layout = design_layout(args.budget, tube)
     limits = DesignLimits(max_field=args.max_field)
+    prior = None
+    if args.prior is not None:
+        keys = jax.random.split(jax.random.key(args.seed), args.prior_samples)
+        prior = [perturbed_tube(k, args.prior, tube) for k in keys]
+        _progress(f"a Bayesian design over {len(prior)} tubes within +-{args.prior:.0%} of the nominal one")
     _progress(f"designing {', '.join(args.params)} ({args.criterion}) within {args.budget:g} s: "
               f"{args.starts} start(s) x ({args.steps} Adam steps + at most {args.polish} L-BFGS iterations)")
     res = design_campaign(tube, layout, args.params, criterion=args.criterion, limits=limits, rig=rig,
-                          steps=args.steps, polish=args.polish, starts=args.starts, seed=args.seed,
+                          prior=prior, steps=args.steps, polish=args.polish, starts=args.starts, seed=args.seed,
                           progress=_progress)
     _progress("information of the paper's campaigns, and of the design with an axial-force sensor")
     paper_runs = paper_campaign(tube)
@@ -109,6 +122,11 @@ def run(args) -> int:
     for t in args.params:
         print(f"{t}: {ours[t]:.3g} relative standard error (paper's campaigns {ref[t]:.3g}; with an axial-force "
               f"sensor {ax[t]:.3g})")
+    if res.prior_information:
+        spread = out["prior_relative_std_error"]
+        for t in args.params:
+            print(f"{t} over the prior's {len(prior)} tubes: mean {spread[t]['mean']:.3g}, largest "
+                  f"{spread[t]['largest']:.3g}")
     if out["undetermined_by_design"]:
         print(f"not determined within {args.threshold:.0%} by any campaign this design found: "
               f"{', '.join(out['undetermined_by_design'])}; an axial-force sensor of {args.axial_noise * 1e3:g} mN "
