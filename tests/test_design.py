@@ -291,3 +291,10 @@ def test_design_cli_writes_the_campaign_errors_and_figure(tmp_path, capsys):
     assert abs(sum(e.duration for e in camp) - 140.0) < 1e-9
     assert "K1:" in capsys.readouterr().out
     assert cli.main(["design", "--starts", "1", "--steps", "1", "--out", str(out)]) == 2  # refuses to overwrite
+    # going on from a campaign file: its length must be the budget
+    assert cli.main(["design", "--start", str(out / "campaign.json"), "--budget", "100s",
+                     "--out", str(tmp_path / "E")]) == 2
+    assert "lasts 140 s" in capsys.readouterr().err
+    assert cli.main(["design", "--start", str(out / "campaign.json"), "--prior", "10%", "--prior-samples", "2",
+                     "--starts", "1", "--steps", "0", "--polish", "1", "--out", str(tmp_path / "E")]) == 0
+    assert len(read_campaign(str(tmp_path / "E" / "campaign.json"))) == len(camp)

@@ -25,7 +25,7 @@ def register(sub) -> None:
         epilog="examples:\n  jaxdea design --params K1,C3 --budget 140s --out D\n"
                "  jaxdea rig design D/campaign.json --out D/records --seed 1\n"
                "  jaxdea design --params C3 --criterion D --starts 1 --steps 20 --out quick-design\n"
-               "  jaxdea design --params K1,C3 --prior 10% --prior-samples 4 --starts 1 --out bayes",
+               "  jaxdea design --params K1,C3 --prior 10% --start D/campaign.json --starts 1 --steps 0 --out bayes",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--params", default="K1,C3", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
@@ -52,6 +52,9 @@ def register(sub) -> None:
                         "hold for every one of them")
     p.add_argument("--prior-samples", type=_number(minimum=1, integer=True), default=4,
                    help="tubes drawn for --prior (default 4)")
+    p.add_argument("--start", metavar="FILE",
+                   help="start from this campaign file (e.g. a design at the nominal tube, to go on with --prior) "
+                        "instead of the layout of --budget")
     p.add_argument("--tube", metavar="FILE", help="the nominal tube's parameter file (JSON); default Table 1")
     add_output(p, "DIR", "folder for campaign.json, design.json and design.png (created if missing)")
     add_seed(p, "the perturbed starts and the prior's tubes")
@@ -70,9 +73,11 @@ def run(args) -> int:
         design_layout,
         fisher_information,
         paper_campaign,
+        read_campaign,
         total_duration,
         write_campaign,
     )
+    from .._errors import ParameterError
     from .._model import Tube
     from .._params import load_params
     from .._plot import plot_design
@@ -84,7 +89,13 @@ def run(args) -> int:
         check_outputs(paths, overwrite=args.force)
     tube = Tube(load_params(args.tube)) if args.tube else Tube()
     rig = VirtualRig(tube=tube)
-    layout = design_layout(args.budget, tube)
+    if args.start:
+        layout = read_campaign(args.start)
+        if abs(total_duration(layout) - args.budget) > 1e-9 * args.budget:
+            raise ParameterError(f"the campaign of --start {args.start} lasts {total_duration(layout):g} s, the budget "
+                                 f"is {args.budget:g} s: give --budget {total_duration(layout):g}s")
+    else:
+        layout = design_layout(args.budget, tube)
     limits = DesignLimits(max_field=args.max_field)
     prior = None
     if args.prior is not None:
