@@ -314,19 +314,14 @@ def _lbfgs(z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 
     and meets the sufficient decrease. Every trial is one value-and-gradient pass, so the
     gradient of the accepted point comes with it. Stops when the predicted decrease falls
     below `tol`, when no halving is accepted, or after `steps` iterations."""
-    from .._tuning import _lbfgs_direction
+    from .._tuning import _descent_direction
 
     value, g, (_, peaks) = _value_and_grad(z, d)
     value, g = float(value), np.asarray(g)
     pairs: list = []
     trace = [value]
     for k in range(steps):
-        direction = _lbfgs_direction(g, pairs)
-        slope = float(g @ direction)
-        if not slope < 0:  # not a descent direction: drop the memory
-            pairs = []
-            direction = _lbfgs_direction(g, pairs)
-            slope = float(g @ direction)
+        direction, slope, pairs = _descent_direction(g, pairs)
         if -slope < tol:
             break
         t = 1.0

@@ -79,6 +79,17 @@ def _lbfgs_direction(g, pairs):
     return -q
 
 
+def _descent_direction(g, pairs):
+    """The L-BFGS direction for the gradient `g` from the curvature `pairs`, or, when that
+    is not a descent direction, the memory dropped and the first step's direction;
+    returns the direction, its slope g·d and the pairs kept."""
+    d = _lbfgs_direction(g, pairs)
+    if not float(g @ d) < 0:
+        pairs = []
+        d = _lbfgs_direction(g, pairs)
+    return d, float(g @ d), pairs
+
+
 def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10, describe=str):
     """L-BFGS on a few parameters with a line search (the full step; doubled while the
     slope stays steep and the cost falls; backtracked on forward runs if it fails the
@@ -108,12 +119,7 @@ def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10, des
 
     for k in range(1, steps + 1):
         gc = g + c
-        d = _lbfgs_direction(gc, pairs)
-        slope = float(gc @ d)
-        if not slope < 0:  # not a descent direction: drop the memory
-            pairs = []
-            d = _lbfgs_direction(gc, pairs)
-            slope = float(gc @ d)
+        d, slope, pairs = _descent_direction(gc, pairs)
         if -slope < tol * abs(v):
             if fresh:
                 break  # the predicted decrease of a freshly corrected step is below tol: converged
