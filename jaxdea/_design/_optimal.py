@@ -283,11 +283,11 @@ class DesignResult:
         return out
 
 
-def _adam(z, d: _Design, steps: int, learning_rate: float, say):
-    """optax's Adam from `z`; a step that leaves the feasible set or blows up is refused
-    and the step size halved. Returns the last point, its value, its constraints' peaks
-    and the objective's history."""
-    value, g, (_, peaks) = _value_and_grad(z, d)
+def _adam(z, at_z, d: _Design, steps: int, learning_rate: float, say):
+    """optax's Adam from `z` (`at_z`: its value, gradient and constraints' peaks); a step
+    that leaves the feasible set or blows up is refused and the step size halved. Returns
+    the last point, the same three there and the objective's history."""
+    value, g, peaks = at_z
     lr = learning_rate
     opt = optax.adam(lr)
     state = opt.init(z)
@@ -305,18 +305,20 @@ def _adam(z, d: _Design, steps: int, learning_rate: float, say):
         trace.append(float(value))
         if (k + 1) % 10 == 0:
             say(f"step {k + 1}/{steps}: objective {float(value):.4f}")
-    return z, float(value), peaks, trace
+    return z, (value, g, peaks), trace
 
 
-def _lbfgs(z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7):
-    """L-BFGS from `z` (the two-loop recursion on the last `memory` curvature pairs) with a
+def _lbfgs(z, at_z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7):
+    """L-BFGS from `z` (`at_z`: its value, gradient and constraints' peaks; the two-loop
+    recursion on the last `memory` curvature pairs) with a
     backtracking line search: the full step, halved until it stays in the feasible set
     and meets the sufficient decrease. Every trial is one value-and-gradient pass, so the
     gradient of the accepted point comes with it. Stops when the predicted decrease falls
-    below `tol`, when no halving is accepted, or after `steps` iterations."""
+    below `tol`, when no halving is accepted, or after `steps` iterations. Returns the last
+    point, the same three there and the objective's history."""
     from .._tuning import _descent_direction
 
-    value, g, (_, peaks) = _value_and_grad(z, d)
+    value, g, peaks = at_z
     value, g = float(value), np.asarray(g)
     pairs: list = []
     trace = [value]
@@ -342,7 +344,7 @@ def _lbfgs(z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 
         trace.append(value)
         if (k + 1) % 10 == 0:
             say(f"iteration {k + 1}/{steps}: objective {value:.4f}")
-    return z, value, peaks, trace
+    return z, (value, g, peaks), trace
 
 
 def _from_starts(z0, d: _Design, starts: int, steps: int, polish: int, learning_rate: float, seed: int,
@@ -358,17 +360,20 @@ def _from_starts(z0, d: _Design, starts: int, steps: int, polish: int, learning_
                 progress(f"start {s + 1}/{starts}, {msg}")
 
         z = z0 if s == 0 else z0 + 0.5 * jax.random.normal(jax.random.fold_in(key, s), z0.shape)
+        value, g, (_, peaks) = _value_and_grad(z, d)
         tries = 0
-        while not np.isfinite(float(_value_and_grad(z, d)[0])) and tries < 8:
+        while not np.isfinite(float(value)) and tries < 8:
             z = 0.5 * (z + z0)  # pull a perturbed start back towards the feasible one
+            value, g, (_, peaks) = _value_and_grad(z, d)
             tries += 1
-        z, value, peaks, trace = _adam(z, d, steps, learning_rate, lambda m: say("Adam " + m))
+        z, at_z, trace = _adam(z, (value, g, peaks), d, steps, learning_rate, lambda m: say("Adam " + m))
         if polish:
-            z, value, peaks, more = _lbfgs(z, d, polish, lambda m: say("L-BFGS " + m))
+            z, at_z, more = _lbfgs(z, at_z, d, polish, lambda m: say("L-BFGS " + m))
             trace += more[1:]
         history.append(trace)
-        if value < best_value:
-            best, best_value, best_peaks = z, value, peaks
+        value, _, peaks = at_z
+        if float(value) < best_value:
+            best, best_value, best_peaks = z, float(value), peaks
     return best, best_peaks, history
 
 
