@@ -7,10 +7,10 @@ error of each against a scipy Radau rtol = 1e-12 reference; scipy's best stiff s
 default; diffrax's Kvaerno3 and jaxdea's RODAS4 as a diffrax solver as rows, every row
 timed in the same interleaved rounds (of back-to-back blocks); a batch of B parameter sets
 (every parameter within ±5 %, each from its own equilibrium, each member its own adaptive
-loop, split over `--devices` host devices) against a scipy loop over the same sets, in
-alternating rounds; and the ratios.
+loop, split over the host devices: one per core unless `--devices N`) against a scipy
+loop over the same sets, in alternating rounds; and the ratios, of the batch also per core.
 
-    python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20] [--devices 2]
+    python benchmarks/bench_simulate.py [--batch 1000] [--scipy-batch 20] [--devices 1]
 """
 
 import argparse
@@ -20,13 +20,12 @@ import sys
 import time
 
 if __name__ == "__main__":
-    # host devices for the batch (one per core); must be set before JAX starts
+    # host devices for the batch (jaxdea's default: one per core); read when jaxdea is imported
     _devices = next((a.split("=")[1] for a in sys.argv if a.startswith("--devices=")), None)
     if _devices is None and "--devices" in sys.argv:
         _devices = sys.argv[sys.argv.index("--devices") + 1]
     if _devices is not None:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --xla_force_host_platform_device_count={int(_devices)}")
+        os.environ["JAXDEA_CPU_DEVICES"] = str(int(_devices))
 
 import diffrax  # noqa: E402
 import jax  # noqa: E402
@@ -110,7 +109,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--scipy-batch", type=int, default=20, help="members of the scipy loop actually run")
-    ap.add_argument("--devices", type=int, default=None, help="host devices for the batch (default 1)")
+    ap.add_argument("--devices", type=int, default=None, help="host devices for the batch (default: one per core)")
     ap.add_argument("--rounds", type=int, default=15, help="interleaved timing rounds of the single run")
     args = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {jax.device_count()} "

@@ -4,6 +4,9 @@ IDA-PBC closed loop, side by side, same plants.
 
     python benchmarks/bench_sweep.py [--samples 10000] [--scipy-samples 20] [--duration 3] [--check 200]
 
+The batch runs on jaxdea's default host devices, one per core (`JAXDEA_CPU_DEVICES=1`
+for one).
+
 Prints compile and run time apart, per-loop times, the ratio, and the accuracy at which
 they were measured: the largest radius difference to scipy on the scipy members, and the
 largest difference of the metrics to the fixed-step (0.5 ms RODAS4) path on `--check`
@@ -118,7 +121,9 @@ def main():
     print(f"scipy LSODA (rtol 1e-9, NumPy closed forms) loop over {args.scipy_samples} of the same plants: "
           f"{per_sp * 1e3:.1f} ms per loop")
     print(f"max |R_jaxdea - R_scipy| over those plants: {max(errs):.2e} m")
-    print(f"RATIO per loop: {per_sp / per:.1f}x (target >= 150x); the fixed-step path {per_sp / per_fixed:.1f}x")
+    print(f"RATIO per loop: {per_sp / per:.1f}x (target >= 150x); the fixed-step path {per_sp / per_fixed:.1f}x; "
+          f"scipy's loop runs on one core, jaxdea's batch on {len(jax.devices())} device(s): "
+          f"{per_sp / per / len(jax.devices()):.1f}x per device")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ started with float64 switched off again raises a clear error.
 
 Importing jaxdea also raises XLA:CPU's small-while-loop threshold, so that each of its
 time loops compiles to one kernel (`jaxdea._xla` has the rules and the opt-out,
-`JAXDEA_XLA_SMALL_LOOPS=0`). Import jaxdea before creating any JAX array.
+`JAXDEA_XLA_SMALL_LOOPS=0`), and gives JAX's CPU backend one device per core, over which
+jaxdea's batches split their members (`JAXDEA_CPU_DEVICES=1` keeps one). Import jaxdea
+before creating any JAX array.
 """
 
 import importlib.metadata
@@ -22,6 +24,11 @@ XLA_OPTION = _xla.apply()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+CPU_DEVICES = _xla.apply_devices()
+"""What importing jaxdea did with the CPU backend's device count: `"set"` (one per core),
+`"user"` (a count the user chose), `"single"` (`JAXDEA_CPU_DEVICES=1`, or one core) or
+`"too-late"` (JAX's backend had started)."""
 
 from . import constants as constants  # noqa: E402
 from . import units as units
@@ -230,6 +237,7 @@ __all__ = [
     "Windkessel",
     "write_record",
     "XLA_OPTION",
+    "CPU_DEVICES",
     "yeoh_to_abc",
     "ZeroOrderHold",
     "DesignedExperiment",

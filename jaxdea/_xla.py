@@ -1,4 +1,4 @@
-"""XLA:CPU's small-while-loop option, set when jaxdea is imported.
+"""XLA:CPU's small-while-loop option and its host device count, set when jaxdea is imported.
 
 XLA:CPU runs each fused operation of a loop body as a separate task unless it compiles
 the whole loop as one kernel, which it does only for loops whose cost analysis reads
@@ -16,6 +16,20 @@ adds it to the `XLA_FLAGS` environment variable at import, with these rules:
 - not with jaxlib 0.12 or newer, whose XLA:CPU compiles such loops without it;
 - a warning when JAX's backend was started before jaxdea was imported (the flag can no
   longer take effect: import jaxdea first, or set `XLA_FLAGS` yourself).
+
+JAX's CPU backend has one device unless told otherwise, and a program runs on one device
+at a time, so a batch of closed loops would use one core of a multi-core machine.
+jaxdea's batches (`jaxdea._tuning._sweeps._sharded_vmap`) split their members over the
+devices, so jaxdea also gives the CPU backend one device per core available to the
+process (`jax_num_cpu_devices`), with these rules:
+
+- `JAXDEA_CPU_DEVICES=N` asks for N devices, `=1` keeps JAX's single device, `auto`
+  (the default) is one per core;
+- not when the user chose a count (`JAX_NUM_CPU_DEVICES`, `jax_num_cpu_devices`, or
+  `--xla_force_host_platform_device_count` in `XLA_FLAGS`);
+- not when JAX's backend was started before jaxdea was imported.
+
+Programs that are not batches run on the first device as before.
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ import warnings
 OPTION = "xla_cpu_small_while_loop_byte_threshold"
 THRESHOLD = 1_000_000_000
 OPT_OUT = "JAXDEA_XLA_SMALL_LOOPS"
+DEVICES_ENV = "JAXDEA_CPU_DEVICES"
 
 
 def _jaxlib_needs_option() -> bool:
@@ -78,6 +93,46 @@ def apply() -> str:
             f"({OPT_OUT}=0 silences this).", RuntimeWarning, stacklevel=3)
         return "too-late"
     os.environ["XLA_FLAGS"] = with_option(flags)
+    return "set"
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def requested_devices(value: str | None) -> int:
+    """The host device count `JAXDEA_CPU_DEVICES` asks for: `auto` (or unset) is one per core."""
+    value = (value or "auto").strip().lower()
+    if value == "auto":
+        return cores()
+    try:
+        count = int(value)
+    except ValueError:
+        count = 0
+    if count < 1:
+        raise ValueError(f"{DEVICES_ENV}={value!r}: expected 'auto' or a whole number of CPU devices >= 1")
+    return count
+
+
+def apply_devices() -> str:
+    """Give JAX's CPU backend one device per core if the rules above allow it; returns what
+    was done: `"set"`, `"user"` (the user chose a count), `"single"` (one device asked
+    for, or one core) or `"too-late"`."""
+    import jax
+
+    count = requested_devices(os.environ.get(DEVICES_ENV))
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or \
+            jax.config.jax_num_cpu_devices >= 0:
+        return "user"
+    if count == 1:
+        return "single"
+    if _backend_started():
+        return "too-late"
+    jax.config.update("jax_num_cpu_devices", count)
     return "set"
 
 

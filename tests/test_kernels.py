@@ -114,6 +114,23 @@ def test_xla_option_rules():
     assert late == "too-late" and "could not be raised" in err
 
 
+def test_cpu_device_rules():
+    """One CPU device per core unless asked otherwise; the user's own count wins; too late
+    once JAX's backend started; a malformed request names itself."""
+    code = "import jax, jaxdea; print(jaxdea.CPU_DEVICES, len(jax.devices()))"
+    clean = {"XLA_FLAGS": "", "JAX_NUM_CPU_DEVICES": "-1", _xla.OPT_OUT: "0"}
+    assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "3"}, code)[0] == "set 3"
+    assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "1"}, code)[0] == "single 1"
+    assert _import_in_fresh_process({**clean, "JAX_NUM_CPU_DEVICES": "2", _xla.DEVICES_ENV: "3"}, code)[0] == "user 2"
+    late = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready(); " + code.replace("import jax, ", "import ")
+    assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "3"}, "import jax; " + late)[0] == "too-late 1"
+    assert _xla.requested_devices(None) == _xla.requested_devices("auto") == _xla.cores() >= 1
+    with pytest.raises(ValueError, match="JAXDEA_CPU_DEVICES='two'.*whole number"):
+        _xla.requested_devices("two")
+    with pytest.raises(ValueError, match="'0'"):
+        _xla.requested_devices("0")
+
+
 def test_compilation_cache_rules(tmp_path):
     """The command line's compilation cache: an opt-out, a folder from the environment,
     and a folder the user configured wins."""
