@@ -18,15 +18,12 @@ from jaxdea._design import (
     DesignedExperiment,
     DesignLimits,
     Sensors,
-    _Design,
     _design_problem,
-    _fixed_rows,
     _inputs,
     _n_nuisances,
     _nuisance_rows,
     _problem,
     _pull_in_table,
-    _stack,
     _unconstrained,
     _value_and_grad,
     design_campaign,
@@ -145,22 +142,21 @@ def test_the_information_of_blocked_steps_is_the_fits_own():
 
 
 @pytest.fixture(scope="module")
-def problem(tube, paper):
-    """The default design problem (the CLI's): the two steps fixed, two experiments free."""
+def prior_problems(tube):
+    """The default design problem (the CLI's: the two steps fixed, two experiments free)
+    over a prior of two perturbed tubes, and over each of them twice. They share one
+    compiled objective with each other, with `design_campaign` over two tubes and with
+    the CLI run's `--prior-samples 2`."""
+    ta, tb = (perturbed_tube(jax.random.key(k), 0.1, tube) for k in (1, 2))
     layout = design_layout(140.0, tube)
-    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 1)
-    phys = paper.physical
-    info = fisher_information(tube, layout)
-    widths = tuple(_n_nuisances(e) for e in layout)
-    fixed = _fixed_rows({i: info.factors[e.name] for i, e in enumerate(layout) if i > 1}, info.n_params, widths)
-    _, P_lim = limit_point(tube)
-    P_max = 0.95 * P_lim
-    pP, pu = _pull_in_table(tube, P_max)
-    coarse = tuple(dataclasses.replace(e, grid_points=121) for e in layout[:2])
-    d = _Design(prob, _stack([tube]), fixed[None], jnp.asarray(paper.to_physical)[None],
-                jnp.asarray([phys.index("K1"), phys.index("C3")]), coarse, (0, 1), widths, "A", jnp.asarray(P_max),
-                jnp.asarray(1e4), pP[None], pu[None], DesignLimits())
-    return layout, d, _unconstrained(coarse, P_max, 1e4)
+    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 2)
+
+    def problem(prior):
+        d, _ = _design_problem(tube, layout, ["K1", "C3"], criterion="A", params=STAGE_PARAMS["joint"],
+                               limits=DesignLimits(), prob=prob, design_grid=121, prior=prior, say=lambda _m: None)
+        return d
+
+    return problem, problem([ta, tb]), problem([ta, ta]), problem([tb, tb])
 
 
 def test_the_limit_point_and_the_pull_in_table(tube):
@@ -174,9 +170,10 @@ def test_the_limit_point_and_the_pull_in_table(tube):
     assert np.all(np.diff(np.asarray(us)) < 0)  # pressure lowers the pull-in voltage
 
 
-def test_the_design_gradient_matches_central_differences(problem):
-    _, d, z0 = problem
+def test_the_design_gradient_matches_central_differences(prior_problems):
+    _, d, _, _ = prior_problems
     rng = np.random.default_rng(0)
+    z0 = _unconstrained(d.free, float(d.P_max), 1e4)
     z = z0 + 0.1 * jnp.asarray(rng.standard_normal(z0.shape))
     value, g, (crit, peaks) = _value_and_grad(z, d)
     assert np.isfinite(float(value)) and np.all(np.asarray(peaks) < 1)
@@ -186,20 +183,11 @@ def test_the_design_gradient_matches_central_differences(problem):
         assert abs(float(g[j]) - fd) <= 1e-5 * max(abs(fd), 0.1 * float(jnp.max(jnp.abs(g)))), (j, float(g[j]), fd)
 
 
-def test_a_bayesian_design_averages_the_criterion_and_holds_the_limits_on_every_tube(tube):
+def test_a_bayesian_design_averages_the_criterion_and_holds_the_limits_on_every_tube(prior_problems):
     """Over a prior of two tubes the criterion is the mean of each tube's, and each
     constraint's peak the larger of the two: a problem of one tube twice over gives that
     tube's own values (the same compiled objective)."""
-    ta, tb = (perturbed_tube(jax.random.key(k), 0.1, tube) for k in (1, 2))
-    layout = design_layout(140.0, tube)
-    prob = _problem(tube, STAGE_PARAMS["joint"], None, None, 2)
-
-    def problem(prior):
-        d, _ = _design_problem(tube, layout, ["K1", "C3"], criterion="A", params=STAGE_PARAMS["joint"],
-                               limits=DesignLimits(), prob=prob, design_grid=121, prior=prior, say=lambda _m: None)
-        return d
-
-    both, only_a, only_b = problem([ta, tb]), problem([ta, ta]), problem([tb, tb])
+    problem, both, only_a, only_b = prior_problems
     assert float(both.P_max) == min(float(only_a.P_max), float(only_b.P_max))  # the lower limit point's box
     only_a, only_b = (eqx.tree_at(lambda d: d.P_max, d, both.P_max) for d in (only_a, only_b))
     z = _unconstrained(both.free, float(both.P_max), 1e4)
@@ -214,9 +202,11 @@ def test_a_bayesian_design_averages_the_criterion_and_holds_the_limits_on_every_
 def test_a_design_lowers_the_targets_errors_within_the_limits(tube):
     """A few steps of the design (Adam, then L-BFGS) lower the targets' summed relative
     variances (the A criterion) on the experiments' own grids, from those of the layout it
-    starts from; L-BFGS's line search lowers the objective at every iteration."""
+    starts from; L-BFGS's line search lowers the objective at every iteration. Designed
+    over a prior of the tube twice, whose criterion is the tube's own (as the Bayesian
+    test shows), so that it runs the module's one compiled objective."""
     layout = design_layout(140.0, tube)
-    res = design_campaign(tube, layout, ["K1", "C3"], steps=2, polish=4, starts=1)
+    res = design_campaign(tube, layout, ["K1", "C3"], steps=2, polish=4, starts=1, prior=[tube, tube])
     trace = res.history[0]
     assert trace[-1] < trace[0]
     assert len(trace) > 3 and all(b < a for a, b in zip(trace[2:], trace[3:])), trace
