@@ -119,9 +119,9 @@ def requested_devices(value: str | None) -> int:
 
 
 def apply_devices() -> str:
-    """Give JAX's CPU backend one device per core if the rules above allow it; returns what
-    was done: `"set"`, `"user"` (the user chose a count), `"single"` (one device asked
-    for, or one core) or `"too-late"`."""
+    """Give JAX's CPU backend the devices `JAXDEA_CPU_DEVICES` asks for (one per core by
+    default) if the rules above allow it; returns what was done: `"set"`, `"user"` (the
+    user chose a count), `"single"` (one device asked for, or one core) or `"too-late"`."""
     import jax
 
     count = requested_devices(os.environ.get(DEVICES_ENV))

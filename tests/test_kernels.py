@@ -122,8 +122,8 @@ def test_cpu_device_rules():
     assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "3"}, code)[0] == "set 3"
     assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "1"}, code)[0] == "single 1"
     assert _import_in_fresh_process({**clean, "JAX_NUM_CPU_DEVICES": "2", _xla.DEVICES_ENV: "3"}, code)[0] == "user 2"
-    late = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready(); " + code.replace("import jax, ", "import ")
-    assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "3"}, "import jax; " + late)[0] == "too-late 1"
+    late = "import jax, jax.numpy as jnp; jnp.zeros(1).block_until_ready(); " + code
+    assert _import_in_fresh_process({**clean, _xla.DEVICES_ENV: "3"}, late)[0] == "too-late 1"
     assert _xla.requested_devices(None) == _xla.requested_devices("auto") == _xla.cores() >= 1
     with pytest.raises(ValueError, match="JAXDEA_CPU_DEVICES='two'.*whole number"):
         _xla.requested_devices("two")

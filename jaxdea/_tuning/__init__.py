@@ -39,7 +39,6 @@ from ._sweeps import sensitivities as sensitivities
 from ._tune import TuneResult as TuneResult
 from ._tune import _central_gradient as _central_gradient
 from ._tune import _descent_direction as _descent_direction
-from ._tune import _lbfgs_direction as _lbfgs_direction
 from ._tune import _quasi_newton as _quasi_newton
 from ._tune import _timed as _timed
 from ._tune import tune as tune
