@@ -111,6 +111,21 @@ def _objective_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_ra
                                   freeze_jacobian, centre, prior_sigma, nuisances)
 
 
+@eqx.filter_jit
+def _objective_and_jacobian_jit(theta, groups, subs, layout, base, signals, sigma_radius, sigma_current,
+                                freeze_jacobian, centre, prior_sigma, nuisances=()):
+    """The residuals and their forward-mode Jacobian from one program (the residuals are
+    the primal of the Jacobian's pass)."""
+
+    def f(th):
+        r = _objective(th, groups, subs, layout, base, signals, sigma_radius, sigma_current, freeze_jacobian, centre,
+                       prior_sigma, nuisances)
+        return r, r
+
+    J, r = jax.jacfwd(f, has_aux=True)(theta)
+    return r, J
+
+
 class _Objective(eqx.Module):
     """A stage's weighted residuals (with the weak prior's rows) as a callable pytree: the
     records' arrays are its leaves, so a loop compiled over it (`OptimistixLM`) is reused by
@@ -137,6 +152,43 @@ class _Objective(eqx.Module):
     def jacobian(self, theta, _=None):
         return _objective_jacobian_jit(theta, *self._args(), self.freeze_jacobian, self.centre, self.prior_sigma,
                                        self.nuisances)
+
+    def with_jacobian(self, theta):
+        """The residuals and their Jacobian at `theta`, from one compiled program."""
+        return _objective_and_jacobian_jit(theta, *self._args(), self.freeze_jacobian, self.centre,
+                                           self.prior_sigma, self.nuisances)
+
+
+class _SharedEvaluation:
+    """A stage's residual and Jacobian as the host optimisers call them, both from the
+    objective's one residual-and-Jacobian program: each point's pair is computed once and
+    kept until another point is asked for. A least-squares optimiser asks for the Jacobian
+    at the point whose residuals it has just accepted, so an accepted step costs one pass,
+    and the stage compiles one program where separate residual and Jacobian functions
+    would compile two. Traced calls (a gradient, a compiled loop) go to the objective's own
+    residual program."""
+
+    def __init__(self, objective: _Objective):
+        self.objective = objective
+        self._at, self._pair = None, None
+
+    def _both(self, theta):
+        th = np.asarray(theta, np.float64)
+        key = (th.shape, th.tobytes())
+        if key != self._at:
+            r, J = self.objective.with_jacobian(jnp.asarray(th))
+            self._at, self._pair = key, (r, J)
+        return self._pair
+
+    def residual(self, theta, _=None):
+        if isinstance(theta, jax.core.Tracer):
+            return self.objective(theta)
+        return self._both(theta)[0]
+
+    def jacobian(self, theta, _=None):
+        if isinstance(theta, jax.core.Tracer):
+            return self.objective.jacobian(theta)
+        return self._both(theta)[1]
 
 
 def make_residuals(exps: Sequence[Experiment], layout: Layout, base: Tube, signals: Sequence[str], *,

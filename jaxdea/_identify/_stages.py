@@ -19,7 +19,7 @@ from ._campaign import _records_for_stage
 from ._coordinates import Layout, _via_log_coordinates
 from ._experiment import _truncate, experiment_from_record
 from ._optimise import STOP_DECREMENT, AbstractOptimiser, optimiser_from_name
-from ._residuals import _Objective, make_residuals
+from ._residuals import _Objective, _SharedEvaluation, make_residuals
 from ._static import static_start
 from ._uncertainty import FitResult, _bootstrap, gauss_newton_decrement, uncertainty
 
@@ -206,7 +206,10 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
     if progress:
         progress(prob.describe(len(exps), history[0]))
     tol = STAGED_FRACTION * float(np.sum(prob.data_mask)) if tolerance == "staged" else float(tolerance)
-    theta, iters, reason = opt.minimise(prob.res, prob.jac, theta0, max_steps=max_steps, tol=tol, history=history,
+    # a traced optimiser gets the objective itself: a pytree, so its compiled loop or
+    # gradient is reused by a fit of records of the same shapes
+    res = prob.objective if opt.traced else prob.res
+    theta, iters, reason = opt.minimise(res, prob.jac, theta0, max_steps=max_steps, tol=tol, history=history,
                                         progress=progress, label=stage)
     if tolerance == "staged":  # a looser stop and, through `identify`, a third of the budget, on purpose
         reason = (reason.replace("(raise max_steps)", "(a stage's budget: it only starts the next)")
@@ -308,6 +311,7 @@ class _StageProblem:
     n_rp: int
     rec_names: list  # the blocked-syringe records' names, in the order of their nuisances
     ramps: list  # (name, experiment) of each ramp whose pressure polynomial is corrected
+    objective: Callable  # the log layout's residuals as a pytree, for the traced optimisers
 
     def describe(self, n_records: int, loss: float) -> str:
         return (f"{self.stage}: {self.layout.size()} parameters"
@@ -349,7 +353,8 @@ class _StageProblem:
         objective = _Objective(tuple(res.groups), tuple(res.subs), core, start, tuple(signals), replay.sigma_radius,
                                replay.sigma_current, replay.jacobian == "frozen", core.to_theta(prior_params),
                                prior_sigma, tuple(res.nuisances))
-        res_jit, jac_jit = objective, objective.jacobian
+        shared = _SharedEvaluation(objective)
+        res_jit, jac_jit = shared.residual, shared.jacobian
 
         if layout.coordinates != "log":
             res_jit, jac_jit = _via_log_coordinates(layout, res_jit, jac_jit, layout.to_theta(prior_params),
@@ -357,7 +362,7 @@ class _StageProblem:
         return cls(stage, layout, start, res_jit, jac_jit, jnp.concatenate([layout.to_theta(start.params),
                                                                             jnp.zeros(n_x)]),
                    layout.labels + off_labels, off_labels, np.concatenate([layout.scales(), np.ones(n_x)]), res.mask,
-                   n_off, n_sl, n_rp, rec_names, ramps)
+                   n_off, n_sl, n_rp, rec_names, ramps, objective)
 
 
 def _static_or_start(prob: _StageProblem, guess, creep_scale, theta0, history, progress, stage):
