@@ -19,10 +19,7 @@ from ._plants import _soft_max as _soft_max
 from ._plants import statistic as statistic
 from ._problem import DeployedTuning as DeployedTuning
 from ._problem import TuningProblem as TuningProblem
-from ._problem import _forward_mode_value as _forward_mode_value
 from ._problem import _infeasible as _infeasible
-from ._problem import _lbfgs_step as _lbfgs_step
-from ._problem import _optimizer as _optimizer
 from ._problem import _terms_jit as _terms_jit
 from ._problem import _value_and_grad_jit as _value_and_grad_jit
 from ._problem import _value_and_gradient as _value_and_gradient

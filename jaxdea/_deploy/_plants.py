@@ -160,9 +160,12 @@ def _run_member(factor, log_values, names, make_controller, model, params, scena
         u_cmd, tripped = u, jnp.zeros((), bool)
     else:
         rig = VirtualRig(tube=plant, sample_rate=scenario.rate)
-        if not rounding:
-            rig = eqx.tree_at(lambda r: (r.radius_sensor.resolution, r.pressure_sensor.resolution,
-                                         r.current_sensor.resolution), rig, (0.0, 0.0, 0.0))
+        # the sensors' rounding as a traced switch: one compiled program with and without it
+        keep = jnp.asarray(rounding, jnp.float64)
+        rig = eqx.tree_at(lambda r: (r.radius_sensor.resolution, r.pressure_sensor.resolution,
+                                     r.current_sensor.resolution), rig,
+                          (keep * rig.radius_sensor.resolution, keep * rig.pressure_sensor.resolution,
+                           keep * rig.current_sensor.resolution))
         rig = rig if noise else rig.noiseless()
         obs = (Luenberger.design(model, scenario.target, P_ctl, rig.dt) if observer == "luenberger"
                else EKF.design(model, rig.dt) if observer == "ekf" else None)

@@ -9,11 +9,14 @@ $$F_\\mu(\\theta) = \\frac{S(\\{f_i(\\theta)\\})}{S_0} - \\mu \\frac{1}{n}\\sum_
 
 with $S$ the statistic of the batch's costs (mean, a quantile or CVaR), $S_0$ its value at
 the start and $m_{ic} = 1 - \\text{softmax}_{ic}$ the margins; outside the feasible set,
-or where a loop blew up or the rig's guard tripped, $F_\\mu = +\\infty$. optax's L-BFGS
-with its zoom line search minimises $F_\\mu$ for $\\mu$ = `BARRIER_WEIGHTS` in turn, each
-warm-started from the last. Every iterate stays feasible, so the reported optimum never
-violates a constraint; the start must be feasible (the paper's point is), and a start
-that is not is refused with the constraint, the plant and the margin named.
+or where a loop blew up or the rig's guard tripped, $F_\\mu = +\\infty$. L-BFGS with a
+backtracking line search (`jaxdea._tuning.backtracking_lbfgs`: the full step, halved
+until $F_\\mu$ is finite and falls enough) minimises $F_\\mu$ for $\\mu$ =
+`BARRIER_WEIGHTS` in turn, each warm-started from the last; every trial is one pass of
+the compiled value and gradient, which is the tuning's one large program. Every iterate
+stays feasible, so the reported optimum never violates a constraint; the start must be
+feasible (the paper's point is), and a start that is not is refused with the
+constraint, the plant and the margin named.
 
 The gradient is exact: forward mode through the fixed-step loop (every RODAS4 step's
 Jacobian differentiated too), all parameters' tangents in one pass, over the whole batch
@@ -33,7 +36,7 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Tube
-from .._tuning import Scenario, _members, idapbc_gains
+from .._tuning import Scenario, _members, backtracking_lbfgs, idapbc_gains
 from ..constants import BREAKDOWN_FIELD
 from ._plants import (
     BARRIER_WEIGHTS,
@@ -63,7 +66,7 @@ class TuningProblem(eqx.Module):
     noise: bool = eqx.field(static=True)
     statistic: str = eqx.field(static=True)
     seed: int = eqx.field(static=True)
-    rounding: bool = eqx.field(static=True, default=False)
+    rounding: jax.Array = eqx.field(default=False, converter=lambda r: jnp.asarray(r, bool))
 
     def terms(self, log_values):
         """Per plant: cost, soft peaks, true peaks, tripped, metrics."""
@@ -117,43 +120,6 @@ def _value_and_gradient(problem: TuningProblem, log_values, mu, scale):
 _value_and_grad_jit = eqx.filter_jit(_value_and_gradient)
 
 
-def _forward_mode_value(problem, mu, scale):
-    """$F_\\mu$ as a function optax can differentiate in reverse mode, whose reverse pass is
-    the forward-mode gradient computed with the value (few parameters, a long loop)."""
-
-    @jax.custom_vjp
-    def f(x):
-        return problem.barrier(x, mu, scale)[0]
-
-    def fwd(x):
-        v, g, _ = _value_and_gradient(problem, x, mu, scale)
-        return v, g
-
-    def bwd(g, ct):
-        return (ct * g,)
-
-    f.defvjp(fwd, bwd)
-    return f
-
-
-@eqx.filter_jit
-def _lbfgs_step(problem: TuningProblem, x, state, mu, scale, memory: int, linesearch_steps: int):
-    import optax
-
-    f = _forward_mode_value(problem, mu, scale)
-    opt = _optimizer(memory, linesearch_steps)
-    v, g = optax.value_and_grad_from_state(f)(x, state=state)
-    updates, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
-    return optax.apply_updates(x, updates), state, v, g
-
-
-def _optimizer(memory, linesearch_steps):
-    import optax
-
-    return optax.lbfgs(memory_size=memory,
-                       linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=linesearch_steps))
-
-
 @dataclasses.dataclass
 class DeployedTuning:
     """The result of `tune_deployable`.
@@ -163,8 +129,8 @@ class DeployedTuning:
     the smallest margin $1 - \\text{peak}/\\text{limit}$ over the plants on the loop as it
     runs (on the rig: with its sensors' rounding), all ≥ 0;
     `history`: per iteration the barrier weight, the statistic and the values;
-    `evaluations`: value-and-gradient passes of the batch; `compile_seconds`: the first
-    iteration's wall time, compilation included; `seconds`: the rest."""
+    `evaluations`: passes of the batch (the start's forward run, then value and gradient);
+    `compile_seconds`: the first value-and-gradient pass's wall time, compilation included; `seconds`: the rest."""
 
     values: dict
     statistic: float
@@ -235,9 +201,8 @@ def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol
     """Minimise the problem's cost statistic over its plants under its limits, from a
     feasible `start` (dict of the tuned parameters, all > 0; tuned in log space): the
     barrier method of the module docstring, at most `steps` L-BFGS iterations per barrier
-    weight, each weight's run stopped when $F_\\mu$ changes by less than `tol` relative."""
-    import optax
-
+    weight (each trial step halved at most `linesearch_steps` times), each weight's run
+    stopped when $F_\\mu$ changes by less than `tol` relative."""
     if set(start) != set(problem.names):
         raise ParameterError(f"start {sorted(start)} must give exactly the tuned parameters {list(problem.names)}")
     bad = {k: v for k, v in start.items() if not (np.isfinite(v) and v > 0)}
@@ -255,26 +220,25 @@ def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol
         return {k: float(np.exp(v)) for k, v in zip(problem.names, np.asarray(z))}
 
     for mu in BARRIER_WEIGHTS:
-        state = _optimizer(memory, linesearch_steps).init(x)
-        prev, x_ok = np.inf, x
-        for k in range(steps):
-            tc = time.perf_counter()
-            x_new, state_new, v, g = _lbfgs_step(problem, x, state, jnp.asarray(mu), jnp.asarray(scale), memory,
-                                                 linesearch_steps)
-            v = float(v)
-            if not history:
-                compile_s = time.perf_counter() - tc
-            if not np.isfinite(v):  # the line search left the feasible set: keep the last feasible point
-                x = x_ok
-                break
-            evals += 1 + int(optax.tree_utils.tree_get(state_new, "num_linesearch_steps"))
-            history.append({"barrier_weight": mu, "iteration": k, "objective": v, **values(x)})
+        mu_, scale_ = jnp.asarray(mu, jnp.float64), jnp.asarray(scale, jnp.float64)
+
+        def vg(z, mu_=mu_, scale_=scale_):
+            v, g, _ = _value_and_grad_jit(problem, z, mu_, scale_)
+            return v, g, None
+
+        def on_step(k, v, z, mu=mu):
+            history.append({"barrier_weight": mu, "iteration": k, "objective": v, **values(z)})
             if progress:
                 progress(f"barrier {mu:g}, L-BFGS step {k}: objective {v:.8g}, "
-                         + ", ".join(f"{n} {val:.4g}" for n, val in values(x).items()))
-            if not np.all(np.isfinite(np.asarray(x_new))) or abs(prev - v) < tol * abs(v):
-                break
-            x_ok, x, state, prev = x, x_new, state_new, v
+                         + ", ".join(f"{n} {val:.4g}" for n, val in values(z).items()))
+
+        tc = time.perf_counter()
+        at_x = vg(x)
+        if evals == 1:
+            compile_s = time.perf_counter() - tc
+        x, _, _, passes, _ = backtracking_lbfgs(vg, x, at_x, steps, memory=memory, halvings=linesearch_steps,
+                                                tol=0.0, rtol=tol, on_step=on_step)
+        evals += 1 + passes
     cost, soft, peak, tripped, _ = _terms_jit(problem, x)
     _infeasible(problem, values(x), np.asarray(cost), np.asarray(soft), np.asarray(tripped))
     # the rig rounds its sensors, which the tuning leaves out: an optimum on a limit may cross

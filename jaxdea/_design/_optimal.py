@@ -309,42 +309,25 @@ def _adam(z, at_z, d: _Design, steps: int, learning_rate: float, say):
 
 
 def _lbfgs(z, at_z, d: _Design, steps: int, say, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7):
-    """L-BFGS from `z` (`at_z`: its value, gradient and constraints' peaks; the two-loop
-    recursion on the last `memory` curvature pairs) with a
-    backtracking line search: the full step, halved until it stays in the feasible set
-    and meets the sufficient decrease. Every trial is one value-and-gradient pass, so the
-    gradient of the accepted point comes with it. Stops when the predicted decrease falls
-    below `tol`, when no halving is accepted, or after `steps` iterations. Returns the last
-    point, the same three there and the objective's history."""
-    from .._tuning import _descent_direction
+    """L-BFGS from `z` (`at_z`: its value, gradient and constraints' peaks) with a
+    backtracking line search, every trial one value-and-gradient pass
+    (`jaxdea._tuning.backtracking_lbfgs`). Returns the last point, the same three there and
+    the objective's history."""
+    from .._tuning import backtracking_lbfgs
 
-    value, g, peaks = at_z
-    value, g = float(value), np.asarray(g)
-    pairs: list = []
-    trace = [value]
-    for k in range(steps):
-        direction, slope, pairs = _descent_direction(g, pairs)
-        if -slope < tol:
-            break
-        t = 1.0
-        for _ in range(halvings):
-            z_new = z + t * jnp.asarray(direction)
-            v_new, g_new, (_, p_new) = _value_and_grad(z_new, d)
-            if np.isfinite(float(v_new)) and float(v_new) <= value + 1e-4 * t * slope:
-                break
-            t *= 0.5
-        else:
-            say(f"iteration {k + 1}: no step along the search direction lowers the objective")
-            break
-        g_new = np.asarray(g_new)
-        s, y = np.asarray(z_new - z), g_new - g
-        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):  # keep the curvature pair only if positive
-            pairs = (pairs + [(s, y)])[-memory:]
-        z, value, g, peaks = z_new, float(v_new), g_new, p_new
-        trace.append(value)
+    def vg(z):
+        v, g, (_, peaks) = _value_and_grad(z, d)
+        return v, g, peaks
+
+    def on_step(k, value, _z):
         if (k + 1) % 10 == 0:
             say(f"iteration {k + 1}/{steps}: objective {value:.4f}")
-    return z, (value, g, peaks), trace
+
+    z, at_z, trace, _, reason = backtracking_lbfgs(vg, z, at_z, steps, memory=memory, halvings=halvings, tol=tol,
+                                                   on_step=on_step)
+    if reason.startswith("iteration"):
+        say(reason)
+    return z, at_z, trace
 
 
 def _from_starts(z0, d: _Design, starts: int, steps: int, polish: int, learning_rate: float, seed: int,

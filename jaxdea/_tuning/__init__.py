@@ -41,4 +41,5 @@ from ._tune import _central_gradient as _central_gradient
 from ._tune import _descent_direction as _descent_direction
 from ._tune import _quasi_newton as _quasi_newton
 from ._tune import _timed as _timed
+from ._tune import backtracking_lbfgs as backtracking_lbfgs
 from ._tune import tune as tune

@@ -90,6 +90,60 @@ def _descent_direction(g, pairs):
     return d, float(g @ d), pairs
 
 
+def backtracking_lbfgs(vg, z, at_z, steps: int, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7,
+                       rtol: float = 0.0, on_step: Callable | None = None):
+    """L-BFGS from `z` on a host loop, every trial one pass of the compiled `vg`.
+
+    `vg(z)` returns the value, its gradient and anything else the caller keeps (`aux`);
+    `at_z` is that triple at `z`. Each iteration takes the two-loop direction on the last
+    `memory` curvature pairs and a backtracking line search: the full step, halved until
+    the value is finite (a barrier's +inf outside the feasible set refuses the step) and
+    meets the sufficient decrease. The accepted trial's gradient comes with its value, so
+    an iteration costs its trials and nothing more, and the caller compiles one program.
+
+    Stops when the predicted decrease −g·d falls below `tol`, when an accepted step lowers
+    the value by less than `rtol` of itself, when no halving is accepted, or after `steps`
+    iterations. `on_step(k, value, z)` is called after each accepted step.
+
+    **Returns:** the last point, the triple there, the value's history (the start's
+    first), the number of `vg` passes and why it stopped.
+    """
+    value, g, aux = at_z
+    value, g = float(value), np.asarray(g, np.float64)
+    pairs: list = []
+    trace, passes = [value], 0
+    reason = f"ran its {steps} iterations"
+    for k in range(steps):
+        direction, slope, pairs = _descent_direction(g, pairs)
+        if -slope < tol:
+            reason = f"the predicted decrease {-slope:.2g} fell below {tol:.2g}"
+            break
+        t = 1.0
+        for _ in range(halvings):
+            z_new = z + t * jnp.asarray(direction)
+            v_new, g_new, aux_new = vg(z_new)
+            passes += 1
+            if np.isfinite(float(v_new)) and float(v_new) <= value + 1e-4 * t * slope:
+                break
+            t *= 0.5
+        else:
+            reason = f"iteration {k + 1}: no step along the search direction lowers the objective"
+            break
+        g_new = np.asarray(g_new, np.float64)
+        s, y = np.asarray(z_new - z), g_new - g
+        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):  # keep the curvature pair only if positive
+            pairs = (pairs + [(s, y)])[-memory:]
+        drop = value - float(v_new)
+        z, value, g, aux = z_new, float(v_new), g_new, aux_new
+        trace.append(value)
+        if on_step:
+            on_step(k, value, z)
+        if drop < rtol * abs(value):
+            reason = f"an accepted step lowered the objective by {drop:.2g}, below {rtol:.2g} of itself"
+            break
+    return z, (value, g, aux), trace, passes, reason
+
+
 def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10, describe=str):
     """L-BFGS on a few parameters with a line search (the full step; doubled while the
     slope stays steep and the cost falls; backtracked on forward runs if it fails the
