@@ -248,6 +248,14 @@ class Luenberger(AbstractObserver):
                nonlinear_prediction: bool = False):
         """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
         (held by the static voltage) and build the observer."""
+        # one compiled program per tube structure and options (the operating point traced)
+        return _luenberger_design(tube, jnp.asarray(radius, jnp.float64), jnp.asarray(pressure, jnp.float64),
+                                  float(dt), bool(use_current), float(radius_noise), float(current_noise),
+                                  float(process_noise), bool(nonlinear_prediction))
+
+    @staticmethod
+    def _design(tube: Tube, radius, pressure, dt, use_current, radius_noise, current_noise, process_noise,
+                nonlinear_prediction):
         r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
         Qs = target_charge(tube, radius, pressure)
         x_op = tube.state(r, 0.0, None, Qs)
@@ -322,3 +330,6 @@ class Luenberger(AbstractObserver):
     def advance(self, z, u, pressure):
         """Predict (at the design pressure: the linearisation's operating point)."""
         return self.predict(z, u)
+
+
+_luenberger_design = eqx.filter_jit(Luenberger._design)

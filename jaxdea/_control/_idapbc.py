@@ -214,18 +214,26 @@ class IDAPBC(AbstractLaw):
         """Check $x^*$: $H_d(x^*) = 0$, $\\nabla H_d(x^*) = 0$ and the Hessian of $H_d$ at
         $x^*$ (autodiff); `strict_minimum` when all its eigenvalues are > 0."""
         t = jnp.asarray(0.0 if t is None else t, jnp.float64)
-        xs = self.target_state(t)
-        Hd = lambda x: self.closed_loop_hamiltonian(x, t)  # noqa: E731
-        hess = jax.hessian(Hd)(xs)
-        scale = self.tube.state_scale()
-        eig = np.linalg.eigvalsh(np.asarray(hess * scale[:, None] * scale[None, :]))  # scaled: comparable
+        R, xs, u, H, grad_norm, hess = (np.asarray(v) for v in _certificate_terms(self, t))
+        scale = np.asarray(self.tube.state_scale())
+        eig = np.linalg.eigvalsh(hess * scale[:, None] * scale[None, :])  # scaled: comparable
         return {
-            "target_radius_m": float(self.reference(t)),
+            "target_radius_m": float(R),
             "Q_star_C": float(xs[-1]),
-            "u_star_V": float(self.voltage(xs, t)),
-            "H_d_at_target_J": float(Hd(xs)),
-            "grad_H_d_norm": float(jnp.linalg.norm(jax.grad(Hd)(xs) * scale)),
+            "u_star_V": float(u),
+            "H_d_at_target_J": float(H),
+            "grad_H_d_norm": float(grad_norm),
             "d2H_d_dr2": float(hess[0, 0]),
             "hessian_eigenvalues_scaled": [float(v) for v in eig],
             "strict_minimum": bool(eig.min() > 0),
         }
+
+
+@eqx.filter_jit
+def _certificate_terms(law: IDAPBC, t):
+    """The certificate's numbers in one compiled program: the target radius, $x^*$, $u^*$,
+    $H_d(x^*)$, the scaled norm of $\\nabla H_d(x^*)$ and the Hessian of $H_d$ there."""
+    xs = law.target_state(t)
+    Hd = lambda x: law.closed_loop_hamiltonian(x, t)  # noqa: E731
+    grad_norm = jnp.linalg.norm(jax.grad(Hd)(xs) * law.tube.state_scale())
+    return law.reference(t), xs, law.voltage(xs, t), Hd(xs), grad_norm, jax.hessian(Hd)(xs)
