@@ -14,6 +14,15 @@ def is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
+def strong_types(tree):
+    """`tree` with every array's weak type made strong, its dtype kept. A compiled
+    program is keyed on its arguments' weak types too: a problem assembled from Python
+    scalars on one path and from arrays on another would otherwise compile twice."""
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, a.dtype) if isinstance(a, jax.Array) else a, tree)
+
+
 def check_overwrite(path: str, overwrite: bool) -> None:
     """Refuse to replace an existing file unless `overwrite`."""
     if not overwrite and os.path.exists(path):

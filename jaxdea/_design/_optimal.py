@@ -31,6 +31,7 @@ import optax
 
 from .._errors import ParameterError
 from .._identify import STAGE_PARAMS
+from .._misc import strong_types
 from .._model import Tube
 from .._rig import VirtualRig
 from .._statics import _first_root, pull_in
@@ -103,7 +104,14 @@ def limit_point(tube: Tube):
 
 def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
     P = jnp.linspace(0.0, P_max, n)
-    return P, jax.jit(jax.vmap(lambda p: pull_in(tube, p).voltage))(P)
+    return P, _pull_in_voltages(tube, P)
+
+
+@eqx.filter_jit
+def _pull_in_voltages(tube: Tube, P):
+    """The pull-in voltage at each pressure of `P`: one compiled program for every tube of
+    the same structure (the tube an argument, not a constant of the program)."""
+    return jax.vmap(lambda p: pull_in(tube, p).voltage)(P)
 
 
 class _Design(eqx.Module):
@@ -401,7 +409,9 @@ def _design_problem(tube: Tube, campaign: tuple, targets: Sequence[str], *, crit
                 jnp.asarray([phys.index(t) for t in targets]), coarse, tuple(free_idx), widths, criterion,
                 jnp.asarray(P_max), jnp.asarray(limits.max_voltage),
                 jnp.stack([P for P, _ in pull]), jnp.stack([u for _, u in pull]), limits)
-    return d, free_idx
+    # the CLI's and the library's paths give the same program (the objective is the
+    # largest compilation of a design)
+    return strong_types(d), free_idx
 
 
 def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets: Sequence[str], *,
@@ -432,7 +442,7 @@ def design_campaign(tube: Tube, campaign: Sequence[DesignedExperiment], targets:
     prob = _problem(tube, params, sensors, rig, substeps)
     d, free_idx = _design_problem(tube, campaign, targets, criterion=criterion, params=params, limits=limits,
                                   prob=prob, design_grid=design_grid, prior=prior, say=say)
-    z0 = _unconstrained(d.free, float(d.P_max), limits.max_voltage)
+    z0 = strong_types(_unconstrained(d.free, float(d.P_max), limits.max_voltage))
     best, best_peaks, history = _from_starts(z0, d, starts, steps, polish, learning_rate, seed, progress)
     out = list(campaign)
     for i, (P, u) in zip(free_idx, _knots(best, d)):
