@@ -9,9 +9,10 @@ $$F_\\mu(\\theta) = \\frac{S(\\{f_i(\\theta)\\})}{S_0} - \\mu \\frac{1}{n}\\sum_
 
 with $S$ the statistic of the batch's costs (mean, a quantile or CVaR), $S_0$ its value at
 the start and $m_{ic} = 1 - \\text{softmax}_{ic}$ the margins; outside the feasible set,
-or where a loop blew up or the rig's guard tripped, $F_\\mu = +\\infty$. L-BFGS with a
-backtracking line search (`jaxdea._tuning.backtracking_lbfgs`: the full step, halved
-until $F_\\mu$ is finite and falls enough) minimises $F_\\mu$ for $\\mu$ =
+or where a loop blew up or the rig's guard tripped, $F_\\mu = +\\infty$. optax's L-BFGS
+directions (`optax.scale_by_lbfgs`) with a backtracking line search on the host
+(`jaxdea._tuning.backtracking_lbfgs`: the full step, halved until $F_\\mu$ is finite and
+falls enough) minimises $F_\\mu$ for $\\mu$ =
 `BARRIER_WEIGHTS` in turn, each warm-started from the last; every trial is one pass of
 the compiled value and gradient, which is the tuning's one large program. Every iterate
 stays feasible, so the reported optimum never violates a constraint; the start must be
@@ -36,7 +37,7 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Tube
-from .._tuning import Scenario, _members, backtracking_lbfgs, idapbc_gains
+from .._tuning import OptaxDirections, Scenario, _members, backtracking_lbfgs, idapbc_gains
 from ..constants import BREAKDOWN_FIELD
 from ._plants import (
     BARRIER_WEIGHTS,
@@ -236,8 +237,8 @@ def tune_deployable(problem: TuningProblem, start: dict, *, steps: int = 30, tol
         at_x = vg(x)
         if evals == 1:
             compile_s = time.perf_counter() - tc
-        x, _, _, passes, _ = backtracking_lbfgs(vg, x, at_x, steps, memory=memory, halvings=linesearch_steps,
-                                                tol=0.0, rtol=tol, on_step=on_step)
+        x, _, _, passes, _ = backtracking_lbfgs(vg, x, at_x, steps, halvings=linesearch_steps, tol=0.0, rtol=tol,
+                                                on_step=on_step, directions=OptaxDirections(memory))
         evals += 1 + passes
     cost, soft, peak, tripped, _ = _terms_jit(problem, x)
     _infeasible(problem, values(x), np.asarray(cost), np.asarray(soft), np.asarray(tripped))

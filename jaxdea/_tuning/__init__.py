@@ -36,6 +36,7 @@ from ._sweeps import loop_metrics as loop_metrics
 from ._sweeps import monte_carlo as monte_carlo
 from ._sweeps import one_at_a_time_sweep as one_at_a_time_sweep
 from ._sweeps import sensitivities as sensitivities
+from ._tune import OptaxDirections as OptaxDirections
 from ._tune import TuneResult as TuneResult
 from ._tune import _central_gradient as _central_gradient
 from ._tune import _descent_direction as _descent_direction

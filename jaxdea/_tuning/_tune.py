@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 
@@ -90,8 +91,63 @@ def _descent_direction(g, pairs):
     return d, float(g @ d), pairs
 
 
+class _TwoLoop:
+    """jaxdea's L-BFGS directions: the two-loop recursion on the last `memory` curvature
+    pairs, a pair kept only where its curvature is positive."""
+
+    def __init__(self, memory: int):
+        self.memory, self.pairs = memory, []
+
+    def direction(self, g, z):
+        d, slope, self.pairs = _descent_direction(g, self.pairs)
+        return d, slope
+
+    def accepted(self, s, y):
+        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
+            self.pairs = (self.pairs + [(s, y)])[-self.memory:]
+
+
+@functools.cache
+def _optax_lbfgs(memory: int):
+    import optax
+
+    opt = optax.scale_by_lbfgs(memory_size=memory)
+    return opt, jax.jit(opt.update)
+
+
+class OptaxDirections:
+    """optax's L-BFGS directions (`optax.scale_by_lbfgs`: the two-loop recursion, the
+    first step within a unit ball) for `backtracking_lbfgs`, its update compiled once; a
+    direction that is not one of descent drops the memory."""
+
+    def __init__(self, memory: int = 10):
+        self._opt, self._update = _optax_lbfgs(memory)
+        self.state = None
+
+    def _fresh(self, z):
+        from .._misc import strong_types
+
+        return strong_types(self._opt.init(jnp.asarray(z)))  # the update's types: compiled once
+
+    def direction(self, g, z):
+        if self.state is None:
+            self.state = self._fresh(z)
+        for _ in range(2):
+            h, state = self._update(jnp.asarray(g), self.state, jnp.asarray(z))
+            d = -np.asarray(h, np.float64)
+            slope = float(np.asarray(g) @ d)
+            if slope < 0:
+                break
+            self.state = self._fresh(z)
+        self.state = state
+        return d, slope
+
+    def accepted(self, s, y):
+        pass  # the next update reads the pair from the points and gradients it is given
+
+
 def backtracking_lbfgs(vg, z, at_z, steps: int, *, memory: int = 10, halvings: int = 20, tol: float = 1e-7,
-                       rtol: float = 0.0, on_step: Callable | None = None):
+                       rtol: float = 0.0, on_step: Callable | None = None, directions=None):
     """L-BFGS from `z` on a host loop, every trial one pass of the compiled `vg`.
 
     `vg(z)` returns the value, its gradient and anything else the caller keeps (`aux`);
@@ -103,18 +159,20 @@ def backtracking_lbfgs(vg, z, at_z, steps: int, *, memory: int = 10, halvings: i
 
     Stops when the predicted decrease −g·d falls below `tol`, when an accepted step lowers
     the value by less than `rtol` of itself, when no halving is accepted, or after `steps`
-    iterations. `on_step(k, value, z)` is called after each accepted step.
+    iterations. `on_step(k, value, z)` is called after each accepted step. `directions`:
+    where the search directions come from (`OptaxDirections`, or by default jaxdea's own
+    two-loop recursion on `memory` pairs).
 
     **Returns:** the last point, the triple there, the value's history (the start's
     first), the number of `vg` passes and why it stopped.
     """
     value, g, aux = at_z
     value, g = float(value), np.asarray(g, np.float64)
-    pairs: list = []
+    directions = _TwoLoop(memory) if directions is None else directions
     trace, passes = [value], 0
     reason = f"ran its {steps} iterations"
     for k in range(steps):
-        direction, slope, pairs = _descent_direction(g, pairs)
+        direction, slope = directions.direction(g, np.asarray(z))
         if -slope < tol:
             reason = f"the predicted decrease {-slope:.2g} fell below {tol:.2g}"
             break
@@ -130,9 +188,7 @@ def backtracking_lbfgs(vg, z, at_z, steps: int, *, memory: int = 10, halvings: i
             reason = f"iteration {k + 1}: no step along the search direction lowers the objective"
             break
         g_new = np.asarray(g_new, np.float64)
-        s, y = np.asarray(z_new - z), g_new - g
-        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):  # keep the curvature pair only if positive
-            pairs = (pairs + [(s, y)])[-memory:]
+        directions.accepted(np.asarray(z_new - z), g_new - g)
         drop = value - float(v_new)
         z, value, g, aux = z_new, float(v_new), g_new, aux_new
         trace.append(value)
