@@ -5,9 +5,15 @@ factorisation per step. `jax.scipy.linalg.lu_factor`/`lu_solve` lower to LAPACK
 custom calls on the CPU, and a loop that contains a custom call is never compiled by
 XLA:CPU into a single kernel: every operation of the loop body is then dispatched on
 its own, which costs more than the arithmetic. Here the factorisation is unrolled at
-trace time over the matrix entries (Doolittle, partial pivoting by selects rather than
-gathers), so a time loop built on it stays one kernel; under `vmap` every entry becomes
-a vector over the batch.
+trace time, so a time loop built on it stays one kernel; under `vmap` every entry
+becomes a vector over the batch.
+
+Without row exchanges (the Rosenbrock steps' fast path) the elimination is written out
+over the matrix entries (Doolittle). With partial pivoting it works on whole rows: per
+column an `argmax`, a row exchange by masks and a rank-one update, a few array
+operations instead of the cubic number of scalar selects that exchanging entries one by
+one would take, so the pivoted fallback adds little to a program's size and compile time.
+The solves apply the row exchanges as one gather by the permutation.
 
 `lu_factor` and `lu_solve` follow the meaning of their `jax.scipy.linalg` namesakes:
 `lu_solve(lu_factor(A), b)` solves $A x = b$.
@@ -25,13 +31,15 @@ class LU(NamedTuple):
     """The factors of a row-permuted matrix $P A = L U$, held entry by entry.
 
     `a[i][j]` holds $L_{ij}$ below the diagonal (unit diagonal implied) and $U_{ij}$
-    on and above it; `inv_diag[k]` is $1/U_{kk}$; `swaps` lists the conditional row
-    swaps `(k, i, take)` in the order they were made, replayed on a right-hand side.
+    on and above it; `inv_diag[k]` is $1/U_{kk}$; `order` is $P$ as indices (row `i`
+    of $P A$ is row `order[i]` of $A$) and `inverse` its inverse permutation, both
+    `None` where no rows were exchanged.
     """
 
     a: list
     inv_diag: list
-    swaps: list
+    order: jax.Array | None
+    inverse: jax.Array | None
 
 
 def lu_factor(A, pivot: bool = True) -> LU:
@@ -40,55 +48,65 @@ def lu_factor(A, pivot: bool = True) -> LU:
     n = A.shape[0]
     if A.shape != (n, n):
         raise ValueError(f"lu_factor needs a square matrix, got shape {A.shape}")
+    if pivot:
+        return _pivoted_factors(A)
     a = [[A[i, j] for j in range(n)] for i in range(n)]
     inv_diag = [None] * n
-    swaps = []
     for k in range(n):
-        if pivot:
-            best = jnp.abs(a[k][k])
-            for i in range(k + 1, n):
-                cand = jnp.abs(a[i][k])
-                take = cand > best
-                best = jnp.where(take, cand, best)
-                for j in range(n):
-                    a[k][j], a[i][j] = jnp.where(take, a[i][j], a[k][j]), jnp.where(take, a[k][j], a[i][j])
-                swaps.append((k, i, take))
         inv_diag[k] = 1.0 / a[k][k]
         for i in range(k + 1, n):
             factor = a[i][k] * inv_diag[k]
             a[i][k] = factor
             for j in range(k + 1, n):
                 a[i][j] = a[i][j] - factor * a[k][j]
-    return LU(a, inv_diag, swaps)
+    return LU(a, inv_diag, None, None)
+
+
+def _pivoted_factors(A) -> LU:
+    """Partial pivoting on whole rows: column `k`'s pivot row `p` (the first largest
+    |a_ik| for i >= k) is exchanged with row `k` by masks, then the rows below are
+    eliminated by one rank-one update."""
+    n = A.shape[0]
+    rows = jnp.arange(n)
+    order = rows  # row i of the permuted matrix is row order[i] of A
+    for k in range(n):
+        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(A[:, k]), -1.0))
+        at_k, at_p = rows == k, rows == p
+        row_p = jnp.sum(jnp.where(at_p[:, None], A, 0.0), axis=0)
+        A = jnp.where(at_k[:, None], row_p, jnp.where(at_p[:, None], A[k], A))
+        order = jnp.where(at_k, jnp.sum(jnp.where(at_p, order, 0)), jnp.where(at_p, order[k], order))
+        after = rows > k  # the rows below the pivot, and the columns right of it
+        factors = jnp.where(after, A[:, k] / A[k, k], 0.0)
+        A = A - factors[:, None] * jnp.where(after, A[k], 0.0)[None, :]
+        A = jnp.where(at_k[None, :] & after[:, None], factors[:, None], A)
+    a = [[A[i, j] for j in range(n)] for i in range(n)]
+    inverse = jnp.sum(jnp.where(order[None, :] == rows[:, None], rows[None, :], 0), axis=1)
+    return LU(a, [1.0 / a[k][k] for k in range(n)], order, inverse)
 
 
 def with_no_swaps(lu: LU) -> LU:
-    """An unpivoted factorisation in the layout of a pivoted one (every swap not taken),
-    so that the two can be the branches of one `lax.cond`."""
-    n = len(lu.inv_diag)
-    no = jnp.zeros((), bool)
-    return LU(lu.a, lu.inv_diag, [(k, i, no) for k in range(n) for i in range(k + 1, n)])
+    """An unpivoted factorisation in the layout of a pivoted one (the identity
+    permutation), so that the two can be the branches of one `lax.cond`."""
+    rows = jnp.arange(len(lu.inv_diag))
+    return LU(lu.a, lu.inv_diag, rows, rows)
 
 
 def select_factors(use_first, first: LU, second) -> LU:
     """`first` where `use_first`, else the factors `second()` computes: a `lax.cond`, so
     that `second` runs only when needed. Both have the layout of a pivoted factorisation
-    (the same swaps, taken or not)."""
-    swaps = [(k, i) for k, i, _ in first.swaps]
+    (a permutation)."""
+    return LU(*jax.lax.cond(use_first, lambda: tuple(first), lambda: tuple(second())))
 
-    def leaves(lu):
-        return lu.a, lu.inv_diag, [take for _, _, take in lu.swaps]
 
-    a, inv_diag, takes = jax.lax.cond(use_first, lambda: leaves(first), lambda: leaves(second()))
-    return LU(a, inv_diag, [(k, i, take) for (k, i), take in zip(swaps, takes)])
+def _permuted(order, b):
+    return b if order is None else b[order]
 
 
 def lu_solve(lu: LU, b):
     """Solve $A x = b$ for a vector `b` of shape `(n,)` with the factors of `lu_factor`."""
     n = len(lu.inv_diag)
+    b = _permuted(lu.order, b)
     y = [b[i] for i in range(n)]
-    for k, i, take in lu.swaps:
-        y[k], y[i] = jnp.where(take, y[i], y[k]), jnp.where(take, y[k], y[i])
     for i in range(n):
         for j in range(i):
             y[i] = y[i] - lu.a[i][j] * y[j]
@@ -117,9 +135,7 @@ def lu_solve_transpose(lu: LU, b):
         for j in range(i + 1, n):
             s = s - lu.a[j][i] * v[j]
         v[i] = s
-    for k, i, take in reversed(lu.swaps):
-        v[k], v[i] = jnp.where(take, v[i], v[k]), jnp.where(take, v[k], v[i])
-    return jnp.stack(v)
+    return _permuted(lu.inverse, jnp.stack(v))
 
 
 def _matvec(A, x):

@@ -39,6 +39,25 @@ def test_lu_solves_like_lapack(A):
     np.testing.assert_allclose(xt, np.linalg.solve(A.T, b), rtol=1e-9, atol=0)
 
 
+def test_pivoted_factors_under_vmap():
+    """A batch of matrices, each with its own row exchanges (the permutation is a batched
+    gather), solved as LAPACK solves each one."""
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((5, 6, 6))
+    A[1, 0, 0] = 0.0
+    A[2, :3, :3] *= 1e-9
+    b = rng.standard_normal((5, 6))
+
+    def both(A, b):
+        lu = lu_factor(A)
+        return lu_solve(lu, b), lu_solve_transpose(lu, b)
+
+    x, xt = jax.jit(jax.vmap(both))(jnp.asarray(A), jnp.asarray(b))
+    np.testing.assert_allclose(x, np.linalg.solve(A, b[..., None])[..., 0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(xt, np.linalg.solve(np.swapaxes(A, 1, 2), b[..., None])[..., 0], rtol=1e-9,
+                               atol=1e-12)
+
+
 @pytest.mark.parametrize("A", list(_matrices()))
 def test_default_solver_falls_back_to_pivoting_where_needed(A):
     """`"unrolled"` (the fixed steps' default) factorises without row exchanges and
