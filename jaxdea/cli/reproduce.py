@@ -20,8 +20,8 @@ def register(sub) -> None:
         "Writes DIR/report.md, DIR/report.html (figures inline), DIR/results.json, one PNG per paper figure, "
         "DIR/identified.json and DIR/records/. Refuses to overwrite an earlier run unless --force; other files "
         "in DIR are left alone.",
-        epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (~15 min on 2 cores)\n"
-        "  jaxdea reproduce --quick --out first-look   # short horizons (~4 min)",
+        epilog="examples:\n  jaxdea reproduce --out paper-run            # the full study (the README gives its time)\n"
+        "  jaxdea reproduce --quick --out first-look   # short horizons, a first look",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_output(p, "DIR", "output folder (default jaxdea-reproduce)", default="jaxdea-reproduce")
