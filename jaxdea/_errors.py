@@ -31,7 +31,8 @@ class OutputError(JaxdeaError, OSError):
 
 
 class FitError(JaxdeaError, RuntimeError):
-    """A fit that cannot start: its start's residuals are not finite on some record."""
+    """A fit that cannot start (its start's residuals are not finite on some record) or
+    that ends where a parameter the records leave unbounded is no longer a finite number."""
 
 
 class ControlError(ParameterError):

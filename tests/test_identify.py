@@ -150,6 +150,24 @@ def test_a_new_optimiser_is_one_module(records):
     assert float(fit.params.C1 / TRUE.params.C1) == pytest.approx(1.0, abs=0.02)
 
 
+class Runaway(jaxdea.AbstractOptimiser):
+    """An optimiser that diverges: it doubles a step along the least determined direction
+    (the Jacobian's smallest singular vector) without looking at the loss."""
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=1e-2, history=None, progress=None, label="fit"):
+        direction = np.linalg.svd(np.asarray(jac(theta0)))[2][-1]
+        direction = direction * np.sign(direction[np.argmax(np.abs(direction))])
+        return jaxdea.Minimum(jax.numpy.asarray(theta0) + 2.0**max_steps * direction, max_steps, "ran out of steps")
+
+
+def test_a_fit_that_ends_past_a_finite_parameter_names_it(records):
+    # ρ_p, the leakage the step leaves no trace of, runs off until exp(log ρ_p) overflows
+    message = r"stage rho: the fit ended \(ran out of steps\) where rho_p \(log value .*\) is not a finite number"
+    with pytest.raises(jaxdea.FitError, match=message):
+        fit_stage("rho", [records["theta2"]], with_params(rho_s=1.2, rho_p=0.8), jacobian="frozen",
+                  optimizer=Runaway(), max_steps=11)
+
+
 def test_the_replay_options_are_one_object_or_keywords_not_both(records):
     with pytest.raises(jaxdea.JaxdeaError, match="unknown jacobian 'adjoint'"):
         jaxdea.ReplayOptions(jacobian="adjoint")

@@ -160,6 +160,9 @@ def fit_stage(stage: str, records: Sequence[Record], start: Tube, *, optimizer: 
 
     **Returns:** a `FitResult`: the fitted tube, the loss and its history, the standard
     errors, correlations and singular values, and the parameters not determined.
+
+    **Raises:** `FitError` where the start's loss is not finite, or where the fit ends with
+    a parameter the records leave unbounded grown past a finite number.
     """
     opt = optimiser_from_name(optimizer, rtol=rtol, learning_rate=learning_rate)
     replay = _replay_options(replay, sigma_radius=sigma_radius, sigma_current=sigma_current, max_step=max_step,
@@ -377,11 +380,28 @@ def _static_or_start(prob: _StageProblem, guess, creep_scale, theta0, history, p
     return (theta_s, [loss_s]) if loss_s < history[0] else (theta0, history)
 
 
+def _check_bounded(layout, theta, stage, reason):
+    """A `FitError` naming the parameters whose value at θ is not finite: the fit ran
+    along a direction the records (or its budget of steps) did not bound until exp(θ)
+    overflowed."""
+    values = np.concatenate([np.atleast_1d(np.asarray(v, float)) for v in layout._values(theta).values()])
+    bad = [(lab, t) for lab, v, t in zip(layout.labels, values, theta) if not np.isfinite(v)]
+    if bad:
+        names = ", ".join(f"{lab} (log value {t:.4g})" for lab, t in bad)
+        creep = any(lab.rstrip("0123456789") in ("k", "eta") for lab, _ in bad)
+        raise FitError(f"stage {stage}: the fit ended ({reason}) where {names} is not a finite number: the records, "
+                       "or the steps it was given, do not bound it. Raise max_steps if it ran out of them; "
+                       + ("fit fewer creep branches, or hold " if creep else "hold ")
+                       + "it at its start (fixed=, the command line's --fix), tighten the prior (prior_sigma), "
+                       "or give records that excite it")
+
+
 def _result(prob: _StageProblem, theta, iters, reason, history, seconds, tol, staged, progress, bootstrap, seed,
             optimizer, max_steps) -> FitResult:
     """The fit's result at θ: the parameters, their Gauss–Newton uncertainty (and bootstrap),
     the nuisances' values, and a word where the fit stopped short of its optimum."""
     layout, stage, n_p = prob.layout, prob.stage, prob.layout.size()
+    _check_bounded(layout, np.asarray(theta[:n_p]), stage, reason)
     r_opt, J_opt = np.asarray(prob.res(theta)), np.asarray(prob.jac(theta))
     loss = float(r_opt @ r_opt)
     decrement = gauss_newton_decrement(J_opt, r_opt)
