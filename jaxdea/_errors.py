@@ -32,7 +32,7 @@ class OutputError(JaxdeaError, OSError):
 
 class FitError(JaxdeaError, RuntimeError):
     """A fit that cannot start (its start's residuals are not finite on some record) or
-    that ends where a parameter the records leave unbounded is no longer a finite number."""
+    that ends where a parameter the records leave unbounded has overflowed to infinity."""
 
 
 class ControlError(ParameterError):
