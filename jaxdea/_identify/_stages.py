@@ -16,7 +16,7 @@ from .._params import yeoh_to_abc
 from .._records import Record
 from ._branches import _with_branches
 from ._campaign import _records_for_stage
-from ._coordinates import Layout, _via_log_coordinates
+from ._coordinates import Layout, _via_log_coordinates, fit_values
 from ._experiment import _truncate, experiment_from_record
 from ._optimise import STOP_DECREMENT, AbstractOptimiser, optimiser_from_name
 from ._residuals import _Objective, _SharedEvaluation, make_residuals
@@ -384,11 +384,13 @@ def _check_bounded(layout, theta, stage, reason):
     """A `FitError` naming the parameters whose value at θ is not finite: the fit ran
     along a direction the records (or its budget of steps) did not bound until exp(θ)
     overflowed."""
-    values = np.concatenate([np.atleast_1d(np.asarray(v, float)) for v in layout._values(theta).values()])
-    bad = [(lab, t) for lab, v, t in zip(layout.labels, values, theta) if not np.isfinite(v)]
+    with np.errstate(over="ignore"):
+        values = fit_values(theta, layout.scales())
+    bad = [(nm, lab, t) for nm, lab, v, t in zip(layout._names_per_label(), layout.labels, values, theta)
+           if not np.isfinite(v)]
     if bad:
-        names = ", ".join(f"{lab} (log value {t:.4g})" for lab, t in bad)
-        creep = any(lab.rstrip("0123456789") in ("k", "eta") for lab, _ in bad)
+        names = ", ".join(f"{lab} (log value {t:.4g})" for _, lab, t in bad)
+        creep = any(nm in ("k", "eta") for nm, _, _ in bad)
         raise FitError(f"stage {stage}: the fit ended ({reason}) where {names} is not a finite number: the records, "
                        "or the steps it was given, do not bound it. Raise max_steps if it ran out of them; "
                        + ("fit fewer creep branches, or hold " if creep else "hold ")
