@@ -240,3 +240,23 @@ def test_report_html_renders_in_chromium_with_every_figure(run, tmp_path):
     assert pixels.shape[:2] == (2000, 1280)
     # a page with text, tables and figures, not a blank or single-colour one
     assert pixels.std() > 0.05 and (pixels.mean(axis=-1) < 0.5).mean() > 0.005
+
+
+def test_steps_beside_the_run_keep_their_numbers_and_hand_back_values_and_errors():
+    """`_Steps.background`: steps on a second thread print their own numbers, report
+    their times in the steps' order, return their values in turn, and hand a failure
+    to the thread that waits for them."""
+    from jaxdea._reproduce._settings import _Steps
+
+    lines = []
+    run = _Steps(lines.append, ("first", "second", "third"))
+    beside = run.background(("third", lambda: 3), ("second", lambda: 2))
+    run.step("first")
+    run.finish()
+    assert beside.result() == [3, 2]
+    assert list(run.timing) == ["first", "second", "third"] and all(v >= 0 for v in run.timing.values())
+    assert sum("step 3/3: third" in line for line in lines) == 1
+    with pytest.raises(ZeroDivisionError):
+        run.background(("first", lambda: 1 / 0)).result()
+    with pytest.raises(ValueError, match="'fourth' is not one of the run's steps"):
+        run.step("fourth")

@@ -1,4 +1,7 @@
-"""`reproduce`: the steps in order, then the report and `results.json`.
+"""`reproduce`: the steps, then the report and `results.json`. The steps that need no
+result of the ones they run beside go on a second thread, so that the machine's second
+core compiles and runs them meanwhile: the heartbeat beside the campaigns and the fits,
+and four of the control studies beside the other three.
 """
 
 from __future__ import annotations
@@ -32,7 +35,14 @@ from ._settings import (
     _Steps,
     check_outputs,
 )
-from ._studies import _control_studies
+from ._studies import DEPLOYABLE, OBSERVER, PRESSURE_STEP, SWEEP, _control_studies, _studies_beside
+
+HEARTBEAT = "heartbeat: the tube in a Windkessel circulation"
+# the steps, numbered in this order; those beside the others (`_Steps.background`) print
+# their number when they start
+STEPS = ("campaigns", "identification", "validation (Table 2)", "IDA-PBC design and certificates", "tuning C_Q, δ",
+         DEPLOYABLE, "PID vs IDA-PBC on the rig", SWEEP, OBSERVER, PRESSURE_STEP,
+         HEARTBEAT, "report")
 
 
 def _write_report(out_dir: str, res: dict, run: _Steps, overwrite: bool) -> dict:
@@ -62,7 +72,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     # the outputs of an unfinished run are replaced by the next one
     overwrite = overwrite or is_incomplete(out_dir)
     mark_incomplete(out_dir, "jaxdea reproduce")
-    run = _Steps(progress, 12)
+    run = _Steps(progress, STEPS)
     say = run.say
 
     def figure(name):
@@ -71,19 +81,22 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     rig = VirtualRig()  # Table 1 tube, default sensors
     truth = rig.tube
     key = jax.random.key(seed)
+    # the heartbeat needs nothing the run finds: it runs beside the campaigns and the fits
+    heartbeat = run.background((HEARTBEAT, lambda: heartbeat_study(rig, beats=s.heart_beats,
+                                                                   optimise_steps=s.heart_steps, progress=say)))
     run.step("campaigns")
     recs = _campaigns(rig, seed, s, out_dir, overwrite, say)
     run.step("identification")
     model, idn = _identification(recs, truth.params, s, say)
     save_params(os.path.join(out_dir, "identified.json"), model.params,
                 {"identification": {k: idn[k] for k in ("parameters", "undetermined", "creep")}}, overwrite=overwrite)
+    beside = _studies_beside(run, model, rig, s, seed, key)
     _identification_figures(figure, model, recs)
     run.step("validation (Table 2)")
     table2 = _table2(model, truth, recs, rig)
     _fit_figure(figure("fig09"), model, _of(recs, "validation"), "validation records (cf. Fig. 9)")
-    studies = _control_studies(run, figure, model, rig, s, seed, key)
-    run.step("heartbeat: the tube in a Windkessel circulation")
-    heart = heartbeat_study(rig, beats=s.heart_beats, optimise_steps=s.heart_steps, progress=say)
+    studies = _control_studies(run, figure, model, rig, s, seed, key, beside)
+    heart = heartbeat.result()[0]
     plot_heartbeat(figure("heartbeat"), heart, overwrite=overwrite)
     run.step("report")
     res = {

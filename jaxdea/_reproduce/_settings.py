@@ -6,8 +6,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import numpy as np
@@ -128,25 +129,83 @@ def _json_ready(x):
 
 
 class _Steps:
-    """The run's progress lines, each with the time since the start, and each step's time."""
+    """The run's progress lines, each with the time since the start, and each step's time.
 
-    def __init__(self, progress: Callable[[str], None] | None, total: int):
-        self.progress, self.total = progress, total
+    The steps are numbered in the order of `names`. `step` starts the next step on the
+    calling thread (and ends the one before); `background` runs steps in turn on a
+    second thread, beside them: a step there needs no result of the steps it runs beside,
+    and draws no figure (matplotlib is not thread-safe; its caller draws them). The two
+    threads share the machine's cores, so overlapping steps' times overlap too; on a
+    machine of one core they only interleave."""
+
+    def __init__(self, progress: Callable[[str], None] | None, names: Sequence[str]):
+        self.progress, self.names = progress, tuple(names)
         self.start = self.t = time.perf_counter()
-        self.timing, self.i, self.name = {}, 0, None
+        self.name = None
+        self._seconds: dict = {}
+        self._lock = threading.Lock()
+
+    @property
+    def total(self) -> int:
+        return len(self.names)
+
+    @property
+    def timing(self) -> dict:
+        """Each finished step's seconds, in the steps' order."""
+        return {n: self._seconds[n] for n in self.names if n in self._seconds}
 
     def say(self, msg: str):
         if self.progress:
-            self.progress(f"[{time.perf_counter() - self.start:6.1f} s] {msg}")
+            with self._lock:  # whole lines from either thread
+                self.progress(f"[{time.perf_counter() - self.start:6.1f} s] {msg}")
+
+    def _begin(self, name: str) -> float:
+        if name not in self.names:
+            raise ValueError(f"step {name!r} is not one of the run's steps {list(self.names)}")
+        self.say(f"step {self.names.index(name) + 1}/{self.total}: {name}")
+        return time.perf_counter()
 
     def step(self, name: str):
         self.finish()
-        self.i, self.t, self.name = self.i + 1, time.perf_counter(), name
-        self.say(f"step {self.i}/{self.total}: {name}")
+        self.t, self.name = self._begin(name), name
 
     def finish(self):
+        """End the calling thread's step."""
         if self.name is not None:
-            self.timing[self.name] = time.perf_counter() - self.t
+            self._seconds[self.name] = time.perf_counter() - self.t
+            self.name = None
+
+    def background(self, *steps: tuple[str, Callable]) -> _Background:
+        """Run `steps` ((name, function) pairs) in turn on a second thread."""
+        return _Background(self, steps)
 
     def seconds(self) -> float:
         return time.perf_counter() - self.start
+
+
+class _Background:
+    """Steps on a second thread (`_Steps.background`). `result()` waits for them and
+    returns their values in order, or raises the first step's error. The thread is a
+    daemon: a run interrupted on the main thread (Ctrl-C) does not wait for it."""
+
+    def __init__(self, run: _Steps, steps):
+        self._values: list = []
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, args=(run, steps), daemon=True,
+                                        name="jaxdea-reproduce-" + "+".join(n for n, _ in steps))
+        self._thread.start()
+
+    def _work(self, run: _Steps, steps):
+        try:
+            for name, fn in steps:
+                t = run._begin(name)
+                self._values.append(fn())
+                run._seconds[name] = time.perf_counter() - t
+        except BaseException as e:  # handed to the main thread by result()
+            self._error = e
+
+    def result(self) -> list:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._values

@@ -1,7 +1,9 @@
 """The control studies on the identified model.
 
 The IDA-PBC certificates, C_Q and δ, the tuning, the PID on the rig, the sweep, the
-observer loops and the pressure step.
+observer loops and the pressure step: the tuning and the PID, which is checked with the
+tuned gains, on the run's thread, the others beside them on a second one
+(`_Steps.background`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from .._rig import VirtualRig
 from .._statics import prestretch_pressure
 from .._tuning import Scenario, one_at_a_time_sweep, tune
 from ..constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
-from ._settings import PRESTRETCH, SECOND_TUBE_RADIUS, TARGETS, _Steps
+from ._settings import PRESTRETCH, SECOND_TUBE_RADIUS, TARGETS, _Background, _Steps
 
 
 def _itae(run) -> float:
@@ -279,12 +281,31 @@ def _pressure_step(model, rig, C_Q, delta, s, key):
             "peak_ratio": a["peak_move_m"] / max(b["peak_move_m"], 1e-12)}, curves
 
 
-def _control_studies(run: _Steps, figure, model, rig, s, seed, key) -> dict:
-    """The control steps on the identified model, each with its figures: the IDA-PBC
-    certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12), the tuning within the
-    rig's limits, the PID on the rig (Fig. 13), the sweep (Fig. 14), the observer loops
-    (Fig. 17) and the pressure step. Returns their results under the report's keys."""
+DEPLOYABLE = "tuning within the rig's limits"
+SWEEP = "robustness sweep (Fig. 14)"
+OBSERVER = "observer loop on a second tube (Fig. 17), linear and nonlinear"
+PRESSURE_STEP = "pressure step, with and without feed-forward"
+
+
+def _studies_beside(run: _Steps, model, rig, s, seed, key) -> _Background:
+    """The studies that need only the identified model and the rig, started on a second
+    thread: the tuning within the rig's limits, the sweep (Fig. 14), the observer loops
+    (Fig. 17) and the pressure step. `_control_studies` takes their results and draws
+    their figures."""
     say = run.say
+    return run.background((DEPLOYABLE, lambda: _deployable(model, s, seed, say)),
+                          (SWEEP, lambda: _sweep(model, PAPER_CQ, PAPER_DELTA, s)),
+                          (OBSERVER, lambda: _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)),
+                          (PRESSURE_STEP, lambda: _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)))
+
+
+def _control_studies(run: _Steps, figure, model, rig, s, seed, key, beside: _Background | None = None) -> dict:
+    """The control steps on the identified model, each with its figures: the IDA-PBC
+    certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12) and the PID on the rig
+    (Fig. 13) on this thread; the others from `beside` (`_studies_beside`, started here
+    if not given). Returns their results under the report's keys."""
+    say = run.say
+    beside = beside or _studies_beside(run, model, rig, s, seed, key)
     run.step("IDA-PBC design and certificates")
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
     ida, ida_runs, cq, cq_runs = _design_loops(model, float(prestretch_pressure(model, PRESTRETCH)), s)
@@ -294,24 +315,18 @@ def _control_studies(run: _Steps, figure, model, rig, s, seed, key) -> dict:
     tuning = _tuning(model, s, say)
     plot_tuning_history(figure("fig12"), {m: tuning[m]["history"] for m in ("gradient", "nelder-mead")},
                         ["C_Q", "delta"], {"C_Q": PAPER_CQ, "delta": PAPER_DELTA}, overwrite=True)
-    run.step("tuning within the rig's limits")
-    deploy = _deployable(model, s, seed, say)
     run.step("PID vs IDA-PBC on the rig")
     P_rig = float(prestretch_pressure(rig.tube, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
     pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned)
     plot_runs(figure("fig13"), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
-    run.step("robustness sweep (Fig. 14)")
-    sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
+    run.finish()
+    deploy, sweep, (obs, (obs_curves, nl_curves)), (pstep, p_curves) = beside.result()
     plot_sweep(figure("fig14"), sweep["labels"], sweep["steady_state_error_m"],
                sweep["nominal"]["steady_state_error_m"], 0.1, duration=sweep["scenario"]["duration"], overwrite=True)
-    run.step("observer loop on a second tube (Fig. 17), linear and nonlinear")
-    obs, (obs_curves, nl_curves) = _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(figure("fig17"), obs_curves, "observer-based IDA-PBC on a second tube, 1 s references (cf. Fig. 17)")
     plot_runs(figure("fig17b"), nl_curves, "the same with the EKF (pressure offset) and creep compensation")
-    run.step("pressure step, with and without feed-forward")
-    pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(figure("pressure"), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
     return {"idapbc": ida, "cq_delta": cq, "tuning": tuning, "deployable_tuning": deploy, "pid": pid, "sweep": sweep,
             "observer": obs, "pressure_step": pstep}
