@@ -95,7 +95,7 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     run.step("validation (Table 2)")
     table2 = _table2(model, truth, recs, rig)
     _fit_figure(figure("fig09"), model, _of(recs, "validation"), "validation records (cf. Fig. 9)")
-    studies = _control_studies(run, figure, model, rig, s, seed, key, beside)
+    studies = _control_studies(run, figure, model, rig, s, key, beside)
     heart = heartbeat.result()[0]
     plot_heartbeat(figure("heartbeat"), heart, overwrite=overwrite)
     run.step("report")

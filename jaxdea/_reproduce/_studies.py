@@ -299,13 +299,12 @@ def _studies_beside(run: _Steps, model, rig, s, seed, key) -> _Background:
                           (PRESSURE_STEP, lambda: _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)))
 
 
-def _control_studies(run: _Steps, figure, model, rig, s, seed, key, beside: _Background | None = None) -> dict:
+def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background) -> dict:
     """The control steps on the identified model, each with its figures: the IDA-PBC
     certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12) and the PID on the rig
-    (Fig. 13) on this thread; the others from `beside` (`_studies_beside`, started here
-    if not given). Returns their results under the report's keys."""
+    (Fig. 13) on this thread; the others from `beside` (`_studies_beside`). Returns their
+    results under the report's keys."""
     say = run.say
-    beside = beside or _studies_beside(run, model, rig, s, seed, key)
     run.step("IDA-PBC design and certificates")
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
     ida, ida_runs, cq, cq_runs = _design_loops(model, float(prestretch_pressure(model, PRESTRETCH)), s)
