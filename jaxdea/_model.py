@@ -96,27 +96,47 @@ class Tube(eqx.Module):
     def kinematics(self, r: Scalar) -> Kinematics:
         g = self.geometry
         R = r + g.r0
-        L = jnp.sqrt(r**2 + g.l0**2)
-        lam1 = L / g.l0
-        lam2 = R / g.r0
-        lam3 = 1.0 / (lam1 * lam2)
-        I = lam1**2 + lam2**2 + lam3**2 - 3.0
-        return Kinematics(R, L, r / L, L - g.l0, lam1, lam2, lam3, g.ha0 * lam3, g.he0 * lam3, I)
+        L2 = self._length_squared(r)
+        L = jnp.sqrt(L2)
+        lam3 = g.l0 * g.r0 / (L * R)
+        return Kinematics(R, L, r / L, r**2 / (L + g.l0), L / g.l0, R / g.r0, lam3, g.ha0 * lam3, g.he0 * lam3,
+                          self._invariant(r))
+
+    # The elements below are written as the rational functions of r they are: with
+    # $\lambda_3 = l_0 r_0/(L R)$, $h = h_0 \lambda_3$ and $L^2 = r^2 + l_0^2$, eqs.
+    # (11)–(13) and the invariant need no square root. A Rosenbrock step differentiates
+    # them up to four times (its Jacobian, then the sensitivities, then a design's
+    # derivative of those), and the derivatives of a rational function stay short.
+    def _length_squared(self, r: Scalar) -> Scalar:
+        return r**2 + self.geometry.l0**2
+
+    def _invariant(self, r: Scalar) -> Scalar:
+        """$I - 3 = \\lambda_1^2 + \\lambda_2^2 + \\lambda_3^2 - 3$, with
+        $\\lambda_1^2 = L^2/l_0^2$, $\\lambda_2^2 = R^2/r_0^2$, $\\lambda_3^2 = 1/(\\lambda_1\\lambda_2)^2$."""
+        g = self.geometry
+        a = self._length_squared(r) / g.l0**2
+        b = ((r + g.r0) / g.r0) ** 2
+        return a + b + 1.0 / (a * b) - 3.0
 
     def capacitance(self, r: Scalar) -> Scalar:
-        """$C(r) = 4\\pi N_c \\varepsilon_0 \\varepsilon_r R L / h_a$, eq. (11)."""
-        g, kin = self.geometry, self.kinematics(r)
-        return 4 * jnp.pi * g.n_layers * g.eps0 * self.params.eps_r * kin.R * kin.L / kin.ha
+        """$C(r) = 4\\pi N_c \\varepsilon_0 \\varepsilon_r R L / h_a$, eq. (11)
+        ($= 4\\pi N_c \\varepsilon_0 \\varepsilon_r R^2 L^2/(h_{a0} l_0 r_0)$)."""
+        g = self.geometry
+        return (4 * jnp.pi * g.n_layers * g.eps0 * self.params.eps_r / (g.ha0 * g.l0 * g.r0)
+                * (r + g.r0) ** 2 * self._length_squared(r))
 
     def series_resistance(self, r: Scalar) -> Scalar:
-        """$R_s(r) = N_c \\rho_s/(2\\pi) \\cdot L/(R h_e)$, eq. (12) with SPEC's labels."""
-        g, kin = self.geometry, self.kinematics(r)
-        return g.n_layers * self.params.rho_s / (2 * jnp.pi) * kin.L / (kin.R * kin.he)
+        """$R_s(r) = N_c \\rho_s/(2\\pi) \\cdot L/(R h_e)$, eq. (12) with SPEC's labels
+        ($= N_c \\rho_s L^2/(2\\pi h_{e0} l_0 r_0)$)."""
+        g = self.geometry
+        return g.n_layers * self.params.rho_s / (2 * jnp.pi * g.he0 * g.l0 * g.r0) * self._length_squared(r)
 
     def parallel_resistance(self, r: Scalar) -> Scalar:
-        """$R_p(r) = N_c \\rho_p/(4\\pi) \\cdot h_a/(R L)$, eq. (13) with SPEC's labels."""
-        g, kin = self.geometry, self.kinematics(r)
-        return g.n_layers * self.params.rho_p / (4 * jnp.pi) * kin.ha / (kin.R * kin.L)
+        """$R_p(r) = N_c \\rho_p/(4\\pi) \\cdot h_a/(R L)$, eq. (13) with SPEC's labels
+        ($= N_c \\rho_p h_{a0} l_0 r_0/(4\\pi R^2 L^2)$)."""
+        g = self.geometry
+        return (g.n_layers * self.params.rho_p * g.ha0 * g.l0 * g.r0 / (4 * jnp.pi)
+                / ((r + g.r0) ** 2 * self._length_squared(r)))
 
     def equivalent_resistance(self, r: Scalar) -> Scalar:
         """$R_e = R_s R_p / (R_s + R_p)$."""
@@ -125,8 +145,7 @@ class Tube(eqx.Module):
 
     def surface(self, r: Scalar) -> Scalar:
         """Pressure area $S(r) = 4\\pi (R + r_0) L$."""
-        kin = self.kinematics(r)
-        return 4 * jnp.pi * (kin.R + self.geometry.r0) * kin.L
+        return 4 * jnp.pi * (r + 2 * self.geometry.r0) * jnp.sqrt(self._length_squared(r))
 
     def swept_volume(self, r: Scalar) -> Scalar:
         """$V(r) = \\int_0^r S(s)\\,ds$, the volume the tube's wall sweeps from $r = 0$
@@ -142,13 +161,16 @@ class Tube(eqx.Module):
     # --- energy -----------------------------------------------------------------
     def strain_energy_density(self, r: Scalar) -> Scalar:
         """Yeoh $W = C_1 I + C_2 I^2 + C_3 I^3$, eq. (2)."""
-        I = self.kinematics(r).I
+        I = self._invariant(r)
         p = self.params
         return p.C1 * I + p.C2 * I**2 + p.C3 * I**3
 
     def elastic_energy(self, r: Scalar) -> Scalar:
-        """$H_{mr}(r) = K_1 l^2 + V_{ol} W(r)$."""
-        return self.params.K1 * self.kinematics(r).l ** 2 + self.geometry.volume * self.strain_energy_density(r)
+        """$H_{mr}(r) = K_1 l^2 + V_{ol} W(r)$, the elongation $l = L - l_0$ taken as
+        $r^2/(L + l_0)$ (no cancellation at small r)."""
+        l0 = self.geometry.l0
+        l = r**2 / (jnp.sqrt(self._length_squared(r)) + l0)
+        return self.params.K1 * l**2 + self.geometry.volume * self.strain_energy_density(r)
 
     def hamiltonian(self, x: State) -> Scalar:
         """$H = K_1 l^2 + V_{ol} W + \\tfrac12\\sum k_j d_j^2 + p^2/(2m) + Q^2/(2C(r))$, eq. (16)."""

@@ -56,6 +56,36 @@ def test_autodiff_gradient_matches_closed_forms(getkey):
         np.testing.assert_allclose(dH[-1], Q / C, rtol=1e-14)
 
 
+def test_the_elements_are_the_papers_forms():
+    """C, R_s, R_p and I are evaluated as the rational functions of r they are; they are
+    eqs. (11)-(13) and the invariant as the paper writes them, from R, L and the thinned
+    layers. The elongation l = L - l0 is evaluated without the cancellation at small r."""
+    g, p = TUBE.geometry, TUBE.params
+    for r in np.linspace(-2e-3, 9e-3, 23):
+        kin = TUBE.kinematics(r)
+        R, L = r + g.r0, np.sqrt(r**2 + g.l0**2)
+        lam1, lam2 = L / g.l0, R / g.r0
+        lam3 = 1 / (lam1 * lam2)
+        ha, he = g.ha0 * lam3, g.he0 * lam3
+        papers = {
+            "capacitance": 4 * np.pi * g.n_layers * g.eps0 * p.eps_r * R * L / ha,
+            "series_resistance": g.n_layers * p.rho_s / (2 * np.pi) * L / (R * he),
+            "parallel_resistance": g.n_layers * p.rho_p / (4 * np.pi) * ha / (R * L),
+            "surface": 4 * np.pi * (R + g.r0) * L,
+        }
+        for name, value in papers.items():
+            np.testing.assert_allclose(float(getattr(TUBE, name)(r)), value, rtol=1e-13, err_msg=name)
+        np.testing.assert_allclose(float(kin.I), lam1**2 + lam2**2 + lam3**2 - 3, rtol=1e-12,
+                                   atol=1e-15)
+        np.testing.assert_allclose([float(kin.lam3), float(kin.ha), float(kin.he)], [lam3, ha, he], rtol=1e-14)
+        if abs(r) > 1e-3:
+            np.testing.assert_allclose(float(kin.l), L - g.l0, rtol=1e-10)
+    r = 1e-6  # where L - l0 keeps only a few digits
+    series = r**2 / (2 * g.l0) - r**4 / (8 * g.l0**3)
+    np.testing.assert_allclose(float(TUBE.kinematics(r).l), series, rtol=1e-14)
+    assert abs((np.sqrt(r**2 + g.l0**2) - g.l0) / series - 1) > 1e-10
+
+
 def test_remark4_electrostatic_force_is_maxwell_stress():
     for r in np.linspace(0.0, 8e-3, 9):
         u = 4.5e3
