@@ -99,7 +99,7 @@ class Tube(eqx.Module):
         L2 = self._length_squared(r)
         L = jnp.sqrt(L2)
         lam3 = g.l0 * g.r0 / (L * R)
-        return Kinematics(R, L, r / L, r**2 / (L + g.l0), L / g.l0, R / g.r0, lam3, g.ha0 * lam3, g.he0 * lam3,
+        return Kinematics(R, L, r / L, self._elongation(r), L / g.l0, R / g.r0, lam3, g.ha0 * lam3, g.he0 * lam3,
                           self._invariant(r))
 
     # The elements below are written as the rational functions of r they are: with
@@ -109,6 +109,10 @@ class Tube(eqx.Module):
     # derivative of those), and the derivatives of a rational function stay short.
     def _length_squared(self, r: Scalar) -> Scalar:
         return r**2 + self.geometry.l0**2
+
+    def _elongation(self, r: Scalar) -> Scalar:
+        """$l = L - l_0$, taken as $r^2/(L + l_0)$: no cancellation at small r."""
+        return r**2 / (jnp.sqrt(self._length_squared(r)) + self.geometry.l0)
 
     def _invariant(self, r: Scalar) -> Scalar:
         """$I - 3 = \\lambda_1^2 + \\lambda_2^2 + \\lambda_3^2 - 3$, with
@@ -166,11 +170,8 @@ class Tube(eqx.Module):
         return p.C1 * I + p.C2 * I**2 + p.C3 * I**3
 
     def elastic_energy(self, r: Scalar) -> Scalar:
-        """$H_{mr}(r) = K_1 l^2 + V_{ol} W(r)$, the elongation $l = L - l_0$ taken as
-        $r^2/(L + l_0)$ (no cancellation at small r)."""
-        l0 = self.geometry.l0
-        l = r**2 / (jnp.sqrt(self._length_squared(r)) + l0)
-        return self.params.K1 * l**2 + self.geometry.volume * self.strain_energy_density(r)
+        """$H_{mr}(r) = K_1 l^2 + V_{ol} W(r)$."""
+        return self.params.K1 * self._elongation(r) ** 2 + self.geometry.volume * self.strain_energy_density(r)
 
     def hamiltonian(self, x: State) -> Scalar:
         """$H = K_1 l^2 + V_{ol} W + \\tfrac12\\sum k_j d_j^2 + p^2/(2m) + Q^2/(2C(r))$, eq. (16)."""
