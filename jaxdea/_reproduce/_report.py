@@ -376,8 +376,8 @@ def _heartbeat(res: dict) -> list[str]:
 
 def _timing(res: dict) -> list[str]:
     """The run's time per step."""
-    L = ["## Timing", "", "The heartbeat runs beside the campaigns and the fits, and the tuning within the rig's "
-         "limits, the sweep, the observer loops and the pressure step beside the other control studies, on a second "
+    L = ["## Timing", "", "The heartbeat and the PID gain grid run beside the campaigns and the fits, and the "
+         "tuning within the rig's limits and the observer loops beside the other control studies, on a second "
          "thread: their times overlap, and each is longer than it would be alone.", ""]
     L += _table(["step", "seconds"], [[k, v] for k, v in res["timing_s"].items()]) + [""]
     return L

@@ -1,7 +1,7 @@
 """`reproduce`: the steps, then the report and `results.json`. The steps that need no
 result of the ones they run beside go on a second thread, so that the machine's second
-core compiles and runs them meanwhile: the heartbeat beside the campaigns and the fits,
-and four of the control studies beside the other three.
+core compiles and runs them meanwhile: the heartbeat and the PID grid on the rig beside
+the campaigns and the fits, and two of the control studies beside the others.
 """
 
 from __future__ import annotations
@@ -35,14 +35,14 @@ from ._settings import (
     _Steps,
     check_outputs,
 )
-from ._studies import DEPLOYABLE, OBSERVER, PRESSURE_STEP, SWEEP, _control_studies, _studies_beside
+from ._studies import DEPLOYABLE, OBSERVER, PID_GRID, PRESSURE_STEP, SWEEP, _control_studies, _pid_grid, _studies_beside
 
 HEARTBEAT = "heartbeat: the tube in a Windkessel circulation"
 # the steps, numbered in this order; those beside the others (`_Steps.background`) print
 # their number when they start
 STEPS = ("campaigns", "identification", "validation (Table 2)", "IDA-PBC design and certificates", "tuning C_Q, δ",
          DEPLOYABLE, "PID vs IDA-PBC on the rig", SWEEP, OBSERVER, PRESSURE_STEP,
-         HEARTBEAT, "report")
+         HEARTBEAT, PID_GRID, "report")
 
 
 def _write_report(out_dir: str, res: dict, run: _Steps, overwrite: bool) -> dict:
@@ -81,9 +81,10 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     rig = VirtualRig()  # Table 1 tube, default sensors
     truth = rig.tube
     key = jax.random.key(seed)
-    # the heartbeat needs nothing the run finds: it runs beside the campaigns and the fits
-    heartbeat = run.background((HEARTBEAT, lambda: heartbeat_study(rig, beats=s.heart_beats,
-                                                                   optimise_steps=s.heart_steps, progress=say)))
+    # the heartbeat and the PID grid need nothing the run finds: they run beside the campaigns and the fits
+    early = run.background((HEARTBEAT, lambda: heartbeat_study(rig, beats=s.heart_beats,
+                                                               optimise_steps=s.heart_steps, progress=say)),
+                           (PID_GRID, lambda: _pid_grid(rig, s, key)))
     run.step("campaigns")
     recs = _campaigns(rig, seed, s, out_dir, overwrite, say)
     run.step("identification")
@@ -95,8 +96,8 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     run.step("validation (Table 2)")
     table2 = _table2(model, truth, recs, rig)
     _fit_figure(figure("fig09"), model, _of(recs, "validation"), "validation records (cf. Fig. 9)")
-    studies = _control_studies(run, figure, model, rig, s, key, beside)
-    heart = heartbeat.result()[0]
+    studies = _control_studies(run, figure, model, rig, s, key, beside, early)
+    heart = early.result()[0]
     plot_heartbeat(figure("heartbeat"), heart, overwrite=overwrite)
     run.step("report")
     res = {

@@ -1,9 +1,9 @@
-"""The control studies on the identified model.
+"""The control studies on the identified model, and the PID grid on the rig.
 
-The IDA-PBC certificates, C_Q and δ, the tuning, the PID on the rig, the sweep, the
-observer loops and the pressure step: the tuning and the PID, which is checked with the
-tuned gains, on the run's thread, the others beside them on a second one
-(`_Steps.background`).
+The IDA-PBC certificates, C_Q and δ, the tuning, IDA-PBC against the PID on the rig, the
+sweep, the observer loops and the pressure step: the tuning within the rig's limits and
+the observer loops on a second thread (`_Steps.background`), the others on the run's
+thread. The PID grid needs no identified model: it runs beside the fits.
 """
 
 from __future__ import annotations
@@ -150,8 +150,11 @@ def _deployable(model, s, seed, say):
             "targets": targets, "check_plants": check.label, "check": checks}
 
 
-def _pid(model, rig, P, C_Q, delta, s, key, tuned: dict):
-    ref = {R: SmoothStep(PRESTRETCH, R, 0.0, 0.3) for R in TARGETS}
+def _pid_grid(rig, s, key):
+    """The PID gain grid on the rig at both targets (Fig. 13's PID): it needs only the rig,
+    so it runs beside the fits. Returns the grid's rows, with each run's metrics, and the
+    batched runs per target."""
+    P = float(prestretch_pressure(rig.tube, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     gains = jnp.asarray([(kp, 30 * kp, r * kp) for kp, r in s.pid_grid])
 
     @eqx.filter_jit
@@ -163,11 +166,19 @@ def _pid(model, rig, P, C_Q, delta, s, key, tuned: dict):
     runs = {}
     for R in TARGETS:
         name = f"{R * 100:.2f}cm"
-        batch = pid_runs(gains, ref[R])
+        batch = pid_runs(gains, SmoothStep(PRESTRETCH, R, 0.0, 0.3))
         for i, row in enumerate(grid):
             run = _member(batch, i)
             row[name] = {"itae": _itae(run), **step_metrics(run), "tripped": bool(np.any(np.asarray(run.tripped)))}
         runs[name] = batch
+    return grid, runs
+
+
+def _pid(model, rig, P, C_Q, delta, s, key, tuned: dict, pid_grid):
+    """IDA-PBC with the paper's observer on the rig beside the PID grid (`_pid_grid`), and
+    the tuned gains on the rig."""
+    ref = {R: SmoothStep(PRESTRETCH, R, 0.0, 0.3) for R in TARGETS}
+    grid, runs = pid_grid
     stable = {n: sum(g[n]["stable"] for g in grid) for n in ("1.88cm", "1.95cm")}
     lost = [{k: g[k] for k in ("kp", "ki", "kd")} for g in grid if g["1.88cm"]["stable"] and not g["1.95cm"]["stable"]]
     ok = [i for i, g in enumerate(grid) if g["1.88cm"]["stable"]]
@@ -282,28 +293,27 @@ def _pressure_step(model, rig, C_Q, delta, s, key):
 
 
 DEPLOYABLE = "tuning within the rig's limits"
+PID_GRID = "PID gain grid on the rig (Fig. 13)"
 SWEEP = "robustness sweep (Fig. 14)"
 OBSERVER = "observer loop on a second tube (Fig. 17), linear and nonlinear"
 PRESSURE_STEP = "pressure step, with and without feed-forward"
 
 
 def _studies_beside(run: _Steps, model, rig, s, seed, key) -> _Background:
-    """The studies that need only the identified model and the rig, started on a second
-    thread: the tuning within the rig's limits, the sweep (Fig. 14), the observer loops
-    (Fig. 17) and the pressure step. `_control_studies` takes their results and draws
-    their figures."""
+    """The studies that need only the identified model and the rig and take longest, started
+    on a second thread: the tuning within the rig's limits and the observer loops (Fig. 17).
+    `_control_studies` runs the others meanwhile, takes their results and draws their figures."""
     say = run.say
     return run.background((DEPLOYABLE, lambda: _deployable(model, s, seed, say)),
-                          (SWEEP, lambda: _sweep(model, PAPER_CQ, PAPER_DELTA, s)),
-                          (OBSERVER, lambda: _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)),
-                          (PRESSURE_STEP, lambda: _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)))
+                          (OBSERVER, lambda: _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)))
 
 
-def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background) -> dict:
+def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background, pid_grid: _Background) -> dict:
     """The control steps on the identified model, each with its figures: the IDA-PBC
-    certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12) and the PID on the rig
-    (Fig. 13) on this thread; the others from `beside` (`_studies_beside`). Returns their
-    results under the report's keys."""
+    certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12), IDA-PBC against the PID
+    grid on the rig (Fig. 13; the grid from `pid_grid`, the second of its values), the sweep
+    (Fig. 14) and the pressure step on this thread; the others from `beside`
+    (`_studies_beside`). Returns their results under the report's keys."""
     say = run.say
     run.step("IDA-PBC design and certificates")
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
@@ -318,14 +328,18 @@ def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Backgroun
     P_rig = float(prestretch_pressure(rig.tube, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
-    pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned)
+    pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned, pid_grid.result()[1])
     plot_runs(figure("fig13"), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
-    run.finish()
-    deploy, sweep, (obs, (obs_curves, nl_curves)), (pstep, p_curves) = beside.result()
+    run.step(SWEEP)
+    sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
     plot_sweep(figure("fig14"), sweep["labels"], sweep["steady_state_error_m"],
                sweep["nominal"]["steady_state_error_m"], 0.1, duration=sweep["scenario"]["duration"], overwrite=True)
+    run.step(PRESSURE_STEP)
+    pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
+    plot_runs(figure("pressure"), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
+    run.finish()
+    deploy, (obs, (obs_curves, nl_curves)) = beside.result()
     plot_runs(figure("fig17"), obs_curves, "observer-based IDA-PBC on a second tube, 1 s references (cf. Fig. 17)")
     plot_runs(figure("fig17b"), nl_curves, "the same with the EKF (pressure offset) and creep compensation")
-    plot_runs(figure("pressure"), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
     return {"idapbc": ida, "cq_delta": cq, "tuning": tuning, "deployable_tuning": deploy, "pid": pid, "sweep": sweep,
             "observer": obs, "pressure_step": pstep}
