@@ -15,6 +15,9 @@ import numpy as np
 
 from .._campaigns import conditions, run_campaigns, write_campaigns
 from .._identify import (
+    STOP_DECREMENT,
+    AbstractOptimiser,
+    Minimum,
     default_start,
     experiment_from_record,
     fit_creep_order,
@@ -41,7 +44,9 @@ def _campaigns(rig, seed, s, out_dir, overwrite, say):
     return [r.record for r in res]
 
 
-def _identification(recs, truth: TubeParams, s, say):
+def _stage_inputs(recs, s):
+    """What every stage of the fits is given: the records fitted, the start, the options
+    and the parameters held."""
     fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
     start = default_start()
     # the prior of every stage is the start (fit_stage's prior_sigma, one e-fold), not the previous
@@ -51,6 +56,35 @@ def _identification(recs, truth: TubeParams, s, say):
     # K1 (the longitudinal spring, ~0.1 % of the load) is not determined by these experiments and
     # trades against the Yeoh constants (tests/test_identify.py): it is held at its start value
     fix_k1 = ("K1",) if s.hold_k1 else ()
+    return fit_recs, start, kw, fix_k1
+
+
+class _AtTheStart(AbstractOptimiser):
+    """An optimiser that stays where it starts: a fit with it compiles the stage's
+    residual-and-Jacobian program, evaluates it at the start and moves nothing."""
+
+    def minimise(self, res, jac, theta0, *, max_steps, tol=STOP_DECREMENT, history=None, progress=None, label="fit"):
+        return Minimum(jnp.asarray(theta0), 0, "stayed at the start")
+
+
+def _compile_fits_ahead(recs, s):
+    """The programs of the stages after Θ1 (Θ2 for each order, ρ, the joint refinement),
+    compiled from the start while Θ1 runs: a program depends on the records' shapes and
+    the tubes' structure, not on the values the earlier stages find, so the stages then
+    find theirs compiled. Fits nothing."""
+    fit_recs, start, kw, fix_k1 = _stage_inputs(recs, s)
+    kw = {**kw, "optimizer": _AtTheStart()}
+    order = fit_creep_order(fit_recs, start, orders=s.orders, **kw)
+    tube = Tube(order.best.params, start.geometry)
+    if s.rho_stage:
+        tube = Tube(fit_stage("rho", fit_recs, tube, **kw).params, start.geometry)
+    starts = joint_starts(order, tube)
+    fit_creep_order(fit_recs, next(iter(starts.values())), orders=s.orders, stage="joint", starts=starts,
+                    fixed=fix_k1, coordinates=s.joint_coordinates, **{**kw, "max_steps": s.joint_steps})
+
+
+def _identification(recs, truth: TubeParams, s, say):
+    fit_recs, start, kw, fix_k1 = _stage_inputs(recs, s)
     t0 = time.perf_counter()
     say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
         + ("; K1 held at its start value)" if s.hold_k1 else ")"))

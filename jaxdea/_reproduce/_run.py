@@ -1,7 +1,8 @@
 """`reproduce`: the steps, then the report and `results.json`. The steps that need no
 result of the ones they run beside go on a second thread, so that the machine's second
 core compiles and runs them meanwhile: the heartbeat and the PID grid on the rig beside
-the campaigns and the fits, and two of the control studies beside the others.
+the campaigns and the fits, the later fits' programs beside the first fit, and two of the
+control studies beside the others.
 """
 
 from __future__ import annotations
@@ -24,7 +25,15 @@ from .._params import params_to_dict, save_params
 from .._plot import plot_heartbeat
 from .._rig import VirtualRig
 from ..constants import PAPER_CQ, PAPER_DELTA
-from ._identification import _campaigns, _fit_figure, _identification, _identification_figures, _of, _table2
+from ._identification import (
+    _campaigns,
+    _compile_fits_ahead,
+    _fit_figure,
+    _identification,
+    _identification_figures,
+    _of,
+    _table2,
+)
 from ._report import FIGURES, markdown_to_html, report
 from ._settings import (
     PAPER_TABLE2,
@@ -38,11 +47,12 @@ from ._settings import (
 from ._studies import DEPLOYABLE, OBSERVER, PID_GRID, PRESSURE_STEP, SWEEP, _control_studies, _pid_grid, _studies_beside
 
 HEARTBEAT = "heartbeat: the tube in a Windkessel circulation"
+AHEAD = "the later fits' programs, compiled while Θ1 runs"
 # the steps, numbered in this order; those beside the others (`_Steps.background`) print
 # their number when they start
 STEPS = ("campaigns", "identification", "validation (Table 2)", "IDA-PBC design and certificates", "tuning C_Q, δ",
          DEPLOYABLE, "PID vs IDA-PBC on the rig", SWEEP, OBSERVER, PRESSURE_STEP,
-         HEARTBEAT, PID_GRID, "report")
+         HEARTBEAT, PID_GRID, AHEAD, "report")
 
 
 def _write_report(out_dir: str, res: dict, run: _Steps, overwrite: bool) -> dict:
@@ -88,7 +98,9 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     run.step("campaigns")
     recs = _campaigns(rig, seed, s, out_dir, overwrite, say)
     run.step("identification")
+    ahead = run.background((AHEAD, lambda: _compile_fits_ahead(recs, s)))
     model, idn = _identification(recs, truth.params, s, say)
+    ahead.result()
     save_params(os.path.join(out_dir, "identified.json"), model.params,
                 {"identification": {k: idn[k] for k in ("parameters", "undetermined", "creep")}}, overwrite=overwrite)
     beside = _studies_beside(run, model, rig, s, seed, key)

@@ -1,9 +1,9 @@
 """The control studies on the identified model, and the PID grid on the rig.
 
 The IDA-PBC certificates, C_Q and δ, the tuning, IDA-PBC against the PID on the rig, the
-sweep, the observer loops and the pressure step: the tuning within the rig's limits and
-the observer loops on a second thread (`_Steps.background`), the others on the run's
-thread. The PID grid needs no identified model: it runs beside the fits.
+sweep, the observer loops and the pressure step: the tuning within the rig's limits, the
+observer loops and the sweep on a second thread (`_Steps.background`), the others on the
+run's thread. The PID grid needs no identified model: it runs beside the fits.
 """
 
 from __future__ import annotations
@@ -300,20 +300,22 @@ PRESSURE_STEP = "pressure step, with and without feed-forward"
 
 
 def _studies_beside(run: _Steps, model, rig, s, seed, key) -> _Background:
-    """The studies that need only the identified model and the rig and take longest, started
-    on a second thread: the tuning within the rig's limits and the observer loops (Fig. 17).
-    `_control_studies` runs the others meanwhile, takes their results and draws their figures."""
+    """The studies that need only the identified model and the rig, started on a second
+    thread: the tuning within the rig's limits, the observer loops (Fig. 17) and the sweep
+    (Fig. 14). `_control_studies` runs the others meanwhile, takes their results and draws
+    their figures."""
     say = run.say
     return run.background((DEPLOYABLE, lambda: _deployable(model, s, seed, say)),
-                          (OBSERVER, lambda: _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)))
+                          (OBSERVER, lambda: _observer(model, seed, PAPER_CQ, PAPER_DELTA, s, key)),
+                          (SWEEP, lambda: _sweep(model, PAPER_CQ, PAPER_DELTA, s)))
 
 
 def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background, pid_grid: _Background) -> dict:
     """The control steps on the identified model, each with its figures: the IDA-PBC
     certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12), IDA-PBC against the PID
-    grid on the rig (Fig. 13; the grid from `pid_grid`, the second of its values), the sweep
-    (Fig. 14) and the pressure step on this thread; the others from `beside`
-    (`_studies_beside`). Returns their results under the report's keys."""
+    grid on the rig (Fig. 13; the grid from `pid_grid`, the second of its values) and the
+    pressure step on this thread; the others from `beside` (`_studies_beside`). Returns
+    their results under the report's keys."""
     say = run.say
     run.step("IDA-PBC design and certificates")
     # Figs. 10 and 11 are simulations of the identified model, as in the paper
@@ -330,15 +332,13 @@ def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Backgroun
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
     pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned, pid_grid.result()[1])
     plot_runs(figure("fig13"), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
-    run.step(SWEEP)
-    sweep = _sweep(model, PAPER_CQ, PAPER_DELTA, s)
-    plot_sweep(figure("fig14"), sweep["labels"], sweep["steady_state_error_m"],
-               sweep["nominal"]["steady_state_error_m"], 0.1, duration=sweep["scenario"]["duration"], overwrite=True)
     run.step(PRESSURE_STEP)
     pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
     plot_runs(figure("pressure"), p_curves, "+10 mmHg at 1.5 s, target 1.95 cm, rig")
     run.finish()
-    deploy, (obs, (obs_curves, nl_curves)) = beside.result()
+    deploy, (obs, (obs_curves, nl_curves)), sweep = beside.result()
+    plot_sweep(figure("fig14"), sweep["labels"], sweep["steady_state_error_m"],
+               sweep["nominal"]["steady_state_error_m"], 0.1, duration=sweep["scenario"]["duration"], overwrite=True)
     plot_runs(figure("fig17"), obs_curves, "observer-based IDA-PBC on a second tube, 1 s references (cf. Fig. 17)")
     plot_runs(figure("fig17b"), nl_curves, "the same with the EKF (pressure offset) and creep compensation")
     return {"idapbc": ida, "cq_delta": cq, "tuning": tuning, "deployable_tuning": deploy, "pid": pid, "sweep": sweep,
