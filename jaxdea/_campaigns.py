@@ -176,12 +176,16 @@ def summarise(rig: VirtualRig, run: RigRun) -> dict:
 
 
 def run_campaigns(rig: VirtualRig, campaigns: Sequence[str], seed: int = 0, *, quick: bool = False,
-                  tube_name: str = "virtual", progress=None) -> list[CampaignRecord]:
-    """Run campaigns; record `i` of the whole list uses `fold_in(key(seed), i)`."""
+                  tube_name: str = "virtual", progress=None, only: Sequence[int] | None = None) -> list[CampaignRecord]:
+    """Run campaigns; record `i` of the whole list uses `fold_in(key(seed), i)`. `only`:
+    the places in that list to run (each still with its own key), e.g. to run some
+    records beside others."""
     out = []
     base = jax.random.key(seed)
     conds = [c for name in campaigns for c in conditions(name, quick=quick)]
     for i, cond in enumerate(conds):
+        if only is not None and i not in only:
+            continue
         if progress:
             progress(f"[{i + 1}/{len(conds)}] {cond.name}: {cond.duration_s:g} s at {cond.sample_rate_hz:g} Hz")
         out.append(run_condition(rig, cond, jax.random.fold_in(base, i), tube_name=tube_name, seed=seed))

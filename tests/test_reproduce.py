@@ -22,10 +22,10 @@ def run(tmp_path_factory):
     out.mkdir()
     (out / "my-notes.txt").write_text("a user's file that the run must leave alone\n")
     args = ["reproduce", "--quick", "--out", str(out), "--seed", "0"]
-    # Ctrl-C first, while the rig compiles and once the identification has begun (its
-    # records written): each time the folder is left marked, and the same command then
+    # Ctrl-C first, while the rig compiles and once the records are written (the step after
+    # theirs has begun): each time the folder is left marked, and the same command then
     # finishes without --force (the run below)
-    for started, delay in (("campaigns on the virtual rig", 0.5), ("identification", 1.0)):
+    for started, delay in (("campaigns on the virtual rig", 0.5), ("the joint refinement's programs", 1.0)):
         interrupted(args, started, delay)
         assert not [p for p in out.rglob("*") if ".partial" in p.name]
         assert is_incomplete(str(out)), sorted(p.name for p in out.iterdir())
@@ -260,3 +260,22 @@ def test_steps_beside_the_run_keep_their_numbers_and_hand_back_values_and_errors
         run.background(("first", lambda: 1 / 0)).result()
     with pytest.raises(ValueError, match="'fourth' is not one of the run's steps"):
         run.step("fourth")
+
+
+def test_a_step_beside_the_run_hands_its_value_before_the_later_ones_finish():
+    """`_Background.value(i)`: step i's value as soon as it is done, while a later step
+    still runs; a step's failure reaches a wait for a step after it."""
+    import threading
+
+    from jaxdea._reproduce._settings import _Steps
+
+    release = threading.Event()
+    run = _Steps(None, ("first", "second"))
+    beside = run.background(("first", lambda: "ready"), ("second", lambda: release.wait(30)))
+    assert beside.value(0) == "ready"
+    assert not release.is_set()  # the second step is still waiting
+    release.set()
+    assert beside.result() == ["ready", True] and beside.value(1) is True
+    failing = run.background(("first", lambda: 1 / 0), ("second", lambda: 2))
+    with pytest.raises(ZeroDivisionError):
+        failing.value(1)

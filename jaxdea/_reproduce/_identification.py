@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -33,15 +34,26 @@ from .._params import TubeParams, params_to_dict
 from .._plot import plot_fits
 from ._settings import PAPER_TABLE2
 
+CAMPAIGNS = ("theta1", "theta2", "validation")
 
-def _campaigns(rig, seed, s, out_dir, overwrite, say):
-    names = ["theta1", "theta2", "validation"]
-    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in names)
-    say(f"campaigns on the virtual rig: {n} records (Θ1 ramp, Θ2 steps, validation), seed {seed}")
-    res = run_campaigns(rig, names, seed, quick=s.quick_campaigns)
-    write_campaigns(os.path.join(out_dir, "records"), res, rig, seed=seed, tube_source="Table 1",
+
+def _campaign_runs(rig, seed, s, ramp: bool):
+    """The campaigns' runs on the rig: the Θ1 ramp (`ramp`), which the first fit needs
+    alone, or the others; each with the key of its place among all of them."""
+    n_ramp = len(conditions("theta1", quick=s.quick_campaigns))
+    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in CAMPAIGNS)
+    return run_campaigns(rig, CAMPAIGNS, seed, quick=s.quick_campaigns,
+                         only=range(n_ramp) if ramp else range(n_ramp, n))
+
+
+def _write_campaigns(runs, rig, seed, out_dir, overwrite):
+    write_campaigns(os.path.join(out_dir, "records"), runs, rig, seed=seed, tube_source="Table 1",
                     overwrite=overwrite, figures=False)
-    return [r.record for r in res]
+
+
+def _campaigns_message(s, seed) -> str:
+    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in CAMPAIGNS)
+    return f"campaigns on the virtual rig: {n} records (Θ1 ramp, Θ2 steps, validation), seed {seed}"
 
 
 def _stage_inputs(recs, s):
@@ -68,28 +80,27 @@ class _AtTheStart(AbstractOptimiser):
 
 
 def _compile_fits_ahead(recs, s):
-    """The programs of the stages after Θ1 (Θ2 for each order, ρ, the joint refinement),
-    compiled from the start while Θ1 runs: a program depends on the records' shapes and
-    the tubes' structure, not on the values the earlier stages find, so the stages then
-    find theirs compiled. Fits nothing."""
-    fit_recs, start, kw, fix_k1 = _stage_inputs(recs, s)
-    kw = {**kw, "optimizer": _AtTheStart()}
-    order = fit_creep_order(fit_recs, start, orders=s.orders, **kw)
-    tube = Tube(order.best.params, start.geometry)
-    if s.rho_stage:
-        tube = Tube(fit_stage("rho", fit_recs, tube, **kw).params, start.geometry)
-    starts = joint_starts(order, tube)
-    fit_creep_order(fit_recs, next(iter(starts.values())), orders=s.orders, stage="joint", starts=starts,
-                    fixed=fix_k1, coordinates=s.joint_coordinates, **{**kw, "max_steps": s.joint_steps})
+    """The joint refinement's programs, compiled from the start while the staged fits run:
+    a program depends on the records' shapes and the tubes' structure, not on the values
+    the earlier stages find, so the joint refinement then finds its programs compiled.
+    Fits nothing."""
+    fit_recs, _, kw, fix_k1 = _stage_inputs(recs, s)
+    n0 = min(s.orders)
+    fit_creep_order(fit_recs, default_start(n0), orders=s.orders, stage="joint", starts={n0: default_start(n0)},
+                    fixed=fix_k1, coordinates=s.joint_coordinates,
+                    **{**kw, "optimizer": _AtTheStart(), "max_steps": s.joint_steps})
 
 
-def _identification(recs, truth: TubeParams, s, say):
-    fit_recs, start, kw, fix_k1 = _stage_inputs(recs, s)
+def _identification(ramp_recs, more: Callable[[], list], truth: TubeParams, s, say):
+    """The staged fits: Θ1 on `ramp_recs`, then the others on all records, `more()` giving
+    the rest (it may wait for them)."""
+    fit_recs, start, kw, fix_k1 = _stage_inputs(ramp_recs, s)
     t0 = time.perf_counter()
     say("identification Θ1 = [K1, C1, C2, C3] on the slow ramp (Yeoh through Cα, Cβ, Cγ"
         + ("; K1 held at its start value)" if s.hold_k1 else ")"))
     f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
     tube = Tube(f1.params, start.geometry)
+    fit_recs = _stage_inputs(ramp_recs + more(), s)[0]
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
     tube = Tube(order.best.params, start.geometry)

@@ -376,10 +376,10 @@ def _heartbeat(res: dict) -> list[str]:
 
 def _timing(res: dict) -> list[str]:
     """The run's time per step."""
-    L = ["## Timing", "", "On a second thread: the heartbeat and the PID gain grid beside the campaigns and the "
-         "fits, the later fits' programs compiled beside the first fit, and the tuning within the rig's limits, the "
-         "observer loops and the sweep beside the other control studies. Their times overlap, and each is longer "
-         "than it would be alone.", ""]
+    L = ["## Timing", "", "On other threads: the heartbeat beside the campaigns and the fits; beside the first "
+         "fit, which needs only the Θ1 ramp, the other campaigns, the joint refinement's programs and the PID gain "
+         "grid; and the tuning within the rig's limits, the observer loops and the sweep beside the other control "
+         "studies. Their times overlap, and each is longer than it would be alone.", ""]
     L += _table(["step", "seconds"], [[k, v] for k, v in res["timing_s"].items()]) + [""]
     return L
 

@@ -1,8 +1,8 @@
 """`reproduce`: the steps, then the report and `results.json`. The steps that need no
 result of the ones they run beside go on a second thread, so that the machine's second
-core compiles and runs them meanwhile: the heartbeat and the PID grid on the rig beside
-the campaigns and the fits, the later fits' programs beside the first fit, and two of the
-control studies beside the others.
+core compiles and runs them meanwhile: the heartbeat beside the campaigns and the fits;
+beside the first fit, which needs only the Θ1 ramp, the other campaigns, the joint
+refinement's programs and the PID grid on the rig; and three of the control studies beside the others.
 """
 
 from __future__ import annotations
@@ -26,13 +26,15 @@ from .._plot import plot_heartbeat
 from .._rig import VirtualRig
 from ..constants import PAPER_CQ, PAPER_DELTA
 from ._identification import (
-    _campaigns,
+    _campaign_runs,
+    _campaigns_message,
     _compile_fits_ahead,
     _fit_figure,
     _identification,
     _identification_figures,
     _of,
     _table2,
+    _write_campaigns,
 )
 from ._report import FIGURES, markdown_to_html, report
 from ._settings import (
@@ -47,12 +49,13 @@ from ._settings import (
 from ._studies import DEPLOYABLE, OBSERVER, PID_GRID, PRESSURE_STEP, SWEEP, _control_studies, _pid_grid, _studies_beside
 
 HEARTBEAT = "heartbeat: the tube in a Windkessel circulation"
-AHEAD = "the later fits' programs, compiled while Θ1 runs"
+OTHER_CAMPAIGNS = "campaigns: the Θ2 steps and the validation, and every record written"
+AHEAD = "the joint refinement's programs, compiled while the staged fits run"
 # the steps, numbered in this order; those beside the others (`_Steps.background`) print
 # their number when they start
-STEPS = ("campaigns", "identification", "validation (Table 2)", "IDA-PBC design and certificates", "tuning C_Q, δ",
-         DEPLOYABLE, "PID vs IDA-PBC on the rig", SWEEP, OBSERVER, PRESSURE_STEP,
-         HEARTBEAT, PID_GRID, AHEAD, "report")
+STEPS = ("campaigns: the Θ1 ramp", "identification", "validation (Table 2)", "IDA-PBC design and certificates",
+         "tuning C_Q, δ", DEPLOYABLE, "PID vs IDA-PBC on the rig", SWEEP, OBSERVER, PRESSURE_STEP,
+         HEARTBEAT, PID_GRID, OTHER_CAMPAIGNS, AHEAD, "report")
 
 
 def _write_report(out_dir: str, res: dict, run: _Steps, overwrite: bool) -> dict:
@@ -91,16 +94,29 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     rig = VirtualRig()  # Table 1 tube, default sensors
     truth = rig.tube
     key = jax.random.key(seed)
-    # the heartbeat and the PID grid need nothing the run finds: they run beside the campaigns and the fits
-    early = run.background((HEARTBEAT, lambda: heartbeat_study(rig, beats=s.heart_beats,
-                                                               optimise_steps=s.heart_steps, progress=say)),
-                           (PID_GRID, lambda: _pid_grid(rig, s, key)))
-    run.step("campaigns")
-    recs = _campaigns(rig, seed, s, out_dir, overwrite, say)
+    # the heartbeat needs nothing the run finds: it runs beside the campaigns and the fits
+    heartbeat = run.background((HEARTBEAT, lambda: heartbeat_study(rig, beats=s.heart_beats,
+                                                                   optimise_steps=s.heart_steps, progress=say)))
+    run.step("campaigns: the Θ1 ramp")
+    say(_campaigns_message(s, seed))
+    ramp = _campaign_runs(rig, seed, s, ramp=True)
+    ramp_recs = [r.record for r in ramp]
+    # the first fit needs only the ramp: beside it, the other records are run and all of
+    # them written, the joint refinement's programs compiled on them, and then the PID grid,
+    # which needs only the rig
+    every = {}
+
+    def other_campaigns():
+        every["runs"] = ramp + _campaign_runs(rig, seed, s, ramp=False)
+        _write_campaigns(every["runs"], rig, seed, out_dir, overwrite)
+        return [r.record for r in every["runs"]]
+
+    rest = run.background((OTHER_CAMPAIGNS, other_campaigns),
+                          (AHEAD, lambda: _compile_fits_ahead([r.record for r in every["runs"]], s)),
+                          (PID_GRID, lambda: _pid_grid(rig, s, key)))
     run.step("identification")
-    ahead = run.background((AHEAD, lambda: _compile_fits_ahead(recs, s)))
-    model, idn = _identification(recs, truth.params, s, say)
-    ahead.result()
+    model, idn = _identification(ramp_recs, lambda: rest.value(0)[len(ramp_recs):], truth.params, s, say)
+    recs = rest.value(0)
     save_params(os.path.join(out_dir, "identified.json"), model.params,
                 {"identification": {k: idn[k] for k in ("parameters", "undetermined", "creep")}}, overwrite=overwrite)
     beside = _studies_beside(run, model, rig, s, seed, key)
@@ -108,8 +124,8 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     run.step("validation (Table 2)")
     table2 = _table2(model, truth, recs, rig)
     _fit_figure(figure("fig09"), model, _of(recs, "validation"), "validation records (cf. Fig. 9)")
-    studies = _control_studies(run, figure, model, rig, s, key, beside, early)
-    heart = early.result()[0]
+    studies = _control_studies(run, figure, model, rig, s, key, beside, lambda: rest.value(2))
+    heart = heartbeat.result()[0]
     plot_heartbeat(figure("heartbeat"), heart, overwrite=overwrite)
     run.step("report")
     res = {

@@ -185,12 +185,14 @@ class _Steps:
 
 class _Background:
     """Steps on a second thread (`_Steps.background`). `result()` waits for them and
-    returns their values in order, or raises the first step's error. The thread is a
+    returns their values in order, or raises the first step's error; `value(i)` waits
+    for step `i` only. The thread is a
     daemon: a run interrupted on the main thread (Ctrl-C) does not wait for it."""
 
     def __init__(self, run: _Steps, steps):
         self._values: list = []
         self._error: BaseException | None = None
+        self._done = threading.Condition()
         self._thread = threading.Thread(target=self._work, args=(run, steps), daemon=True,
                                         name="jaxdea-reproduce-" + "+".join(n for n, _ in steps))
         self._thread.start()
@@ -199,13 +201,26 @@ class _Background:
         try:
             for name, fn in steps:
                 t = run._begin(name)
-                self._values.append(fn())
+                value = fn()
                 run._seconds[name] = time.perf_counter() - t
-        except BaseException as e:  # handed to the main thread by result()
-            self._error = e
+                with self._done:
+                    self._values.append(value)
+                    self._done.notify_all()
+        except BaseException as e:  # handed to the main thread by result() and value()
+            with self._done:
+                self._error = e
+                self._done.notify_all()
 
     def result(self) -> list:
         self._thread.join()
         if self._error is not None:
             raise self._error
         return self._values
+
+    def value(self, i: int):
+        """Step `i`'s value, as soon as that step is done (the later ones may still run)."""
+        with self._done:
+            self._done.wait_for(lambda: len(self._values) > i or self._error is not None)
+            if len(self._values) > i:
+                return self._values[i]
+            raise self._error

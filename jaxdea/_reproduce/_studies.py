@@ -9,6 +9,7 @@ run's thread. The PID grid needs no identified model: it runs beside the fits.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -310,10 +311,10 @@ def _studies_beside(run: _Steps, model, rig, s, seed, key) -> _Background:
                           (SWEEP, lambda: _sweep(model, PAPER_CQ, PAPER_DELTA, s)))
 
 
-def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background, pid_grid: _Background) -> dict:
+def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Background, pid_grid: Callable) -> dict:
     """The control steps on the identified model, each with its figures: the IDA-PBC
     certificates and C_Q, δ (Figs. 10, 11), the tuning (Fig. 12), IDA-PBC against the PID
-    grid on the rig (Fig. 13; the grid from `pid_grid`, the second of its values) and the
+    grid on the rig (Fig. 13; `pid_grid()` gives the grid's `_pid_grid`) and the
     pressure step on this thread; the others from `beside` (`_studies_beside`). Returns
     their results under the report's keys."""
     say = run.say
@@ -330,7 +331,7 @@ def _control_studies(run: _Steps, figure, model, rig, s, key, beside: _Backgroun
     P_rig = float(prestretch_pressure(rig.tube, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     # the rig loops use the paper's gains, as its Figs. 13-17 do; the tuned ones are checked on the rig too
     tuned = {m: (tuning[m]["C_Q"], tuning[m]["delta"]) for m in ("gradient", "nelder-mead")}
-    pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned, pid_grid.result()[1])
+    pid, pid_curves = _pid(model, rig, P_rig, PAPER_CQ, PAPER_DELTA, s, key, tuned, pid_grid())
     plot_runs(figure("fig13"), pid_curves, "PID tuned at 1.88 cm vs IDA-PBC, rig (cf. Fig. 13)")
     run.step(PRESSURE_STEP)
     pstep, p_curves = _pressure_step(model, rig, PAPER_CQ, PAPER_DELTA, s, key)
