@@ -37,13 +37,16 @@ from ._settings import PAPER_TABLE2
 CAMPAIGNS = ("theta1", "theta2", "validation")
 
 
+def _n_records(s, campaigns=CAMPAIGNS) -> int:
+    return sum(len(conditions(c, quick=s.quick_campaigns)) for c in campaigns)
+
+
 def _campaign_runs(rig, seed, s, ramp: bool):
     """The campaigns' runs on the rig: the Θ1 ramp (`ramp`), which the first fit needs
     alone, or the others; each with the key of its place among all of them."""
-    n_ramp = len(conditions("theta1", quick=s.quick_campaigns))
-    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in CAMPAIGNS)
+    n_ramp = _n_records(s, ("theta1",))
     return run_campaigns(rig, CAMPAIGNS, seed, quick=s.quick_campaigns,
-                         only=range(n_ramp) if ramp else range(n_ramp, n))
+                         only=range(n_ramp) if ramp else range(n_ramp, _n_records(s)))
 
 
 def _write_campaigns(runs, rig, seed, out_dir, overwrite):
@@ -52,14 +55,17 @@ def _write_campaigns(runs, rig, seed, out_dir, overwrite):
 
 
 def _campaigns_message(s, seed) -> str:
-    n = sum(len(conditions(c, quick=s.quick_campaigns)) for c in CAMPAIGNS)
-    return f"campaigns on the virtual rig: {n} records (Θ1 ramp, Θ2 steps, validation), seed {seed}"
+    return f"campaigns on the virtual rig: {_n_records(s)} records (Θ1 ramp, Θ2 steps, validation), seed {seed}"
+
+
+def _fitted(recs) -> list:
+    return [r for r in recs if not r.metadata["campaign"].startswith("validation")]
 
 
 def _stage_inputs(recs, s):
     """What every stage of the fits is given: the records fitted, the start, the options
     and the parameters held."""
-    fit_recs = [r for r in recs if not r.metadata["campaign"].startswith("validation")]
+    fit_recs = _fitted(recs)
     start = default_start()
     # the prior of every stage is the start (fit_stage's prior_sigma, one e-fold), not the previous
     # stage's result: a prior that followed the chain let Θ1, fitted with the start's creep, take K1
@@ -100,7 +106,7 @@ def _identification(ramp_recs, more: Callable[[], list], truth: TubeParams, s, s
         + ("; K1 held at its start value)" if s.hold_k1 else ")"))
     f1 = fit_stage("theta1", fit_recs, start, fixed=fix_k1, coordinates=s.theta1_coordinates, **kw)
     tube = Tube(f1.params, start.geometry)
-    fit_recs = _stage_inputs(ramp_recs + more(), s)[0]
+    fit_recs = _fitted(ramp_recs + more())
     say(f"identification Θ2 = [η0, k_j, η_j, εr] for n = {', '.join(map(str, s.orders))} creep branches")
     order = fit_creep_order(fit_recs, tube, orders=s.orders, **kw)
     tube = Tube(order.best.params, start.geometry)

@@ -2,7 +2,8 @@
 result of the ones they run beside go on a second thread, so that the machine's second
 core compiles and runs them meanwhile: the heartbeat beside the campaigns and the fits;
 beside the first fit, which needs only the Θ1 ramp, the other campaigns, the joint
-refinement's programs and the PID grid on the rig; and three of the control studies beside the others.
+refinement's programs and the PID grid on the rig; and three of the control studies
+beside the others.
 """
 
 from __future__ import annotations
@@ -104,15 +105,16 @@ def reproduce(out_dir: str, *, quick: bool = False, seed: int = 0, overwrite: bo
     # the first fit needs only the ramp: beside it, the other records are run and all of
     # them written, the joint refinement's programs compiled on them, and then the PID grid,
     # which needs only the rig
-    every = {}
+    every = {}  # the records, for the steps after theirs on the same thread
 
     def other_campaigns():
-        every["runs"] = ramp + _campaign_runs(rig, seed, s, ramp=False)
-        _write_campaigns(every["runs"], rig, seed, out_dir, overwrite)
-        return [r.record for r in every["runs"]]
+        runs = ramp + _campaign_runs(rig, seed, s, ramp=False)
+        _write_campaigns(runs, rig, seed, out_dir, overwrite)
+        every["records"] = [r.record for r in runs]
+        return every["records"]
 
     rest = run.background((OTHER_CAMPAIGNS, other_campaigns),
-                          (AHEAD, lambda: _compile_fits_ahead([r.record for r in every["runs"]], s)),
+                          (AHEAD, lambda: _compile_fits_ahead(every["records"], s)),
                           (PID_GRID, lambda: _pid_grid(rig, s, key)))
     run.step("identification")
     model, idn = _identification(ramp_recs, lambda: rest.value(0)[len(ramp_recs):], truth.params, s, say)

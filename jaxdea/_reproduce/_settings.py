@@ -186,8 +186,8 @@ class _Steps:
 class _Background:
     """Steps on a second thread (`_Steps.background`). `result()` waits for them and
     returns their values in order, or raises the first step's error; `value(i)` waits
-    for step `i` only. The thread is a
-    daemon: a run interrupted on the main thread (Ctrl-C) does not wait for it."""
+    for step `i` only. The thread is a daemon: a run interrupted on the main thread
+    (Ctrl-C) does not wait for it."""
 
     def __init__(self, run: _Steps, steps):
         self._values: list = []
