@@ -194,6 +194,14 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
     1 kHz, zero-order hold, amplifier range, sensor noise, breakdown guard, the observer
     in the loop. The integrator never steps across a sample instant."""
     n = int(round(duration * rig.sample_rate)) + 1
+    return _rig_loop(rig, n, controller, as_input(pressure), blocked, key, x0)
+
+
+@eqx.filter_jit
+def _rig_loop(rig: VirtualRig, n: int, controller: SampledController, pressure, blocked: bool, key, x0):
+    """The rig's run and, along it, the law's reference and shaped energy: one compiled
+    program per loop (computed outside it, the energy's few dozen operations would each be
+    compiled on their own for every new horizon)."""
     run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0)
     law = controller.law
     xs_hat = run.controller_states[2]

@@ -43,7 +43,9 @@ def _itae(run) -> float:
 
 
 def _member(tree, i):
-    return jax.tree_util.tree_map(lambda a: a[i] if isinstance(a, jax.Array) and a.ndim > 0 else a, tree)
+    """Member `i` of a batch of runs, as host arrays (indexing the device arrays would
+    compile a slice for every shape)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[i] if isinstance(a, jax.Array) and a.ndim > 0 else a, tree)
 
 
 FIG11_SCALES = ((1.0, 1.0), (1 / 3, 1.0), (3.0, 1.0), (1.0, 1 / 3), (1.0, 3.0))
