@@ -441,6 +441,16 @@ API_CASES = [
      "unreachable"),
     ("a reference without a rise", lambda r: jaxdea.SmoothStep(0.0185, 0.0195, 0.0, 0.0), ControlError,
      "rise time 0.0"),
+    ("a closed loop that runs backwards",
+     lambda r: jaxdea.simulate_closed_loop(jaxdea.Tube(), jaxdea.IDAPBC(jaxdea.Tube(), 0.0195, 1.4e4), 1.4e4, -1.0),
+     ControlError, "duration = -1.0 s must be finite and > 0"),
+    ("a rig loop of no length",
+     lambda r: jaxdea.run_on_rig(jaxdea.VirtualRig(), jaxdea.SampledController(
+         jaxdea.IDAPBC(jaxdea.Tube(), 0.0195, 1.4e4), None), 1.4e4, 0.0),
+     ControlError, "duration = 0.0 s must be finite and > 0"),
+    ("a closed loop of text",
+     lambda r: jaxdea.simulate_closed_loop(jaxdea.Tube(), jaxdea.IDAPBC(jaxdea.Tube(), 0.0195, 1.4e4), 1.4e4, "3s"),
+     ControlError, "duration = '3s' must be a number of s"),
 ]
 
 

@@ -48,6 +48,18 @@ def _check_law(controller) -> None:
                            f"{type(controller).__name__}")
 
 
+def _samples(duration, rate) -> int:
+    """The samples of a loop of `duration` [s] at `rate` [Hz], both ends included."""
+    for name, value, unit in (("duration", duration, "s"), ("rate", rate, "Hz")):
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ControlError(f"{name} = {value!r} must be a number of {unit}") from None
+        if not (np.isfinite(v) and v > 0):
+            raise ControlError(f"{name} = {value!r} {unit} must be finite and > 0")
+    return int(round(float(duration) * float(rate))) + 1
+
+
 def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duration: float, *, rate: float = 1000.0,
                          substeps: int = 2, x0=None, u_limits=None, method: str = "rodas4",
                          voltage_disturbance=None, rtol: float | None = None,
@@ -67,7 +79,7 @@ def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duratio
     (`rosenbrock_step`).
     """
     pressure = as_input(pressure)
-    n = int(round(duration * rate)) + 1
+    n = _samples(duration, rate)
     _check_law(controller)
     if not is_traced(controller):
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
@@ -193,7 +205,7 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
     """The sampled-data loop through the virtual rig (the paper's section 5 experiments):
     1 kHz, zero-order hold, amplifier range, sensor noise, breakdown guard, the observer
     in the loop. The integrator never steps across a sample instant."""
-    n = int(round(duration * rig.sample_rate)) + 1
+    n = _samples(duration, rig.sample_rate)
     return _rig_loop(rig, n, controller, as_input(pressure), blocked, key, x0)
 
 
