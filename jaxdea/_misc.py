@@ -23,6 +23,24 @@ def strong_types(tree):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, a.dtype) if isinstance(a, jax.Array) else a, tree)
 
 
+def batch_mode() -> str:
+    """How the members of a batch run on this backend: `"map"` on the CPU (each member
+    its own loop, one after the other on each device: adaptive members do not wait for
+    the slowest, XLA:CPU gains nothing from running them in lock-step, and a program
+    that maps compiles the member once, where a vmap makes every `lax.cond` of the
+    member a select of both branches), `"vmap"` on accelerators (lock-step across the
+    batch, which is what a GPU wants)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def map_batch(member, batch):
+    """`member(b)` for every `b` along the leading axis of `batch` (a pytree), stacked:
+    `lax.map` or `vmap` as `batch_mode` says."""
+    if batch_mode() == "map":
+        return jax.lax.map(member, batch)
+    return jax.vmap(member)(batch)
+
+
 def check_overwrite(path: str, overwrite: bool) -> None:
     """Refuse to replace an existing file unless `overwrite`."""
     if not overwrite and os.path.exists(path):

@@ -31,7 +31,7 @@ import optax
 
 from .._errors import ParameterError
 from .._identify import STAGE_PARAMS
-from .._misc import strong_types
+from .._misc import map_batch, strong_types
 from .._model import Tube
 from .._rig import VirtualRig
 from .._statics import _first_root, pull_in
@@ -211,14 +211,14 @@ def _at_tube(inputs, d: _Design, tube, fixed, to_physical, pull_P, pull_u):
     one tube."""
     prob = eqx.tree_at(lambda q: q.tube, d.prob, tube)
     p = prob.layout.size()
-    # experiments of one syringe and grid are replayed together (one trace, vmapped)
+    # experiments of one syringe and grid are replayed together (one trace, `map_batch`)
     groups: dict = {}
     for i, inp in enumerate(inputs):
         groups.setdefault((inp.blocked, inp.n_grid), []).append(i)
     blocks, peaks = [None] * len(inputs), [None] * len(inputs)
     for members in groups.values():
-        B, pk = jax.vmap(lambda inp: _free_block(inp, prob, pull_P, pull_u, d.limits))(
-            _stack([inputs[i] for i in members]))
+        B, pk = map_batch(lambda inp: _free_block(inp, prob, pull_P, pull_u, d.limits),
+                          _stack([inputs[i] for i in members]))
         for j, i in enumerate(members):
             blocks[i], peaks[i] = B[j], pk[j]
     off = _offsets(d.widths)
@@ -232,8 +232,8 @@ def _objective(z, d: _Design):
     constraints' soft peaks. Over several tubes, the criterion is their mean and each
     peak their largest: every tube stays within the limits."""
     inputs = [_inputs(e, P, u) for e, (P, u) in zip(d.free, _knots(z, d))]
-    crits, peaks = jax.vmap(lambda *at: _at_tube(inputs, d, *at))(d.tubes, d.fixed, d.to_physical, d.pull_in_P,
-                                                                   d.pull_in_u)
+    crits, peaks = map_batch(lambda at: _at_tube(inputs, d, *at),
+                             (d.tubes, d.fixed, d.to_physical, d.pull_in_P, d.pull_in_u))
     crit, peaks = jnp.mean(crits), jnp.max(peaks, axis=0)
     ok = jnp.all(peaks < 1.0) & jnp.all(jnp.isfinite(crits))
     barrier = -d.limits.barrier * jnp.sum(jnp.log(jnp.where(ok, 1.0 - peaks, 1.0)))

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import JaxdeaError
+from .._misc import map_batch
 from .._model import Tube
 from ._coordinates import Layout
 from ._experiment import Experiment
@@ -21,7 +22,7 @@ from ._replay import replay, replay_substeps
 
 
 def _groups(exps: Sequence[Experiment]):
-    """Experiments stacked by (length, hold) for vmap."""
+    """Experiments stacked by (length, hold) for `map_batch`."""
     groups: dict = {}
     for e in exps:
         m = 0 if e.pressure_basis is None else int(e.pressure_basis.shape[1])
@@ -76,7 +77,7 @@ def _weighted_residuals(theta, groups, subs, layout, base, signals, sigma_radius
             dc = ramp[j0:j0 + m * k].reshape(m, k)
             j0 += m * k
             g = dataclasses.replace(g, pressure=g.pressure + jnp.einsum("rnk,rk->rn", g.pressure_basis, dc))
-        R, i = jax.vmap(lambda e, d, s: replay(tube, e, sub, "rodas4", freeze_jacobian, d, s))(g, dP, ds)
+        R, i = map_batch(lambda a: replay(tube, a[0], sub, "rodas4", freeze_jacobian, a[1], a[2]), (g, dP, ds))
         w = 1.0 if g.samples is None else jnp.sqrt(g.samples)
         if "radius" in signals:
             out.append(jnp.where(g.radius_mask, w * (R - g.radius) / sigma_radius, 0.0).ravel())

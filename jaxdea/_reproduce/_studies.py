@@ -27,6 +27,7 @@ from .._control import (
     step_metrics,
 )
 from .._deploy import PlantSet, check_summary, evaluate_gains, tune_deployable, tuning_problem
+from .._misc import map_batch
 from .._observe import EKF, Luenberger
 from .._params import params_to_dict
 from .._plot import plot_runs, plot_sweep, plot_tuning_history
@@ -52,7 +53,7 @@ FIG11_SCALES = ((1.0, 1.0), (1 / 3, 1.0), (3.0, 1.0), (1.0, 1 / 3), (1.0, 3.0))
 
 
 def _design_loops(model, P, s, C_Q=PAPER_CQ, delta=PAPER_DELTA):
-    """Figs. 10 and 11 in one vmapped call: the loop to 1.88 and 1.95 cm at the given
+    """Figs. 10 and 11 in one compiled call: the loop to 1.88 and 1.95 cm at the given
     gains, and at 1.95 cm with C_Q and δ scaled by 1/3 and 3 (on the identified model,
     as the paper's figures are simulations of its model)."""
     cases = [(TARGETS[0], 1.0, 1.0)] + [(TARGETS[1], a, b) for a, b in FIG11_SCALES]
@@ -62,9 +63,9 @@ def _design_loops(model, P, s, C_Q=PAPER_CQ, delta=PAPER_DELTA):
 
     @eqx.filter_jit
     def runs(b):
-        return jax.vmap(lambda c: simulate_closed_loop(
+        return map_batch(lambda c: simulate_closed_loop(
             model, IDAPBC(model, SmoothStep(PRESTRETCH, c[0], 0.0, 0.3), P, C_Q=c[1], delta=c[2]), P,
-            s.loop_duration))(b)
+            s.loop_duration), b)
 
     batch = runs(batch_in)
     ida, fig10 = {}, {}
@@ -162,8 +163,8 @@ def _pid_grid(rig, s, key):
 
     @eqx.filter_jit
     def pid_runs(g, reference):
-        return jax.vmap(lambda gi: run_on_rig(rig, SampledController(PID(gi[0], gi[1], gi[2], reference), None), P,
-                                              s.rig_duration, key=key))(g)
+        return map_batch(lambda gi: run_on_rig(rig, SampledController(PID(gi[0], gi[1], gi[2], reference), None), P,
+                                               s.rig_duration, key=key), g)
 
     grid = [{"kp": float(g[0]), "ki": float(g[1]), "kd": float(g[2])} for g in gains]
     runs = {}

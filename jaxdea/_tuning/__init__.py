@@ -13,6 +13,7 @@ The costs and their gradients (`_costs`), the tuners (`_tune`), and the batches 
 perturbed plants (`_sweeps`).
 """
 
+from .._misc import batch_mode as batch_mode
 from ._costs import Scenario as Scenario
 from ._costs import _cost_and_grad_jit as _cost_and_grad_jit
 from ._costs import _cost_jit as _cost_jit
@@ -31,7 +32,6 @@ from ._sweeps import _scaled_member as _scaled_member
 from ._sweeps import _sharded as _sharded
 from ._sweeps import _sharded_vmap as _sharded_vmap
 from ._sweeps import _vmapped as _vmapped
-from ._sweeps import batch_mode as batch_mode
 from ._sweeps import loop_metrics as loop_metrics
 from ._sweeps import monte_carlo as monte_carlo
 from ._sweeps import one_at_a_time_sweep as one_at_a_time_sweep

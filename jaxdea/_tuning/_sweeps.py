@@ -14,6 +14,7 @@ import numpy as np
 
 from .._control import IDAPBC, SmoothStep, simulate_closed_loop
 from .._inputs import Constant
+from .._misc import map_batch
 from .._model import Tube
 from .._params import TubeParams
 from .._statics import equilibrium, prestretch_pressure
@@ -67,18 +68,8 @@ def loop_metrics(plant: Tube, model: Tube, scenario: Scenario, C_Q, delta, *, ke
     }
 
 
-def batch_mode() -> str:
-    """How the members of a batch run on this backend: `"map"` on the CPU (each member
-    its own loop, one after the other on each device: adaptive members do not wait for
-    the slowest, and XLA:CPU gains nothing from running them in lock-step), `"vmap"` on
-    accelerators (lock-step across the batch, which is what a GPU wants)."""
-    return "map" if jax.default_backend() == "cpu" else "vmap"
-
-
 def _members(member, batch, args):
-    if batch_mode() == "map":
-        return jax.lax.map(lambda b: member(b, *args), batch)
-    return jax.vmap(lambda b: member(b, *args))(batch)
+    return map_batch(lambda b: member(b, *args), batch)
 
 
 @eqx.filter_jit
