@@ -50,14 +50,15 @@ def _check_law(controller) -> None:
 
 def _samples(duration, rate) -> int:
     """The samples of a loop of `duration` [s] at `rate` [Hz], both ends included."""
+    checked = []
     for name, value, unit in (("duration", duration, "s"), ("rate", rate, "Hz")):
         try:
-            v = float(value)
+            checked.append(float(value))
         except (TypeError, ValueError):
             raise ControlError(f"{name} = {value!r} must be a number of {unit}") from None
-        if not (np.isfinite(v) and v > 0):
+        if not (np.isfinite(checked[-1]) and checked[-1] > 0):
             raise ControlError(f"{name} = {value!r} {unit} must be finite and > 0")
-    return int(round(float(duration) * float(rate))) + 1
+    return int(round(checked[0] * checked[1])) + 1
 
 
 def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duration: float, *, rate: float = 1000.0,
