@@ -142,14 +142,15 @@ def _soft_max(x, tau):
     return tau * jax.nn.logsumexp(x / tau)
 
 
-def _run_member(factor, log_values, names, make_controller, model, params, scenario, loop, observer, noise, key,
-                rounding=False):
-    """One plant's closed loop: (ts, true radius, reference, applied voltage, commanded
-    voltage, active thickness, tripped)."""
+def _run_member(factor, log_values, names, make_controller, model, params, scenario, target, loop, observer, noise,
+                key, rounding=False):
+    """One plant's closed loop to `target` [m] (in place of the scenario's, so that it can be
+    traced): (ts, true radius, reference, applied voltage, commanded voltage, active
+    thickness, tripped)."""
     plant = Tube(_scale_params(model.params, dict(zip(params, factor))), model.geometry)
     P_ctl = prestretch_pressure(model, scenario.prestretch)
     P = prestretch_pressure(plant, scenario.prestretch)
-    ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
+    ref = SmoothStep(scenario.prestretch, target, 0.0, scenario.rise)
     law = make_controller(dict(zip(names, jnp.exp(log_values))), model, ref, P_ctl)
     n = int(round(scenario.duration * scenario.rate)) + 1
     x0 = equilibrium(plant, P, 0.0, check=False)
@@ -167,7 +168,7 @@ def _run_member(factor, log_values, names, make_controller, model, params, scena
                           (keep * rig.radius_sensor.resolution, keep * rig.pressure_sensor.resolution,
                            keep * rig.current_sensor.resolution))
         rig = rig if noise else rig.noiseless()
-        obs = (Luenberger.design(model, scenario.target, P_ctl, rig.dt) if observer == "luenberger"
+        obs = (Luenberger.design(model, target, P_ctl, rig.dt) if observer == "luenberger"
                else EKF.design(model, rig.dt) if observer == "ekf" else None)
         run = rig.run(n, SampledController(law, obs), Constant(P), key=key, x0=x0)
         ts, R, u, xs = run.ts, run.true_radius, run.voltage, run.states
@@ -176,29 +177,29 @@ def _run_member(factor, log_values, names, make_controller, model, params, scena
     return ts, R, jax.vmap(ref)(ts), u, u_cmd, ha, tripped
 
 
-def _member_terms(factor, log_values, names, make_controller, model, params, scenario, loop, observer, noise, key,
-                  limits: Limits, rounding=False):
+def _member_terms(factor, log_values, names, make_controller, model, params, scenario, target, loop, observer, noise,
+                  key, limits: Limits, rounding=False):
     """Cost (30), the soft and the true peaks of each constraint in units of its limit,
-    the guard's trip, and the step's metrics of one plant's loop."""
+    the guard's trip, and the step's metrics of one plant's loop to `target` [m]."""
     ts, R, ref, u, u_cmd, ha, tripped = _run_member(factor, log_values, names, make_controller, model, params,
-                                                    scenario, loop, observer, noise, key, rounding)
+                                                    scenario, target, loop, observer, noise, key, rounding)
     u_amp = jnp.clip(u_cmd, 0.0, limits.max_voltage)
     ratios = {"field": u_amp / ha / limits.max_field, "voltage": u_cmd / limits.max_voltage}
     if limits.slew_rate is not None:
         du = (u[1:] - u[:-1]) / (ts[1:] - ts[:-1])
         ratios["slew"] = jnp.sqrt(du**2 + (1e-3 * limits.slew_rate) ** 2) / limits.slew_rate
     if limits.max_overshoot is not None:
-        ratios["overshoot"] = (R - scenario.target) / limits.max_overshoot
+        ratios["overshoot"] = (R - target) / limits.max_overshoot
     soft = jnp.stack([_soft_max(ratios[c], limits.sharpness) for c in limits.names])
     peak = jnp.stack([jnp.max(ratios[c]) for c in limits.names])
     cost = tracking_cost(ts, R, ref, u)
     k = max(2, ts.shape[0] // 10)
-    tail = R[-k:] - scenario.target
-    step = abs(scenario.target - scenario.prestretch)
+    tail = R[-k:] - target
+    step = jnp.abs(target - scenario.prestretch)
     stable = (jnp.all(jnp.isfinite(R)) & ~tripped & (jnp.max(tail) - jnp.min(tail) < 0.1 * step)
               & (jnp.max(jnp.abs(tail)) < 0.25 * step))
     metrics = {"cost": cost, "steady_state_error_m": jnp.mean(jnp.abs(tail)),
-               "overshoot_m": jnp.maximum(jnp.max(R - scenario.target), 0.0),
+               "overshoot_m": jnp.maximum(jnp.max(R - target), 0.0),
                "peak_field_V_per_m": jnp.max(u_amp / ha), "peak_voltage_V": jnp.max(u_cmd),
                "tripped": tripped, "stable": stable}
     return cost, soft, peak, tripped, metrics

@@ -69,10 +69,12 @@ class TuningProblem(eqx.Module):
     seed: int = eqx.field(static=True)
     rounding: jax.Array = eqx.field(default=False, converter=lambda r: jnp.asarray(r, bool))
 
-    def terms(self, log_values):
-        """Per plant: cost, soft peaks, true peaks, tripped, metrics."""
+    def terms(self, log_values, target=None):
+        """Per plant: cost, soft peaks, true peaks, tripped, metrics; `target` [m] in place
+        of the scenario's (a traced value)."""
         key = jax.random.key(self.seed)
-        args = (log_values, self.names, self.make_controller, self.model, self.params, self.scenario,
+        target = self.scenario.target if target is None else target
+        args = (log_values, self.names, self.make_controller, self.model, self.params, self.scenario, target,
                 self.loop, self.observer, self.noise, key, self.limits, self.rounding)
         return _members(_member_terms, self.factors, args)
 
@@ -85,9 +87,9 @@ class TuningProblem(eqx.Module):
         return dataclasses.replace(self, factors=jnp.asarray(plants.factors, jnp.float64), params=tuple(plants.params),
                                    plants_label=plants.label)
 
-    def barrier(self, log_values, mu, scale):
+    def barrier(self, log_values, mu, scale, target=None):
         """$F_\\mu$ (module docstring) and the statistic of the costs."""
-        cost, soft, _, tripped, _ = self.terms(log_values)
+        cost, soft, _, tripped, _ = self.terms(log_values, target)
         stat = statistic(cost, self.statistic)
         margin = 1.0 - soft
         ok = jnp.all(margin > 0) & ~jnp.any(tripped) & jnp.all(jnp.isfinite(cost))
@@ -96,29 +98,52 @@ class TuningProblem(eqx.Module):
         return jnp.where(ok, value, jnp.inf), stat
 
 
-@eqx.filter_jit
-def _terms_jit(problem: TuningProblem, log_values):
-    return problem.terms(log_values)
+def _target_apart(problem: TuningProblem):
+    """`problem` with the target taken out of its scenario (a static argument of the
+    compiled programs), and the target as an array: one compiled program serves every
+    target."""
+    sc = problem.scenario
+    apart = dataclasses.replace(problem, scenario=dataclasses.replace(sc, target=0.0))
+    return apart, jnp.asarray(sc.target, jnp.float64)
 
 
 @eqx.filter_jit
-def _value_jit(problem: TuningProblem, log_values, mu, scale):
-    return problem.barrier(log_values, mu, scale)
+def _terms_at(problem: TuningProblem, target, log_values):
+    return problem.terms(log_values, target)
 
 
-def _value_and_gradient(problem: TuningProblem, log_values, mu, scale):
+@eqx.filter_jit
+def _value_at(problem: TuningProblem, target, log_values, mu, scale):
+    return problem.barrier(log_values, mu, scale, target)
+
+
+def _value_and_gradient(problem: TuningProblem, log_values, mu, scale, target=None):
     """$F_\\mu$, its exact gradient (forward mode, one pass for all parameters) and the
     statistic."""
 
     def f(x):
-        v, stat = problem.barrier(x, mu, scale)
+        v, stat = problem.barrier(x, mu, scale, target)
         return v, (v, stat)
 
     g, (v, stat) = jax.jacfwd(f, has_aux=True)(log_values)
     return v, g, stat
 
 
-_value_and_grad_jit = eqx.filter_jit(_value_and_gradient)
+@eqx.filter_jit
+def _value_and_grad_at(problem: TuningProblem, target, log_values, mu, scale):
+    return _value_and_gradient(problem, log_values, mu, scale, target)
+
+
+def _terms_jit(problem: TuningProblem, log_values):
+    return _terms_at(*_target_apart(problem), log_values)
+
+
+def _value_jit(problem: TuningProblem, log_values, mu, scale):
+    return _value_at(*_target_apart(problem), log_values, mu, scale)
+
+
+def _value_and_grad_jit(problem: TuningProblem, log_values, mu, scale):
+    return _value_and_grad_at(*_target_apart(problem), log_values, mu, scale)
 
 
 @dataclasses.dataclass
