@@ -86,7 +86,7 @@ class Settings:
                         loop_duration=1.0, tune_duration=1.0,
                         tune_steps=30, deploy_duration=1.0, deploy_steps=8, deploy_batch=0, deploy_check=100,
                         pid_grid=((3e6, 1e-3), (3e7, 3e-3), (3e7, 0.0), (1e8, 1e-3)),
-                        rig_duration=2.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
+                        rig_duration=3.0, observer_steps=(0.2e-3, 0.5e-3), observer_duration=3.0,
                         pressure_duration=2.5, heart_steps=0, pressure_ekf=False)
 
 
