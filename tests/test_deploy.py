@@ -89,3 +89,29 @@ def test_cli_tune_writes_gains_margins_check_and_figure(tmp_path, capsys):
     assert out.read_bytes() == before
     assert main(["tune", "--method", "nelder-mead", "--out", str(tmp_path / "nm.json")]) == 2
     assert "add --paper" in capsys.readouterr().err
+
+
+def test_one_compiled_program_serves_every_target(problem):
+    """The target is traced, not a static part of the program: the gains evaluated on a
+    loop that stays at the pre-stretch compile nothing new, and that loop stays at rest
+    where the step's loop is still on its way."""
+    import dataclasses
+
+    from jax import monitoring
+
+    step = evaluate_gains(problem, PAPER)
+    at_rest = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=SCENARIO.prestretch))
+    compiles = []
+
+    def listen(event, _duration, **_kw):
+        if event.endswith("backend_compile_duration"):
+            compiles.append(event)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        rest = evaluate_gains(at_rest, PAPER)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert np.all(rest["steady_state_error_m"] < 1e-7) and np.all(rest["overshoot_m"] < 1e-7)
+    assert np.all(step["steady_state_error_m"] > 1e-5)
