@@ -82,6 +82,8 @@ class Settings:
 
     @staticmethod
     def quick() -> Settings:
+        # the Fig. 13 loops run for the observer study's horizon: IDA-PBC with its observer on
+        # the rig is then one compiled program for both
         return Settings(quick_campaigns=True, orders=(2,), max_steps=12, joint_steps=15, rho_stage=False,
                         loop_duration=1.0, tune_duration=1.0,
                         tune_steps=30, deploy_duration=1.0, deploy_steps=8, deploy_batch=0, deploy_check=100,
