@@ -2,11 +2,13 @@
 batch objective against central differences, the barrier keeping every plant within its
 limits, refused infeasible starts, and `jaxdea tune` end to end."""
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import monitoring
 
 import jaxdea  # noqa: F401
 from jaxdea import Limits, ParameterError, PlantSet, Scenario, evaluate_gains, tune_deployable, tuning_problem
@@ -95,10 +97,6 @@ def test_one_compiled_program_serves_every_target(problem):
     """The target is traced, not a static part of the program: the gains evaluated on a
     loop that stays at the pre-stretch compile nothing new, and that loop stays at rest
     where the step's loop is still on its way."""
-    import dataclasses
-
-    from jax import monitoring
-
     step = evaluate_gains(problem, PAPER)
     at_rest = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=SCENARIO.prestretch))
     compiles = []

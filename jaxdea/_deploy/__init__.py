@@ -22,7 +22,6 @@ from ._problem import TuningProblem as TuningProblem
 from ._problem import _infeasible as _infeasible
 from ._problem import _terms_jit as _terms_jit
 from ._problem import _value_and_grad_jit as _value_and_grad_jit
-from ._problem import _value_and_gradient as _value_and_gradient
 from ._problem import _value_jit as _value_jit
 from ._problem import check_summary as check_summary
 from ._problem import evaluate_gains as evaluate_gains

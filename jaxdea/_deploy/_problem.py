@@ -117,7 +117,8 @@ def _value_at(problem: TuningProblem, target, log_values, mu, scale):
     return problem.barrier(log_values, mu, scale, target)
 
 
-def _value_and_gradient(problem: TuningProblem, log_values, mu, scale, target=None):
+@eqx.filter_jit
+def _value_and_grad_at(problem: TuningProblem, target, log_values, mu, scale):
     """$F_\\mu$, its exact gradient (forward mode, one pass for all parameters) and the
     statistic."""
 
@@ -127,11 +128,6 @@ def _value_and_gradient(problem: TuningProblem, log_values, mu, scale, target=No
 
     g, (v, stat) = jax.jacfwd(f, has_aux=True)(log_values)
     return v, g, stat
-
-
-@eqx.filter_jit
-def _value_and_grad_at(problem: TuningProblem, target, log_values, mu, scale):
-    return _value_and_gradient(problem, log_values, mu, scale, target)
 
 
 def _terms_jit(problem: TuningProblem, log_values):
