@@ -32,11 +32,12 @@ def _r_range(tube: Tube):
     return -0.3 * r0, 1.5 * r0
 
 
-def _first_root(f, lo, hi, what: str, check: bool = True):
-    """First root of `f` on [lo, hi] where it changes sign from + to -.
+def _root(f, lo, hi):
+    """The first root of `f` on [lo, hi] where it changes sign from + to -, and whether
+    there is one (the root is NaN where there is none).
 
     `f(r)` is the net outward force: positive below the equilibrium, negative above.
-    Returns the root with implicit-function gradients; NaN and an error if none.
+    The root carries implicit-function derivatives.
     """
     grid = jnp.linspace(lo, hi, _GRID)
     vals = jax.vmap(f)(jax.lax.stop_gradient(grid))
@@ -71,10 +72,15 @@ def _first_root(f, lo, hi, what: str, check: bool = True):
 
     y = newton(newton(x))
     root = x + (y - jax.lax.stop_gradient(y))
-    root = jnp.where(found, root, jnp.nan)
+    return jnp.where(found, root, jnp.nan), found
+
+
+def _checked_root(root, found, lo, hi, what: str, check: bool = True):
+    """`root` from `_root`, with `StaticsError` where there is none (outside jit), or
+    `eqx.error_if` (inside); with `check=False` the NaN as it is."""
     if not check:
         return root
-    if not is_traced(root):
+    if not is_traced(found):
         if not bool(found):
             raise StaticsError(f"no {what}: the force balance has no root for r in "
                                f"[{float(lo)*1e3:.2f}, {float(hi)*1e3:.2f}] mm")
@@ -98,6 +104,18 @@ def _net_force_charge(tube: Tube, pressure, charge):
     return f
 
 
+# the roots as compiled programs, one for every tube and load: the public functions are
+# called outside jit as often as inside (a controller's set point, a record's start)
+@jax.jit
+def _equilibrium_root(tube: Tube, pressure, voltage):
+    return _root(_net_force_voltage(tube, pressure, voltage), *_r_range(tube))
+
+
+@jax.jit
+def _equilibrium_charge_root(tube: Tube, pressure, charge):
+    return _root(_net_force_charge(tube, pressure, charge), *_r_range(tube))
+
+
 def equilibrium(tube: Tube, pressure, voltage=0.0, *, check: bool = True):
     """The equilibrium state for constant pressure $P$ [Pa] and voltage $u$ [V].
 
@@ -109,8 +127,8 @@ def equilibrium(tube: Tube, pressure, voltage=0.0, *, check: bool = True):
     pressure = jnp.asarray(pressure, jnp.float64)
     voltage = jnp.asarray(voltage, jnp.float64)
     lo, hi = _r_range(tube)
-    r = _first_root(_net_force_voltage(tube, pressure, voltage), lo, hi,
-                    f"equilibrium at P={_fmt(pressure, 'Pa')}, u={_fmt(voltage, 'V')}", check)
+    r = _checked_root(*_equilibrium_root(tube, pressure, voltage), lo, hi,
+                      f"equilibrium at P={_fmt(pressure, 'Pa')}, u={_fmt(voltage, 'V')}", check)
     Rs, Rp = tube.series_resistance(r), tube.parallel_resistance(r)
     Q = tube.capacitance(r) * voltage * Rp / (Rs + Rp)
     return tube.state(r, 0.0, None, Q)
@@ -122,8 +140,8 @@ def equilibrium_charge(tube: Tube, pressure, charge):
     pressure = jnp.asarray(pressure, jnp.float64)
     charge = jnp.asarray(charge, jnp.float64)
     lo, hi = _r_range(tube)
-    r = _first_root(_net_force_charge(tube, pressure, charge), lo, hi,
-                    f"equilibrium at P={_fmt(pressure, 'Pa')}, Q={_fmt(charge, 'C')}")
+    r = _checked_root(*_equilibrium_charge_root(tube, pressure, charge), lo, hi,
+                      f"equilibrium at P={_fmt(pressure, 'Pa')}, Q={_fmt(charge, 'C')}")
     return tube.state(r, 0.0, None, charge)
 
 
@@ -205,15 +223,19 @@ def pull_in(tube: Tube, pressure) -> PullIn:
     the first maximum of the static voltage–radius curve, where $du/dR = 0$."""
     pressure = jnp.asarray(pressure, jnp.float64)
     R0 = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
-    u = lambda R: static_voltage(tube, pressure, R)  # noqa: E731
-    du = jax.grad(u)
-    lo = R0 + 1e-6
-    hi = tube.geometry.r0 * 2.5
-    # first maximum: du/dR goes from + to -
-    R = _first_root(lambda r: du(r + tube.geometry.r0), lo - tube.geometry.r0,
-                    hi - tube.geometry.r0, f"pull-in point at P={_fmt(pressure, 'Pa')}")
-    R = R + tube.geometry.r0
-    return PullIn(R, u(R))
+    r0 = tube.geometry.r0
+    R, found = _pull_in_root(tube, pressure, R0)
+    R = _checked_root(R, found, R0 + 1e-6 - r0, 1.5 * r0, f"pull-in point at P={_fmt(pressure, 'Pa')}") + r0
+    return PullIn(R, static_voltage(tube, pressure, R))
+
+
+@jax.jit
+def _pull_in_root(tube: Tube, pressure, R0):
+    """The displacement of the static curve's first maximum beyond the radius `R0` of
+    the u = 0 equilibrium, where du/dR goes from + to -."""
+    r0 = tube.geometry.r0
+    du = jax.grad(lambda R: static_voltage(tube, pressure, R))
+    return _root(lambda r: du(r + r0), R0 + 1e-6 - r0, 1.5 * r0)
 
 
 def _fmt(x, unit):

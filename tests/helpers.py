@@ -65,3 +65,27 @@ def interrupted(args, started: str, delay: float, cwd=None):
     lines = [ln for ln in err.strip().splitlines() if not ln.startswith("[jaxdea")]  # progress aside
     assert "Traceback" not in err and len(lines) == 1 and "interrupted" in lines[0], err
     return err
+
+
+class compile_count:
+    """`with compile_count() as n:` counts the programs XLA compiles in the block (`n.value`),
+    from `jax.monitoring`'s backend-compile events."""
+
+    def __enter__(self):
+        from jax import monitoring
+
+        self.value = 0
+
+        def listen(event, _duration, **_kw):
+            if event.endswith("backend_compile_duration"):
+                self.value += 1
+
+        self._listen = listen
+        monitoring.register_event_duration_secs_listener(listen)
+        return self
+
+    def __exit__(self, *exc):
+        from jax import monitoring
+
+        monitoring.unregister_event_duration_listener(self._listen)
+        return False

@@ -8,7 +8,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax import monitoring
+from helpers import compile_count
 
 import jaxdea  # noqa: F401
 from jaxdea import Limits, ParameterError, PlantSet, Scenario, evaluate_gains, tune_deployable, tuning_problem
@@ -99,17 +99,8 @@ def test_one_compiled_program_serves_every_target(problem):
     where the step's loop is still on its way."""
     step = evaluate_gains(problem, PAPER)
     at_rest = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=SCENARIO.prestretch))
-    compiles = []
-
-    def listen(event, _duration, **_kw):
-        if event.endswith("backend_compile_duration"):
-            compiles.append(event)
-
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with compile_count() as compiles:
         rest = evaluate_gains(at_rest, PAPER)
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
-    assert compiles == []
+    assert compiles.value == 0
     assert np.all(rest["steady_state_error_m"] < 1e-7) and np.all(rest["overshoot_m"] < 1e-7)
     assert np.all(step["steady_state_error_m"] > 1e-5)

@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import MMHG, P_PRESTRETCH, TUBE
+from helpers import MMHG, P_PRESTRETCH, TUBE, compile_count
 
 import jaxdea
 from jaxdea import StaticsError
@@ -17,6 +17,22 @@ def test_equilibrium_is_stationary(P_mmHg, u):
     assert abs(float(f[1])) < 1e-9 * force_scale
     np.testing.assert_array_equal(f[0], 0.0)
     assert abs(float(f[-1])) < 1e-12 * float(x[-1] + 1e-12) * 1e3 + 1e-18
+
+
+def test_equilibria_outside_jit_compile_once_for_every_tube_and_load():
+    """A controller's set point, a record's start: equilibria asked for outside jit run one
+    compiled program, whatever the tube's parameters, the pressure and the voltage."""
+    jaxdea.equilibrium(TUBE, P_PRESTRETCH, 0.0)
+    jaxdea.pull_in(TUBE, P_PRESTRETCH)
+    other = jaxdea.perturbed_tube(jax.random.key(3), 0.1, TUBE)
+    with compile_count() as compiles:
+        loads = ((80 * MMHG, 2e3), (P_PRESTRETCH, 4e3))
+        states = [jaxdea.equilibrium(tube, P, u) for tube in (TUBE, other) for P, u in loads]
+        pull_in = jaxdea.pull_in(other, 90 * MMHG)
+    assert compiles.value == 0
+    assert float(TUBE.radius(states[1])) > float(TUBE.radius(states[0]))
+    assert float(TUBE.radius(states[3])) != float(TUBE.radius(states[1]))  # the other tube's own
+    assert 0 < float(pull_in.voltage) < 1e4
 
 
 def test_equilibrium_charge_is_stationary():

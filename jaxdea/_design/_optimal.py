@@ -34,7 +34,7 @@ from .._identify import STAGE_PARAMS
 from .._misc import map_batch, strong_types
 from .._model import Tube
 from .._rig import VirtualRig
-from .._statics import _first_root, pull_in
+from .._statics import _checked_root, _root, prestretch_pressure, pull_in
 from ..constants import BREAKDOWN_FIELD, MMHG
 from ._campaign import DesignedExperiment, total_duration
 from ._information import (
@@ -94,12 +94,15 @@ class DesignLimits:
 def limit_point(tube: Tube):
     """The limit point of the tube under a prescribed pressure at u = 0: the radius [m]
     and the pressure [Pa] of the pressure–radius curve's maximum."""
-    from .._statics import prestretch_pressure
-
     r0 = tube.geometry.r0
-    slope = jax.grad(lambda r: prestretch_pressure(tube, r + r0))
-    r = _first_root(slope, 1e-4, 1.5 * r0, "limit point of the pressure-radius curve")
+    r = _checked_root(*_limit_root(tube), 1e-4, 1.5 * r0, "limit point of the pressure-radius curve")
     return float(r + r0), float(prestretch_pressure(tube, r + r0))
+
+
+@jax.jit
+def _limit_root(tube: Tube):
+    r0 = tube.geometry.r0
+    return _root(jax.grad(lambda r: prestretch_pressure(tube, r + r0)), 1e-4, 1.5 * r0)
 
 
 def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
