@@ -11,7 +11,7 @@ import time
 from .._cache import enable_compilation_cache
 from .._errors import JaxdeaError
 from . import control, design, heartbeat, identify, reproduce, rig, simulate, statics, sweep, tune
-from ._args import _STARTED
+from ._args import _STARTED, _stderr_line
 
 EPILOG_MAIN = """\
 examples:
@@ -82,14 +82,14 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except JaxdeaError as e:  # the user's input; any other exception is a bug, with its traceback
-        print(f"jaxdea {args.command}: error: {e}", file=sys.stderr)
+        _stderr_line(f"jaxdea {args.command}: error: {e}")
         return 2
     except OSError as e:  # permission, missing folder, is-a-directory, disk full...
         where = f": {e.filename}" if e.filename else ""
-        print(f"jaxdea {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        _stderr_line(f"jaxdea {args.command}: error: {e.strerror or e}{where}")
         return 2
     except KeyboardInterrupt:
-        print(f"jaxdea {args.command}: interrupted (no file was left half-written)", file=sys.stderr)
+        _stderr_line(f"jaxdea {args.command}: interrupted (no file was left half-written)")
         if argv is None:
             # the program itself: leave at once, without waiting for (or tearing down under)
             # the compilations that the interrupt left running in XLA's threads

@@ -158,9 +158,16 @@ def _out_paths(out: str, force: bool, suffixes=(".png",)):
 _STARTED = [time.perf_counter()]  # when the command began (reset by main)
 
 
+def _stderr_line(text: str) -> None:
+    """`text` as one whole line on stderr, written at once: a progress line from a second
+    thread and the message of a Ctrl-C never run into each other."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
 def _progress(msg: str) -> None:
     """A progress line on stderr, with the time since the command began."""
-    print(f"[jaxdea {time.perf_counter() - _STARTED[0]:6.1f} s] {msg}", file=sys.stderr, flush=True)
+    _stderr_line(f"[jaxdea {time.perf_counter() - _STARTED[0]:6.1f} s] {msg}")
 
 
 def _si_or_unit(dimension):

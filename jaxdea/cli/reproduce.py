@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-from ._args import add_output, add_seed
+from ._args import _stderr_line, add_output, add_seed
 
 
 def register(sub) -> None:
@@ -35,7 +34,7 @@ def run(args) -> int:
 
     # reproduce's own progress lines carry the time since it began
     res = reproduce(args.out, quick=args.quick, seed=args.seed, overwrite=args.force,
-                    progress=lambda msg: print(f"[jaxdea] {msg}", file=sys.stderr, flush=True))
+                    progress=lambda msg: _stderr_line(f"[jaxdea] {msg}"))
     idn = res["identification"]["parameters"]
     print(f"identified eps_r {idn['eps_r']['relative_error'] * 100:+.3f} %, C1 "
           f"{idn['C1']['relative_error'] * 100:+.3f} %, "
