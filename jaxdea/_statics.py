@@ -224,18 +224,19 @@ def pull_in(tube: Tube, pressure) -> PullIn:
     pressure = jnp.asarray(pressure, jnp.float64)
     R0 = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
     r0 = tube.geometry.r0
-    R, found = _pull_in_root(tube, pressure, R0)
-    R = _checked_root(R, found, R0 + 1e-6 - r0, 1.5 * r0, f"pull-in point at P={_fmt(pressure, 'Pa')}") + r0
-    return PullIn(R, static_voltage(tube, pressure, R))
+    # the displacements from just beyond the u = 0 equilibrium to 2.5 r0
+    lo, hi = R0 + 1e-6 - r0, 1.5 * r0
+    R = _checked_root(*_pull_in_root(tube, pressure, lo, hi), lo, hi, f"pull-in point at P={_fmt(pressure, 'Pa')}")
+    return PullIn(R + r0, static_voltage(tube, pressure, R + r0))
 
 
 @jax.jit
-def _pull_in_root(tube: Tube, pressure, R0):
-    """The displacement of the static curve's first maximum beyond the radius `R0` of
-    the u = 0 equilibrium, where du/dR goes from + to -."""
+def _pull_in_root(tube: Tube, pressure, lo, hi):
+    """The displacement of the static curve's first maximum on [lo, hi], where du/dR
+    goes from + to -."""
     r0 = tube.geometry.r0
     du = jax.grad(lambda R: static_voltage(tube, pressure, R))
-    return _root(lambda r: du(r + r0), R0 + 1e-6 - r0, 1.5 * r0)
+    return _root(lambda r: du(r + r0), lo, hi)
 
 
 def _fmt(x, unit):

@@ -95,14 +95,16 @@ def limit_point(tube: Tube):
     """The limit point of the tube under a prescribed pressure at u = 0: the radius [m]
     and the pressure [Pa] of the pressure–radius curve's maximum."""
     r0 = tube.geometry.r0
-    r = _checked_root(*_limit_root(tube), 1e-4, 1.5 * r0, "limit point of the pressure-radius curve")
+    lo, hi = 1e-4, 1.5 * r0
+    r = _checked_root(*_limit_root(tube, lo, hi), lo, hi, "limit point of the pressure-radius curve")
     return float(r + r0), float(prestretch_pressure(tube, r + r0))
 
 
 @jax.jit
-def _limit_root(tube: Tube):
+def _limit_root(tube: Tube, lo, hi):
+    """The displacement on [lo, hi] where the pressure–radius curve's slope changes sign."""
     r0 = tube.geometry.r0
-    return _root(jax.grad(lambda r: prestretch_pressure(tube, r + r0)), 1e-4, 1.5 * r0)
+    return _root(jax.grad(lambda r: prestretch_pressure(tube, r + r0)), lo, hi)
 
 
 def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
