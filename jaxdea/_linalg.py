@@ -139,8 +139,10 @@ def lu_solve_transpose(lu: LU, b):
 
 
 def _matvec(A, x):
-    n = A.shape[0]
-    return jnp.stack([sum(A[i, j] * x[j] for j in range(n)) for i in range(n)])
+    # a reduction over whole rows, not a dot (which would leave the loop's kernel) and not
+    # a written-out sum: `custom_linear_solve` traces this for every solve, though only
+    # the derivatives evaluate it
+    return jnp.sum(A * x[None, :], axis=1)
 
 
 def growth(lu: LU, A):
@@ -151,7 +153,7 @@ def growth(lu: LU, A):
     n = len(lu.inv_diag)
     big_l = max_entry([jnp.abs(lu.a[i][j]) for i in range(n) for j in range(i)] or [jnp.zeros((), A.dtype)])
     big_u = max_entry([jnp.abs(lu.a[i][j]) for i in range(n) for j in range(i, n)])
-    big_a = max_entry([jnp.abs(A[i, j]) for i in range(n) for j in range(n)])
+    big_a = jnp.max(jnp.abs(A))
     return jnp.maximum(big_l, 1.0) * big_u / big_a
 
 
