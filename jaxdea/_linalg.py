@@ -9,10 +9,11 @@ trace time, so a time loop built on it stays one kernel; under `vmap` every entr
 becomes a vector over the batch.
 
 Without row exchanges (the Rosenbrock steps' fast path) the elimination is written out
-over the matrix entries (Doolittle). With partial pivoting it works on whole rows: per
-column an `argmax`, a row exchange by masks and a rank-one update, a few array
-operations instead of the cubic number of scalar selects that exchanging entries one by
-one would take, so the pivoted fallback adds little to a program's size and compile time.
+over the matrix entries (Doolittle). With partial pivoting it works on whole rows, in a
+loop over the columns: per column an `argmax`, a row exchange by masks and a rank-one
+update, a few array operations instead of the cubic number of scalar selects that
+exchanging entries one by one would take, traced once for all columns, so the pivoted
+fallback adds little to a program's size and compile time.
 The solves apply the row exchanges as one gather by the permutation.
 
 `lu_factor` and `lu_solve` follow the meaning of their `jax.scipy.linalg` namesakes:
@@ -63,22 +64,29 @@ def lu_factor(A, pivot: bool = True) -> LU:
 
 
 def _pivoted_factors(A) -> LU:
-    """Partial pivoting on whole rows: column `k`'s pivot row `p` (the first largest
-    |a_ik| for i >= k) is exchanged with row `k` by masks, then the rows below are
-    eliminated by one rank-one update."""
+    """Partial pivoting on whole rows, in one `lax.fori_loop` over the columns: column
+    `k`'s pivot row `p` (the first largest |a_ik| for i >= k) is exchanged with row `k`
+    by masks, then the rows below are eliminated by one rank-one update. The loop's body
+    is traced and compiled once, not once per column: under `vmap`, where both branches
+    of the fallback's `lax.cond` run, the unrolled columns made up most of a batched
+    program's size."""
     n = A.shape[0]
     rows = jnp.arange(n)
-    order = rows  # row i of the permuted matrix is row order[i] of A
-    for k in range(n):
+
+    def column(k, carry):
+        A, order = carry  # row i of the permuted matrix is row order[i] of A
         p = jnp.argmax(jnp.where(rows >= k, jnp.abs(A[:, k]), -1.0))
         at_k, at_p = rows == k, rows == p
-        row_p = jnp.sum(jnp.where(at_p[:, None], A, 0.0), axis=0)
+        row_p = jnp.sum(jnp.where(at_p[:, None], A, 0.0), axis=0)  # p differs across a batch: no gather
         A = jnp.where(at_k[:, None], row_p, jnp.where(at_p[:, None], A[k], A))
         order = jnp.where(at_k, jnp.sum(jnp.where(at_p, order, 0)), jnp.where(at_p, order[k], order))
         after = rows > k  # the rows below the pivot, and the columns right of it
         factors = jnp.where(after, A[:, k] / A[k, k], 0.0)
         A = A - factors[:, None] * jnp.where(after, A[k], 0.0)[None, :]
         A = jnp.where(at_k[None, :] & after[:, None], factors[:, None], A)
+        return A, order
+
+    A, order = jax.lax.fori_loop(0, n, column, (A, rows))
     a = [[A[i, j] for j in range(n)] for i in range(n)]
     inverse = jnp.sum(jnp.where(order[None, :] == rows[:, None], rows[None, :], 0), axis=1)
     return LU(a, [1.0 / a[k][k] for k in range(n)], order, inverse)
