@@ -67,9 +67,8 @@ def _pivoted_factors(A) -> LU:
     """Partial pivoting on whole rows, in one `lax.fori_loop` over the columns: column
     `k`'s pivot row `p` (the first largest |a_ik| for i >= k) is exchanged with row `k`
     by masks, then the rows below are eliminated by one rank-one update. The loop's body
-    is traced and compiled once, not once per column: under `vmap`, where both branches
-    of the fallback's `lax.cond` run, the unrolled columns made up most of a batched
-    program's size."""
+    is traced and compiled once, not once per column: under `vmap` both branches of the
+    fallback's `lax.cond` run, so its size counts in every batched program."""
     n = A.shape[0]
     rows = jnp.arange(n)
 
