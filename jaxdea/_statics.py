@@ -224,10 +224,10 @@ def pull_in(tube: Tube, pressure) -> PullIn:
     pressure = jnp.asarray(pressure, jnp.float64)
     R0 = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
     r0 = tube.geometry.r0
-    # the displacements from just beyond the u = 0 equilibrium to 2.5 r0
+    # the search interval in displacement: from just beyond the u = 0 equilibrium to a radius of 2.5 r0
     lo, hi = R0 + 1e-6 - r0, 1.5 * r0
-    R = _checked_root(*_pull_in_root(tube, pressure, lo, hi), lo, hi, f"pull-in point at P={_fmt(pressure, 'Pa')}")
-    return PullIn(R + r0, static_voltage(tube, pressure, R + r0))
+    R = _checked_root(*_pull_in_root(tube, pressure, lo, hi), lo, hi, f"pull-in point at P={_fmt(pressure, 'Pa')}") + r0
+    return PullIn(R, static_voltage(tube, pressure, R))
 
 
 @jax.jit
