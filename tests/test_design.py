@@ -6,6 +6,7 @@ syringe), the design's value and gradient, shared by the tests and the CLI run."
 
 import dataclasses
 import json
+import sys
 
 import equinox as eqx
 import jax
@@ -113,6 +114,30 @@ def test_the_information_is_that_of_the_replayed_radius(tube):
     F_fd = J.T @ J
     F = info.matrix()[:4, :4]
     assert np.allclose(F, F_fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(F)))
+
+
+def test_an_experiments_factor_is_computed_once_per_content(tube, monkeypatch):
+    """The information keeps the factors it computed, by their content: the same
+    experiment at the same tube and sensors again computes nothing; another sensor noise
+    or another tube is computed anew, and a kept factor cannot be written to."""
+    info_module = sys.modules["jaxdea._design._information"]
+    block, calls = info_module._block_jit, []
+    monkeypatch.setattr(info_module, "_block_jit", lambda inp, prob: calls.append(prob) or block(inp, prob))
+    exp = DesignedExperiment("ramp", "theta1", 30.0, jnp.array([0.0, 30.0]), jnp.array([0.0, 120.0 * MMHG]),
+                             jnp.array([0.0]), jnp.array([0.0]), smooth=False, grid_points=61)
+    params = ("K1", "Ca", "Cb", "Cg")
+    first = fisher_information(tube, [exp], params=params, sensors=Sensors(radius=3e-6))
+    again = fisher_information(tube, [exp], params=params, sensors=Sensors(radius=3e-6))
+    assert len(calls) == 1 and np.array_equal(first.matrix(), again.matrix())
+    with pytest.raises(ValueError, match="read-only"):
+        first.factors["ramp"][0, 0] = 0.0
+    # the radius rows alone carry the parameters' information: twice the noise, a quarter
+    noisier = fisher_information(tube, [exp], params=params, sensors=Sensors(radius=6e-6))
+    assert len(calls) == 2
+    assert np.allclose(noisier.matrix()[:4, :4], first.matrix()[:4, :4] / 4, rtol=1e-9, atol=0)
+    fisher_information(perturbed_tube(jax.random.key(3), 0.1, tube), [exp], params=params,
+                       sensors=Sensors(radius=3e-6))
+    assert len(calls) == 3
 
 
 def test_the_information_of_blocked_steps_is_the_fits_own():

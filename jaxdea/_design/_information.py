@@ -18,9 +18,11 @@ standard errors of their logarithms are their relative errors.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import re
+import threading
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -337,6 +339,42 @@ def _block_jit(inp: _Inputs, prob: _Problem):
     return jnp.linalg.qr(_block(inp, prob)[0], mode="r")
 
 
+# the factors of the experiments most recently computed, by their content: a design
+# computes its fixed experiments' factors for the problem and again for the result's
+# information, and a command asks for the same experiments at the same tubes several
+# times (the design, each tube of its prior, the paper's campaigns)
+FACTORS_KEPT = 256
+_factors: collections.OrderedDict = collections.OrderedDict()
+_factors_lock = threading.Lock()
+
+
+def _content_key(tree):
+    """A key that changes with any array value, shape or dtype and any static field of
+    `tree`."""
+    arrays, static = eqx.partition(tree, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(arrays)
+    values = tuple((a.dtype.str, a.shape, a.tobytes()) for a in (np.asarray(x) for x in leaves))
+    return treedef, values, static
+
+
+def _factor(inp: _Inputs, prob: _Problem) -> np.ndarray:
+    """`_block_jit`'s factor as a read-only host array, computed once per content of
+    the experiment and the problem (the last `FACTORS_KEPT` of them are kept)."""
+    key = _content_key((inp, prob))
+    with _factors_lock:
+        R = _factors.get(key)
+        if R is not None:
+            _factors.move_to_end(key)
+            return R
+    R = np.asarray(_block_jit(inp, prob))
+    R.setflags(write=False)
+    with _factors_lock:
+        _factors[key] = R
+        while len(_factors) > FACTORS_KEPT:
+            _factors.popitem(last=False)
+    return R
+
+
 def fisher_information(tube: Tube, campaign: Sequence[DesignedExperiment], *,
                        params: Sequence[str] = STAGE_PARAMS["joint"], sensors: Sensors | None = None,
                        rig: VirtualRig | None = None, substeps: int = 2) -> Information:
@@ -347,7 +385,7 @@ def fisher_information(tube: Tube, campaign: Sequence[DesignedExperiment], *,
     names = [e.name for e in campaign]
     if len(set(names)) != len(names):
         raise ParameterError(f"the experiments' names must differ: {names}")
-    factors = {e.name: np.asarray(_block_jit(_inputs(e), prob)) for e in campaign}
+    factors = {e.name: _factor(_inputs(e), prob) for e in campaign}
     return _information(prob, factors, {e.name for e in campaign if e.blocked})
 
 

@@ -41,7 +41,7 @@ from ._information import (
     Information,
     Sensors,
     _block,
-    _block_jit,
+    _factor,
     _Inputs,
     _inputs,
     _n_nuisances,
@@ -405,7 +405,7 @@ def _design_problem(tube: Tube, campaign: tuple, targets: Sequence[str], *, crit
     p = prob.layout.size()
     widths = tuple(_n_nuisances(e) for e in campaign)
     at = [eqx.tree_at(lambda q: q.tube, prob, t) for t in tubes]
-    fixed = jnp.stack([_fixed_rows({i: _block_jit(_inputs(e), a) for i, e in enumerate(campaign) if i not in free_idx},
+    fixed = jnp.stack([_fixed_rows({i: _factor(_inputs(e), a) for i, e in enumerate(campaign) if i not in free_idx},
                                    p, widths) for a in at])
     pull = [_pull_in_table(t, P_max) for t in tubes]
     coarse = tuple(dataclasses.replace(campaign[i], grid_points=design_grid) for i in free_idx)
