@@ -191,7 +191,7 @@ def test_the_limit_point_and_the_pull_in_table(tube):
     for dR in (-1e-4, 1e-4):
         assert float(prestretch_pressure(tube, R + dR)) < P
     assert 130 * MMHG < P < 150 * MMHG
-    Ps, us = _pull_in_table(tube, 0.95 * P, n=5)
+    Ps, us = _pull_in_table(tube, 0.95 * P)  # the design's table: one compiled program
     assert np.all(np.diff(np.asarray(us)) < 0)  # pressure lowers the pull-in voltage
 
 
