@@ -96,11 +96,16 @@ def test_cli_tune_writes_gains_margins_check_and_figure(tmp_path, capsys):
 def test_one_compiled_program_serves_every_target(problem):
     """The target is traced, not a static part of the program: the gains evaluated on a
     loop that stays at the pre-stretch compile nothing new, and that loop stays at rest
-    where the step's loop is still on its way."""
+    where the step's loop is still on its way. Nor is the plants' label: a check set of
+    as many plants runs the same program."""
     step = evaluate_gains(problem, PAPER)
     at_rest = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=SCENARIO.prestretch))
+    check = PlantSet.monte_carlo(2, 5, 0.1)
+    assert check.label != problem.plants_label
     with compile_count() as compiles:
         rest = evaluate_gains(at_rest, PAPER)
+        on_check = evaluate_gains(problem, PAPER, check)
     assert compiles.value == 0
+    assert not np.array_equal(on_check["cost"], step["cost"])  # other plants, other costs
     assert np.all(rest["steady_state_error_m"] < 1e-7) and np.all(rest["overshoot_m"] < 1e-7)
     assert np.all(step["steady_state_error_m"] > 1e-5)

@@ -101,9 +101,10 @@ class TuningProblem(eqx.Module):
 def _target_apart(problem: TuningProblem):
     """`problem` with the target taken out of its scenario (a static argument of the
     compiled programs), and the target as an array: one compiled program serves every
-    target."""
+    target. The plants' label, which the objective does not read, is left out too, so
+    that another plant set of the same size (a check set) runs the same program."""
     sc = problem.scenario
-    apart = dataclasses.replace(problem, scenario=dataclasses.replace(sc, target=0.0))
+    apart = dataclasses.replace(problem, scenario=dataclasses.replace(sc, target=0.0), plants_label="")
     return apart, jnp.asarray(sc.target, jnp.float64)
 
 
