@@ -380,7 +380,9 @@ def fisher_information(tube: Tube, campaign: Sequence[DesignedExperiment], *,
                        rig: VirtualRig | None = None, substeps: int = 2) -> Information:
     """The Fisher information of `campaign` at `tube` for the fit coordinates of `params`
     (the identification's stage names: default the joint stage's), with the pressure
-    levels (and a blocked syringe's slopes) as nuisances. See the module docstring."""
+    levels (and a blocked syringe's slopes) as nuisances. See the module docstring.
+    An experiment asked for again at the same tube, sensors, rig and parameters is not
+    computed again: the last `FACTORS_KEPT` experiments' factors are kept."""
     prob = _problem(tube, params, sensors, rig, substeps)
     names = [e.name for e in campaign]
     if len(set(names)) != len(names):
