@@ -23,7 +23,6 @@ from ._information import Sensors as Sensors
 from ._information import _block as _block
 from ._information import _block_jit as _block_jit
 from ._information import _corrected as _corrected
-from ._information import _factor as _factor
 from ._information import _gas_law as _gas_law
 from ._information import _information as _information
 from ._information import _Inputs as _Inputs
