@@ -30,8 +30,19 @@ def getkey():
     return _get
 
 
+# the files that take longest, longest first (the rest follow in their own order)
+LONGEST_FIRST = ("test_reproduce.py", "test_design.py", "test_deploy.py", "test_notebook.py", "test_cli.py",
+                 "test_simulate.py", "test_kernels.py", "test_control.py", "test_identify.py", "test_heart.py",
+                 "test_foreign_records.py", "test_integrate.py", "test_disturbance.py", "test_rig.py")
+
+
 def pytest_collection_modifyitems(config, items):
-    """Longest file first: with `--dist loadfile` the end-to-end `reproduce --quick` run
-    (a few minutes) then starts at once on one worker while the other takes the rest,
-    instead of starting late and finishing alone."""
-    items.sort(key=lambda item: 0 if item.nodeid.startswith("tests/test_reproduce.py") else 1)
+    """Longest file first (`--dist loadfile`, with xdist's reordering by test count
+    switched off in pyproject.toml): the end-to-end `reproduce --quick` run starts at once
+    on one worker while the others take the rest, longest first, so that no long file
+    starts late and finishes alone."""
+    def rank(item):
+        name = item.nodeid.split("::")[0].rsplit("/", 1)[-1]
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)
