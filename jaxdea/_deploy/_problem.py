@@ -90,12 +90,17 @@ class TuningProblem(eqx.Module):
     def barrier(self, log_values, mu, scale, target=None):
         """$F_\\mu$ (module docstring) and the statistic of the costs."""
         cost, soft, _, tripped, _ = self.terms(log_values, target)
-        stat = statistic(cost, self.statistic)
-        margin = 1.0 - soft
-        ok = jnp.all(margin > 0) & ~jnp.any(tripped) & jnp.all(jnp.isfinite(cost))
-        logs = jnp.log(jnp.where(margin > 0, margin, 1.0))
-        value = stat / scale - mu * jnp.sum(logs) / cost.shape[0]
-        return jnp.where(ok, value, jnp.inf), stat
+        return _barrier(cost, soft, tripped, mu, scale, self.statistic)
+
+
+def _barrier(cost, soft, tripped, mu, scale, name: str):
+    """$F_\\mu$ and the statistic `name` from the plants' costs, soft peaks and trips."""
+    stat = statistic(cost, name)
+    margin = 1.0 - soft
+    ok = jnp.all(margin > 0) & ~jnp.any(tripped) & jnp.all(jnp.isfinite(cost))
+    logs = jnp.log(jnp.where(margin > 0, margin, 1.0))
+    value = stat / scale - mu * jnp.sum(logs) / cost.shape[0]
+    return jnp.where(ok, value, jnp.inf), stat
 
 
 def _target_apart(problem: TuningProblem):
@@ -111,11 +116,6 @@ def _target_apart(problem: TuningProblem):
 @eqx.filter_jit
 def _terms_at(problem: TuningProblem, target, log_values):
     return problem.terms(log_values, target)
-
-
-@eqx.filter_jit
-def _value_at(problem: TuningProblem, target, log_values, mu, scale):
-    return problem.barrier(log_values, mu, scale, target)
 
 
 @eqx.filter_jit
@@ -135,8 +135,14 @@ def _terms_jit(problem: TuningProblem, log_values):
     return _terms_at(*_target_apart(problem), log_values)
 
 
+_barrier_jit = jax.jit(_barrier, static_argnames="name")
+
+
 def _value_jit(problem: TuningProblem, log_values, mu, scale):
-    return _value_at(*_target_apart(problem), log_values, mu, scale)
+    """$F_\\mu$ and the statistic from the batch's forward run: the program that gives the
+    tuning its terms, then the small one that forms the barrier from them."""
+    cost, soft, _, tripped, _ = _terms_jit(problem, log_values)
+    return _barrier_jit(cost, soft, tripped, mu, scale, name=problem.statistic)
 
 
 def _value_and_grad_jit(problem: TuningProblem, log_values, mu, scale):
