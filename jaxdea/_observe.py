@@ -245,19 +245,30 @@ class Luenberger(AbstractObserver):
     @staticmethod
     def design(tube: Tube, radius, pressure, dt: float = 1e-3, *, use_current: bool = False,
                radius_noise: float = 1e-6, current_noise: float = 2e-6, process_noise: float = 1e-3,
-               nonlinear_prediction: bool = False):
+               nonlinear_prediction: bool = False, check: bool = True):
         """Linearise `tube` at the equilibrium of radius $R$ = `radius` under `pressure`
-        (held by the static voltage) and build the observer."""
+        (held by the static voltage) and build the observer.
+
+        An operating point no voltage reaches raises `ControlError`: at once for
+        concrete arguments, from the compiled program under a trace. `check=False`
+        leaves the trace's check out (the operating point is then NaN there) for a
+        caller that checked the point itself: a compiled program with a check in it
+        calls back to the host, and JAX does not keep such a program in its persistent
+        compilation cache."""
+        radius, pressure = jnp.asarray(radius, jnp.float64), jnp.asarray(pressure, jnp.float64)
+        concrete = not is_traced((tube, radius, pressure))
+        if check and concrete:
+            target_charge(tube, radius, pressure)
         # one compiled program per tube structure and options (the operating point traced)
-        return _luenberger_design(tube, jnp.asarray(radius, jnp.float64), jnp.asarray(pressure, jnp.float64),
-                                  float(dt), bool(use_current), float(radius_noise), float(current_noise),
-                                  float(process_noise), bool(nonlinear_prediction))
+        return _luenberger_design(tube, radius, pressure, float(dt), bool(use_current), float(radius_noise),
+                                  float(current_noise), float(process_noise), bool(nonlinear_prediction),
+                                  check and not concrete)
 
     @staticmethod
     def _design(tube: Tube, radius, pressure, dt, use_current, radius_noise, current_noise, process_noise,
-                nonlinear_prediction):
+                nonlinear_prediction, check):
         r = jnp.asarray(radius, jnp.float64) - tube.geometry.r0
-        Qs = target_charge(tube, radius, pressure)
+        Qs = target_charge(tube, radius, pressure, check=check)
         x_op = tube.state(r, 0.0, None, Qs)
         u_op = Qs / tube.capacitance(r) * (1 + tube.series_resistance(r) / tube.parallel_resistance(r))
         P_op = jnp.asarray(pressure, jnp.float64)

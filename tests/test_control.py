@@ -80,6 +80,21 @@ def test_unreachable_target_is_refused():
         IDAPBC(TUBE, R_A, P, C_Q=-1.0)
 
 
+def test_observer_design_checks_its_point_on_the_host_or_in_the_program():
+    """An unreachable operating point: refused at once for concrete arguments; under a
+    trace the program checks it (a host callback), unless the caller checked it itself
+    (`check=False`: no callback, so JAX can keep the program in its persistent cache)."""
+    from jaxdea import Luenberger
+
+    with pytest.raises(ControlError, match="unreachable.*1.85 cm"):
+        Luenberger.design(TUBE, 0.0180, P)
+
+    def lowered(check):
+        return jax.jit(lambda R: Luenberger.design(TUBE, R, P, check=check).x_op).lower(0.0190).as_text()
+
+    assert "callback" in lowered(True) and "callback" not in lowered(False)
+
+
 def test_closed_loop_decreases_shaped_energy_and_tracks(run_b):
     Hd = np.asarray(run_b.H_d)
     k = int(0.3 * 1000) + 1  # after the reference has arrived, H_d is a Lyapunov function

@@ -11,7 +11,16 @@ import pytest
 from helpers import compile_count
 
 import jaxdea  # noqa: F401
-from jaxdea import Limits, ParameterError, PlantSet, Scenario, evaluate_gains, tune_deployable, tuning_problem
+from jaxdea import (
+    ControlError,
+    Limits,
+    ParameterError,
+    PlantSet,
+    Scenario,
+    evaluate_gains,
+    tune_deployable,
+    tuning_problem,
+)
 from jaxdea._deploy import _soft_max, _value_and_grad_jit, _value_jit, statistic
 from jaxdea.cli import main
 from jaxdea.constants import PAPER_CQ, PAPER_DELTA
@@ -25,6 +34,13 @@ PAPER = {"C_Q": PAPER_CQ, "delta": PAPER_DELTA}
 @pytest.fixture(scope="module")
 def problem():
     return tuning_problem(SCENARIO, plants=PLANTS)
+
+
+def test_an_unreachable_target_is_refused_before_any_run(problem):
+    """Checked on the host (the compiled programs hold no check that calls back to it)."""
+    below = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=0.0180))
+    with pytest.raises(ControlError, match="target radius 1.8 cm is unreachable"):
+        evaluate_gains(below, PAPER)
 
 
 def test_limits_and_statistics_refuse_bad_values():
@@ -97,7 +113,7 @@ def test_one_compiled_program_serves_every_target(problem):
     """The target is traced, not a static part of the program: the gains evaluated on a
     loop that stays at the pre-stretch compile nothing new, and that loop stays at rest
     where the step's loop is still on its way. Nor is the plants' label: a check set of
-    as many plants runs the same program."""
+    as many plants runs the same program; nor the rig's noise seed."""
     step = evaluate_gains(problem, PAPER)
     at_rest = dataclasses.replace(problem, scenario=dataclasses.replace(SCENARIO, target=SCENARIO.prestretch))
     check = PlantSet.monte_carlo(2, 5, 0.1)
@@ -105,7 +121,11 @@ def test_one_compiled_program_serves_every_target(problem):
     with compile_count() as compiles:
         rest = evaluate_gains(at_rest, PAPER)
         on_check = evaluate_gains(problem, PAPER, check)
+        other_noise = evaluate_gains(dataclasses.replace(problem, seed=1), PAPER)
+        same_noise = evaluate_gains(dataclasses.replace(problem, seed=0), PAPER)
     assert compiles.value == 0
     assert not np.array_equal(on_check["cost"], step["cost"])  # other plants, other costs
+    assert not np.array_equal(other_noise["cost"], step["cost"])  # other sensor noise
+    assert np.array_equal(same_noise["cost"], step["cost"])
     assert np.all(rest["steady_state_error_m"] < 1e-7) and np.all(rest["overshoot_m"] < 1e-7)
     assert np.all(step["steady_state_error_m"] > 1e-5)

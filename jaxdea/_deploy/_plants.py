@@ -168,7 +168,8 @@ def _run_member(factor, log_values, names, make_controller, model, params, scena
                           (keep * rig.radius_sensor.resolution, keep * rig.pressure_sensor.resolution,
                            keep * rig.current_sensor.resolution))
         rig = rig if noise else rig.noiseless()
-        obs = (Luenberger.design(model, target, P_ctl, rig.dt) if observer == "luenberger"
+        # the target's reachability on the model is checked on the host (`_target_apart`)
+        obs = (Luenberger.design(model, target, P_ctl, rig.dt, check=False) if observer == "luenberger"
                else EKF.design(model, rig.dt) if observer == "ekf" else None)
         run = rig.run(n, SampledController(law, obs), Constant(P), key=key, x0=x0)
         ts, R, u, xs = run.ts, run.true_radius, run.voltage, run.states

@@ -37,6 +37,7 @@ import numpy as np
 
 from .._errors import ParameterError
 from .._model import Tube
+from .._statics import prestretch_pressure, target_charge
 from .._tuning import OptaxDirections, Scenario, _members, backtracking_lbfgs, idapbc_gains
 from ..constants import BREAKDOWN_FIELD
 from ._plants import (
@@ -66,7 +67,8 @@ class TuningProblem(eqx.Module):
     observer: str | None = eqx.field(static=True)
     noise: bool = eqx.field(static=True)
     statistic: str = eqx.field(static=True)
-    seed: int = eqx.field(static=True)
+    # the rig's noise seed is traced: another seed runs the same compiled programs
+    seed: jax.Array = eqx.field(converter=lambda s: jnp.asarray(s, jnp.int64))
     rounding: jax.Array = eqx.field(default=False, converter=lambda r: jnp.asarray(r, bool))
 
     def terms(self, log_values, target=None):
@@ -107,8 +109,11 @@ def _target_apart(problem: TuningProblem):
     """`problem` with the target taken out of its scenario (a static argument of the
     compiled programs), and the target as an array: one compiled program serves every
     target. The plants' label, which the objective does not read, is left out too, so
-    that another plant set of the same size (a check set) runs the same program."""
+    that another plant set of the same size (a check set) runs the same program. The
+    target must be one the model reaches (the observer is designed there): checked here,
+    on the host, so that the compiled programs hold no check that calls back to it."""
     sc = problem.scenario
+    target_charge(problem.model, sc.target, prestretch_pressure(problem.model, sc.prestretch))
     apart = dataclasses.replace(problem, scenario=dataclasses.replace(sc, target=0.0), plants_label="")
     return apart, jnp.asarray(sc.target, jnp.float64)
 
