@@ -261,6 +261,7 @@ class VirtualRig(eqx.Module):
         key: PRNGKeyArray | None = None,
         x0=None,
         t0: float = 0.0,
+        check: bool = True,
     ) -> RigRun:
         """Run an experiment of `n_samples` samples from `t0`.
 
@@ -271,22 +272,40 @@ class VirtualRig(eqx.Module):
           syringe is blocked at `t0` at `pressure(t0)` and the air sets it from then on.
         - `key`: JAX random key of the sensor noise (None: `jax.random.key(0)`).
         - `x0`: initial state; default the tube's equilibrium at `pressure(t0)`, u = 0.
+        - `check`: without `x0`, a pressure at which the tube has no equilibrium raises
+          `StaticsError`: after the run for concrete arguments, from the compiled program
+          under a trace. `check=False` leaves the trace's check out (the run is then NaN)
+          for a caller that checks the start itself: a compiled program with a check in
+          it calls back to the host, and JAX does not keep such a program in its
+          persistent compilation cache.
         """
         if not (isinstance(n_samples, int) and n_samples >= 1):
             raise ParameterError(f"n_samples = {n_samples!r} must be an integer >= 1")
         pressure = as_input(pressure)
         key = jax.random.key(0) if key is None else key
-        return _run(self, n_samples, controller, pressure, blocked, key, x0, jnp.asarray(t0, jnp.float64))
+        t0 = jnp.asarray(t0, jnp.float64)
+        concrete = not is_traced((self, controller, pressure, key, x0, t0))
+        run = _run(self, n_samples, controller, pressure, blocked, key, x0, t0, check and not concrete)
+        if concrete and check and x0 is None:
+            check_start(self.tube, pressure, t0, run.states)
+        return run
+
+
+def check_start(tube, pressure, t0, states):
+    """Raise `StaticsError` when a run that started from the equilibrium at `pressure(t0)`
+    (u = 0) has a non-finite first state: there was no equilibrium."""
+    if not bool(jnp.all(jnp.isfinite(states[0]))):
+        equilibrium(tube, pressure(t0), 0.0)  # raises StaticsError with the details
 
 
 @eqx.filter_jit
-def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, t0):
+def _run(rig: VirtualRig, n: int, controller, pressure, blocked: bool, key, x0, t0, check: bool = True):
     tube = rig.tube
     dt = rig.dt
     scale = tube.state_scale()
     P0 = pressure(t0)
     if x0 is None:
-        x0 = equilibrium(tube, P0, 0.0)
+        x0 = equilibrium(tube, P0, 0.0, check=check)
     x0 = jnp.asarray(x0, jnp.float64)
     r_block = x0[0]
 

@@ -131,6 +131,26 @@ def test_bad_rig_configuration():
         RIG.run(0, STEP, P_PRESTRETCH)
 
 
+def test_a_pressure_without_equilibrium_is_named_and_the_compiled_run_can_leave_the_check_out():
+    """Beyond the limit point no radius holds the tube at u = 0: `run` and `run_on_rig`
+    raise `StaticsError` from the host; under a trace the program checks it (a host
+    callback), unless the caller checks the start itself (`check=False`: the run is NaN,
+    and the program, with no callback, can be kept in JAX's persistent cache)."""
+    P = 300 * MMHG
+    with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P=39996.7Pa"):
+        RIG.run(10, STEP, P)
+    law = jaxdea.IDAPBC(TUBE, jaxdea.SmoothStep(0.0185, 0.0188, 0.0, 0.05), P_PRESTRETCH)
+    with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P=39996.7Pa"):
+        jaxdea.run_on_rig(RIG, jaxdea.SampledController(law, None), P, 0.01)
+
+    def lowered(check):
+        return jax.jit(lambda P: RIG.run(10, STEP, P, check=check).radius).lower(P).as_text()
+
+    assert "callback" in lowered(True) and "callback" not in lowered(False)
+    unchecked = jax.jit(lambda P: RIG.run(10, STEP, P, check=False).states)(P)
+    assert bool(jnp.isnan(unchecked[0, 0]))  # the radius of no equilibrium
+
+
 def test_breakdown_event_lands_in_the_record_metadata():
     from jaxdea._campaigns import Condition, run_condition
 

@@ -19,7 +19,7 @@ from .._law import AbstractLaw
 from .._misc import is_traced
 from .._model import Tube
 from .._observe import AbstractObserver
-from .._rig import AbstractController, Measurement, VirtualRig
+from .._rig import AbstractController, Measurement, VirtualRig, check_start
 from .._rodas import rodas_solve
 from .._statics import equilibrium
 
@@ -207,15 +207,21 @@ def run_on_rig(rig: VirtualRig, controller: SampledController, pressure, duratio
     1 kHz, zero-order hold, amplifier range, sensor noise, breakdown guard, the observer
     in the loop. The integrator never steps across a sample instant."""
     n = _samples(duration, rig.sample_rate)
-    return _rig_loop(rig, n, controller, as_input(pressure), blocked, key, x0)
+    pressure = as_input(pressure)
+    concrete = not is_traced((rig, controller, pressure, key, x0))
+    run = _rig_loop(rig, n, controller, pressure, blocked, key, x0, not concrete)
+    if concrete and x0 is None:
+        check_start(rig.tube, pressure, jnp.zeros(()), run.states)
+    return run
 
 
 @eqx.filter_jit
-def _rig_loop(rig: VirtualRig, n: int, controller: SampledController, pressure, blocked: bool, key, x0):
+def _rig_loop(rig: VirtualRig, n: int, controller: SampledController, pressure, blocked: bool, key, x0,
+              check: bool = True):
     """The rig's run and, along it, the law's reference and shaped energy: one compiled
     program per loop (computed outside it, the energy's few dozen operations would each be
     compiled on their own for every new horizon)."""
-    run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0)
+    run = rig.run(n, controller, pressure, blocked=blocked, key=key, x0=x0, check=check)
     law = controller.law
     xs_hat = run.controller_states[2]
     Hd = jax.vmap(lambda x, t: law.closed_loop_energy(x, t, rig.tube))(run.states, run.ts)
