@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import TUBE
+from helpers import MMHG, TUBE
 
 import jaxdea
 from jaxdea import (
@@ -78,6 +78,13 @@ def test_unreachable_target_is_refused():
     assert float(target_charge(TUBE, 0.0180, P, check=False, clamp=True)) < 1e-8  # no charge: the best one can do
     with pytest.raises(ControlError, match="C_Q"):
         IDAPBC(TUBE, R_A, P, C_Q=-1.0)
+
+
+def test_a_loop_from_a_pressure_without_equilibrium_is_named(run_b):
+    """Beyond the limit point there is no start: the loop's program (the fixture's, the
+    check left to the host) runs, and the host names the pressure."""
+    with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P=39996.7Pa"):
+        simulate_closed_loop(TUBE, ida(R_B), 300 * MMHG, DURATION)
 
 
 def test_observer_design_checks_its_point_on_the_host_or_in_the_program():

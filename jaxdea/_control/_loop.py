@@ -85,15 +85,21 @@ def simulate_closed_loop(plant: Tube, controller: AbstractLaw, pressure, duratio
     if not is_traced(controller):
         controller.check_reachable(jnp.linspace(0.0, duration, 64))
     dist = None if voltage_disturbance is None else as_input(voltage_disturbance)
-    return _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist,
-                        freeze_jacobian=freeze_jacobian, rtol=rtol)
+    # the start's check on the host for concrete arguments: a compiled check calls back to
+    # the host, and JAX does not keep such a program in its persistent cache
+    concrete = not is_traced((plant, controller, pressure, x0, u_limits, dist))
+    run = _closed_loop(plant, controller, pressure, n, 1.0 / rate, substeps, x0, u_limits, method, dist,
+                       freeze_jacobian=freeze_jacobian, rtol=rtol, check=not concrete)
+    if concrete and x0 is None:
+        check_start(plant, pressure, jnp.zeros(()), run.states)
+    return run
 
 
 @eqx.filter_jit
 def _closed_loop(plant, controller, pressure, n, dt, substeps, x0, u_limits, method, dist=None,
-                 freeze_jacobian=False, rtol=None):
+                 freeze_jacobian=False, rtol=None, check=True):
     if x0 is None:
-        x0 = equilibrium(plant, pressure(0.0), 0.0)
+        x0 = equilibrium(plant, pressure(0.0), 0.0, check=check)
     s = plant.state_scale()
     N = plant.n_state
     aux0 = controller.aux0(plant.radius(x0))
