@@ -105,6 +105,14 @@ def _barrier(cost, soft, tripped, mu, scale, name: str):
     return jnp.where(ok, value, jnp.inf), stat
 
 
+@eqx.filter_jit
+def _target_charge_on(model: Tube, target, prestretch):
+    """Q* at `target` on `model` held at `prestretch` (NaN where no voltage reaches it): one
+    small program, where the eager check would run its operations one by one on every pass
+    of the tuning."""
+    return target_charge(model, target, prestretch_pressure(model, prestretch), check=False)
+
+
 def _target_apart(problem: TuningProblem):
     """`problem` with the target taken out of its scenario (a static argument of the
     compiled programs), and the target as an array: one compiled program serves every
@@ -113,9 +121,11 @@ def _target_apart(problem: TuningProblem):
     target must be one the model reaches (the observer is designed there): checked here,
     on the host, so that the compiled programs hold no check that calls back to it."""
     sc = problem.scenario
-    target_charge(problem.model, sc.target, prestretch_pressure(problem.model, sc.prestretch))
+    target, prestretch = (jnp.asarray(v, jnp.float64) for v in (sc.target, sc.prestretch))
+    if bool(jnp.isnan(_target_charge_on(problem.model, target, prestretch))):
+        target_charge(problem.model, sc.target, prestretch_pressure(problem.model, sc.prestretch))  # names it
     apart = dataclasses.replace(problem, scenario=dataclasses.replace(sc, target=0.0), plants_label="")
-    return apart, jnp.asarray(sc.target, jnp.float64)
+    return apart, target
 
 
 @eqx.filter_jit
