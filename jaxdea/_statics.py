@@ -218,15 +218,18 @@ class PullIn(NamedTuple):
     voltage: jax.Array  # [V]
 
 
-def pull_in(tube: Tube, pressure) -> PullIn:
+def pull_in(tube: Tube, pressure, *, check: bool = True) -> PullIn:
     """Voltage-controlled pull-in (electromechanical instability) at pressure $P$:
-    the first maximum of the static voltage–radius curve, where $du/dR = 0$."""
+    the first maximum of the static voltage–radius curve, where $du/dR = 0$. Where there
+    is none (or no equilibrium at $P$), `StaticsError`; under jit `eqx.error_if`, and with
+    `check=False` NaN, for a caller that checks on the host."""
     pressure = jnp.asarray(pressure, jnp.float64)
-    R0 = equilibrium(tube, pressure, 0.0)[0] + tube.geometry.r0
+    R0 = equilibrium(tube, pressure, 0.0, check=check)[0] + tube.geometry.r0
     r0 = tube.geometry.r0
     # the search interval in displacement: from just beyond the u = 0 equilibrium to a radius of 2.5 r0
     lo, hi = R0 + 1e-6 - r0, 1.5 * r0
-    R = _checked_root(*_pull_in_root(tube, pressure, lo, hi), lo, hi, f"pull-in point at P={_fmt(pressure, 'Pa')}") + r0
+    R = _checked_root(*_pull_in_root(tube, pressure, lo, hi), lo, hi, f"pull-in point at P={_fmt(pressure, 'Pa')}",
+                      check) + r0
     return PullIn(R, static_voltage(tube, pressure, R))
 
 

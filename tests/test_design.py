@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdea import ParameterError, Tube, VirtualRig, cli, perturbed_tube
+from jaxdea import ParameterError, StaticsError, Tube, VirtualRig, cli, perturbed_tube
 from jaxdea._design import (
     DesignedExperiment,
     DesignLimits,
@@ -25,6 +25,7 @@ from jaxdea._design import (
     _nuisance_rows,
     _problem,
     _pull_in_table,
+    _pull_in_voltages,
     _unconstrained,
     _value_and_grad,
     design_campaign,
@@ -193,6 +194,11 @@ def test_the_limit_point_and_the_pull_in_table(tube):
     assert 130 * MMHG < P < 150 * MMHG
     Ps, us = _pull_in_table(tube, 0.95 * P)  # the design's table: one compiled program
     assert np.all(np.diff(np.asarray(us)) < 0)  # pressure lowers the pull-in voltage
+    # the program holds no check (a host callback, which JAX's persistent cache refuses):
+    # a table beyond the limit point is refused on the host, naming the first pressure
+    assert "callback" not in str(eqx.filter_make_jaxpr(_pull_in_voltages)(tube, Ps)[0])
+    with pytest.raises(StaticsError, match="no equilibrium at P="):
+        _pull_in_table(tube, 1.2 * P)
 
 
 def test_the_design_gradient_matches_central_differences(prior_problems):

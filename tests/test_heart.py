@@ -1,5 +1,6 @@
 """The heartbeat (issue 8): the tube in a three-element Windkessel driven by a ventricle."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,6 +108,21 @@ def test_bad_inputs_are_refused():
         Windkessel(compliance=-1e-9)
     with pytest.raises(HeartError, match="amplitude"):
         Activation(amplitude=-1.0)
+
+
+def test_a_circulation_whose_mean_pressure_has_no_equilibrium_is_named_before_the_run():
+    """A peripheral resistance so high that the mean arterial pressure lies beyond the
+    tube's limit point: a StaticsError naming the pressure, from the host, before anything
+    compiles; the compiled beat itself holds no check (no host callback, so JAX can keep
+    it in its persistent cache)."""
+    from jaxdea._heart import initial_state
+    from jaxdea._heart._circulation import _heartbeat
+
+    with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P="):
+        simulate_heartbeat(RIG, HAND, 1, windkessel=Windkessel(R_p=3.0 * jaxdea.units.MMHG / 1e-6))
+    h, wk = Heart(), Windkessel()
+    jaxpr = eqx.filter_make_jaxpr(_heartbeat)(RIG, HAND, h, wk, 10, 1, initial_state(RIG.tube, wk, h))[0]
+    assert "callback" not in str(jaxpr)
 
 
 @pytest.fixture(scope="module")

@@ -60,3 +60,26 @@ def test_sharded_sweep_equals_unsharded():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and "identical" in r.stdout, r.stderr[-3000:]
+
+
+def test_the_tuners_programs_hold_no_start_check_and_the_host_names_a_missing_start():
+    """The tuner's cost and its value-and-gradient compile without the check of the start
+    equilibrium (a host callback: JAX would not keep them in its persistent compilation
+    cache); the host names a loop start without equilibrium, and `controller_cost` under a
+    trace of the caller's still checks it in the program."""
+    import equinox as eqx
+
+    import jaxdea
+    from jaxdea._tuning import _cost_and_grad_jit, _cost_jit, controller_cost, idapbc_gains
+    from jaxdea._tuning._costs import check_loop_start
+    from jaxdea.constants import MMHG, PAPER_CQ, PAPER_DELTA
+
+    tube = jaxdea.Tube()
+    x = jnp.log(jnp.asarray([PAPER_CQ, PAPER_DELTA]))
+    args = (x, ("C_Q", "delta"), idapbc_gains, tube, tube, SHORT)
+    for f in (_cost_jit, _cost_and_grad_jit):
+        assert "callback" not in str(eqx.filter_make_jaxpr(f)(*args)[0])
+    assert "callback" in str(eqx.filter_make_jaxpr(lambda lv: controller_cost(lv, *args[1:]))(x)[0])
+    with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P="):
+        check_loop_start(tube, SHORT, 300 * MMHG)
+    check_loop_start(tube, SHORT)  # the scenario's own start: its pre-stretch is an equilibrium

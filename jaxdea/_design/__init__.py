@@ -55,6 +55,7 @@ from ._optimal import _knots as _knots
 from ._optimal import _objective as _objective
 from ._optimal import _offsets as _offsets
 from ._optimal import _pull_in_table as _pull_in_table
+from ._optimal import _pull_in_voltages as _pull_in_voltages
 from ._optimal import _stack as _stack
 from ._optimal import _unconstrained as _unconstrained
 from ._optimal import _value_and_grad as _value_and_grad

@@ -109,14 +109,19 @@ def _limit_root(tube: Tube, lo, hi):
 
 def _pull_in_table(tube: Tube, P_max: float, n: int = 49):
     P = jnp.linspace(0.0, P_max, n)
-    return P, _pull_in_voltages(tube, P)
+    u = _pull_in_voltages(tube, P)
+    missing = np.flatnonzero(~np.isfinite(np.asarray(u)))
+    if missing.size:
+        pull_in(tube, P[missing[0]])  # raises StaticsError, naming the pressure
+    return P, u
 
 
 @eqx.filter_jit
 def _pull_in_voltages(tube: Tube, P):
-    """The pull-in voltage at each pressure of `P`: one compiled program for every tube of
-    the same structure (the tube an argument, not a constant of the program)."""
-    return jax.vmap(lambda p: pull_in(tube, p).voltage)(P)
+    """The pull-in voltage at each pressure of `P` (NaN where there is none: checked on the
+    host): one compiled program for every tube of the same structure (the tube an
+    argument, not a constant of the program)."""
+    return jax.vmap(lambda p: pull_in(tube, p, check=False).voltage)(P)
 
 
 class _Design(eqx.Module):

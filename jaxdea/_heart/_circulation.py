@@ -195,6 +195,11 @@ def simulate_heartbeat(rig: VirtualRig, activation: Activation, n_beats: int, *,
     if n is None:
         raise HeartError("the heart rate sets the number of samples: it cannot be traced (vmap over "
                          "activations or tubes instead)")
+    if x0 is None:
+        # found (and, for concrete arguments, checked) outside the compiled run: a compiled
+        # check calls back to the host, and JAX does not keep such a program in its
+        # persistent cache
+        x0 = initial_state(rig.tube, wk, heart)
     return _heartbeat(rig, activation, heart, wk, n, substeps, x0)
 
 
@@ -205,8 +210,6 @@ def _heartbeat(rig, activation, heart, wk, n, substeps, x0):
     s = tube.state_scale()
     Ps = 1e4
     N = tube.n_state
-    if x0 is None:
-        x0 = initial_state(tube, wk, heart)
     x_init, Pc_init = x0
 
     def rhs(t, z, u):

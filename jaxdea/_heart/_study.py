@@ -25,6 +25,7 @@ from ._circulation import (
     Windkessel,
     _heartbeat,
     _layout,
+    initial_state,
     simulate_heartbeat,
 )
 
@@ -158,8 +159,10 @@ def optimise_timing(rig: VirtualRig, start: Activation, *, heart: Heart | None =
     limit = field_margin * rig.breakdown_field
     args = (W0, rig, heart, wk, b, limit, layout)
 
+    start_state = initial_state(rig.tube, wk, heart)
+
     def warm_state(theta):
-        warm = _heartbeat(rig, _to_activation(theta, heart, b), heart, wk, warm_beats * spb, 1, None)
+        warm = _heartbeat(rig, _to_activation(theta, heart, b), heart, wk, warm_beats * spb, 1, start_state)
         return warm.states[-spb], warm.P_c[-spb]
 
     theta = _from_activation(start, heart, b)

@@ -32,7 +32,7 @@ from .._observe import EKF, Luenberger
 from .._params import params_to_dict
 from .._plot import plot_runs, plot_sweep, plot_tuning_history
 from .._rig import VirtualRig
-from .._statics import prestretch_pressure
+from .._statics import equilibrium, prestretch_pressure
 from .._tuning import Scenario, one_at_a_time_sweep, tune
 from ..constants import BREAKDOWN_FIELD, MMHG, PAPER_CQ, PAPER_DELTA
 from ._settings import PRESTRETCH, SECOND_TUBE_RADIUS, TARGETS, _Background, _Steps
@@ -60,12 +60,13 @@ def _design_loops(model, P, s, C_Q=PAPER_CQ, delta=PAPER_DELTA):
     batch_in = jnp.asarray([(R, C_Q * a, delta * b) for R, a, b in cases])
     for R in TARGETS:
         IDAPBC(model, SmoothStep(PRESTRETCH, R, 0.0, 0.3), P).check_reachable(jnp.linspace(0.0, s.loop_duration, 64))
+    x0 = equilibrium(model, P, 0.0)  # the start, checked here: the compiled batch holds no check
 
     @eqx.filter_jit
     def runs(b):
         return map_batch(lambda c: simulate_closed_loop(
             model, IDAPBC(model, SmoothStep(PRESTRETCH, c[0], 0.0, 0.3), P, C_Q=c[1], delta=c[2]), P,
-            s.loop_duration), b)
+            s.loop_duration, x0=x0), b)
 
     batch = runs(batch_in)
     ida, fig10 = {}, {}
@@ -160,11 +161,12 @@ def _pid_grid(rig, s, key):
     batched runs per target."""
     P = float(prestretch_pressure(rig.tube, PRESTRETCH))  # the rig sets the pre-stretch by the measured radius
     gains = jnp.asarray([(kp, 30 * kp, r * kp) for kp, r in s.pid_grid])
+    x0 = equilibrium(rig.tube, P, 0.0)  # the start, checked here: the compiled batch holds no check
 
     @eqx.filter_jit
     def pid_runs(g, reference):
         return map_batch(lambda gi: run_on_rig(rig, SampledController(PID(gi[0], gi[1], gi[2], reference), None), P,
-                                               s.rig_duration, key=key), g)
+                                               s.rig_duration, key=key, x0=x0), g)
 
     grid = [{"kp": float(g[0]), "ki": float(g[1]), "kd": float(g[2])} for g in gains]
     runs = {}

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from .._control import IDAPBC, PID, SmoothStep, simulate_closed_loop
 from .._inputs import Constant
 from .._model import Tube
-from .._statics import prestretch_pressure
+from .._statics import equilibrium, prestretch_pressure
 
 
 def tracking_cost(ts, radius, reference, voltage, *, eps: float = 1e-9):
@@ -52,19 +52,32 @@ def idapbc_gains(values: dict, model: Tube, reference, pressure):
 
 
 def controller_cost(log_values, names: tuple, make_controller: Callable, plant: Tube, model: Tube,
-                    scenario: Scenario, pressure=None, *, freeze_jacobian: bool = False):
+                    scenario: Scenario, pressure=None, *, freeze_jacobian: bool = False, check: bool = True):
     """Cost (30) of the continuous closed loop with the controller
     `make_controller(dict(zip(names, exp(log_values))), model, reference, pressure)`
     (any positive parameters a user marks trainable: IDA-PBC gains, PID gains, ...);
     differentiable in them and in the plant. `freeze_jacobian`: the cheap tangent of
     `rosenbrock_step` (the same value; its derivative is biased, ~5e-5 relative on a 3 s
-    horizon, 1 % on 0.4 s, away from a stationary point)."""
+    horizon, 1 % on 0.4 s, away from a stationary point). `check=False` leaves out the
+    check that the plant has an equilibrium at the start (the cost is then NaN), for a
+    caller that checks it on the host (`check_loop_start`): a compiled program with a
+    check in it calls back to the host, and JAX does not keep such a program in its
+    persistent compilation cache."""
     P = prestretch_pressure(plant, scenario.prestretch) if pressure is None else pressure
     ref = SmoothStep(scenario.prestretch, scenario.target, 0.0, scenario.rise)
     ctl = make_controller(dict(zip(names, jnp.exp(log_values))), model, ref, P)
+    x0 = None if check else equilibrium(plant, P, 0.0, check=False)
     run = simulate_closed_loop(plant, ctl, Constant(P), scenario.duration, rate=scenario.rate,
-                               substeps=scenario.substeps, freeze_jacobian=freeze_jacobian)
+                               substeps=scenario.substeps, x0=x0, freeze_jacobian=freeze_jacobian)
     return tracking_cost(run.ts, run.radius, run.reference, run.voltage)
+
+
+def check_loop_start(plant: Tube, scenario: Scenario, pressure=None) -> None:
+    """Raise `StaticsError` (naming the pressure) where the plant has no equilibrium at the
+    loop's start: at `pressure`, default the pressure that holds it at the scenario's
+    pre-stretch."""
+    P = prestretch_pressure(plant, scenario.prestretch) if pressure is None else pressure
+    equilibrium(plant, P, 0.0)
 
 
 def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=None, *,
@@ -74,17 +87,22 @@ def loop_cost(log_gains, plant: Tube, model: Tube, scenario: Scenario, pressure=
                            freeze_jacobian=freeze_jacobian)
 
 
-_cost_jit = eqx.filter_jit(controller_cost)
+@eqx.filter_jit
+def _cost_jit(log_values, names, make_controller, plant, model, scenario):
+    """`controller_cost` without the start's check in the program (`check_loop_start`
+    on the host instead)."""
+    return controller_cost(log_values, names, make_controller, plant, model, scenario, check=False)
 
 
 @eqx.filter_jit
 def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenario):
     """Value and gradient in one forward-mode pass (few parameters: forward mode carries
     all tangents at once and compiles several times faster than reverse mode through
-    the scan), with the frozen-Jacobian tangent (no higher derivatives of H)."""
+    the scan), with the frozen-Jacobian tangent (no higher derivatives of H); without
+    the start's check in the program, as `_cost_jit`."""
 
     def value(lv):
-        v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True)
+        v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True, check=False)
         return v, v
 
     g, v = jax.jacfwd(value, has_aux=True)(log_values)
@@ -96,7 +114,10 @@ def cost(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario 
     """The tuner's cost (30) at the log values, the very program `tune` runs (compiled
     once per scenario and controller, and shared with it)."""
     model = plant if model is None else model
-    return _cost_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    value = _cost_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    if not bool(jnp.isfinite(value)):
+        check_loop_start(plant, scenario)  # a start without equilibrium is named; an unstable loop stays NaN
+    return value
 
 
 def cost_and_gradient(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario = Scenario(), *,
@@ -104,7 +125,11 @@ def cost_and_gradient(log_values, plant: Tube, model: Tube | None = None, scenar
     """The tuner's cost (30) and its fast (frozen-Jacobian) gradient in the log values,
     one forward-mode pass, compiled once per scenario and controller."""
     model = plant if model is None else model
-    return _cost_and_grad_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    value, grad = _cost_and_grad_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model,
+                                     scenario)
+    if not bool(jnp.isfinite(value)):
+        check_loop_start(plant, scenario)
+    return value, grad
 
 
 def pid_gains(values: dict, model: Tube, reference, pressure):

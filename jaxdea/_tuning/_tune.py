@@ -15,7 +15,7 @@ import numpy as np
 from .._errors import ParameterError
 from .._model import Tube
 from ..constants import PAPER_CQ, PAPER_DELTA
-from ._costs import Scenario, _cost_and_grad_jit, _cost_jit, idapbc_gains
+from ._costs import Scenario, _cost_and_grad_jit, _cost_jit, check_loop_start, idapbc_gains
 
 
 @dataclasses.dataclass
@@ -313,6 +313,7 @@ def tune(scenario: Scenario = Scenario(), *, plant: Tube | None = None, model: T
     plant = Tube() if plant is None else plant
     model = plant if model is None else model
     start = _checked_start(start, controller, method, optimizer)
+    check_loop_start(plant, scenario)  # on the host: the compiled cost holds no check
     names = tuple(start)
     x0 = jnp.log(jnp.asarray([start[k] for k in names], jnp.float64))
     # module-level compiled functions: a second tuning of the same scenario (the other
