@@ -110,23 +110,29 @@ fd = np.asarray(fd)
 rel = float(np.max(np.abs(np.asarray(g) - fd)) / np.max(np.abs(fd)))
 
 
-def best_of(f, n=5):
-    f()
-    t = np.inf
-    for _ in range(n):
-        t0 = time.perf_counter()
-        f()
-        t = min(t, time.perf_counter() - t0)
-    return t
+def alternated(f, g, rounds=10):
+    """Seconds of `f` and of `g`, called in turn `rounds` times after a first call each
+    (the machine's speed drifts: each pair is measured under the same conditions)."""
+    f(), g()
+    tf, tg = [], []
+    for _ in range(rounds):
+        for fn, ts in ((f, tf), (g, tg)):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+    return np.asarray(tf), np.asarray(tg)
 
 
-t_f = best_of(lambda: _value_jit(robust, x, mu, scale)[0].block_until_ready())
-t_g = best_of(lambda: _value_and_grad_jit(robust, x, mu, scale)[1].block_until_ready())
+t_f, t_g = alternated(lambda: _value_jit(robust, x, mu, scale)[0].block_until_ready(),
+                      lambda: _value_and_grad_jit(robust, x, mu, scale)[1].block_until_ready())
+ratios = t_g / t_f
 out["gradient"] = {"at": r_nom.values, "plants": len(batch), "exact": np.asarray(g).tolist(), "central": fd.tolist(),
-                   "max_relative_difference": rel, "forward_s": t_f, "value_and_gradient_s": t_g,
-                   "ratio": t_g / t_f}
-say(f"gradient: exact {np.asarray(g)}, central {fd}, relative {rel:.2e}; value-and-gradient {t_g:.3f} s = "
-    f"{t_g / t_f:.2f}x a batched forward run ({t_f:.3f} s)")
+                   "max_relative_difference": rel, "forward_s": float(np.median(t_f)),
+                   "value_and_gradient_s": float(np.median(t_g)), "ratio": float(np.median(ratios)),
+                   "ratio_range": [float(ratios.min()), float(ratios.max())], "rounds": len(ratios)}
+say(f"gradient: exact {np.asarray(g)}, central {fd}, relative {rel:.2e}; value-and-gradient {np.median(t_g):.3f} s = "
+    f"{np.median(ratios):.2f}x a batched forward run ({np.median(t_f):.3f} s; medians of {len(ratios)} alternated "
+    f"pairs, the pairs' ratios {ratios.min():.2f}-{ratios.max():.2f}x)")
 
 # 5. the PID, robustly tuned at 1.88 cm, checked at 1.95 cm
 pid_start = {"kp": 3e6, "ki": 9e7, "kd": 3e3}
