@@ -65,12 +65,19 @@ def test_sharded_sweep_equals_unsharded():
 def test_the_tuners_programs_hold_no_start_check_and_the_host_names_a_missing_start():
     """The tuner's cost and its value-and-gradient compile without the check of the start
     equilibrium (a host callback: JAX would not keep them in its persistent compilation
-    cache); the host names a loop start without equilibrium, and `controller_cost` under a
-    trace of the caller's still checks it in the program."""
+    cache); the host names a loop start without equilibrium, and `controller_cost`, `cost`
+    and `cost_and_gradient` under a trace of the caller's still check it in the program."""
     import equinox as eqx
 
     import jaxdea
-    from jaxdea._tuning import _cost_and_grad_jit, _cost_jit, controller_cost, idapbc_gains
+    from jaxdea._tuning import (
+        _cost_and_grad_jit,
+        _cost_jit,
+        controller_cost,
+        cost,
+        cost_and_gradient,
+        idapbc_gains,
+    )
     from jaxdea._tuning._costs import check_loop_start
     from jaxdea.constants import MMHG, PAPER_CQ, PAPER_DELTA
 
@@ -80,6 +87,8 @@ def test_the_tuners_programs_hold_no_start_check_and_the_host_names_a_missing_st
     for f in (_cost_jit, _cost_and_grad_jit):
         assert "callback" not in str(eqx.filter_make_jaxpr(f)(*args)[0])
     assert "callback" in str(eqx.filter_make_jaxpr(lambda lv: controller_cost(lv, *args[1:]))(x)[0])
+    assert "callback" in str(eqx.filter_make_jaxpr(lambda lv: cost(lv, tube, scenario=SHORT))(x)[0])
+    assert "callback" in str(eqx.filter_make_jaxpr(lambda lv: cost_and_gradient(lv, tube, scenario=SHORT))(x)[0])
     with pytest.raises(jaxdea.StaticsError, match="no equilibrium at P="):
         check_loop_start(tube, SHORT, 300 * MMHG)
     check_loop_start(tube, SHORT)  # the scenario's own start: its pre-stretch is an equilibrium

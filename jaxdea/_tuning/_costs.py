@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from .._control import IDAPBC, PID, SmoothStep, simulate_closed_loop
 from .._inputs import Constant
+from .._misc import is_traced
 from .._model import Tube
 from .._statics import equilibrium, prestretch_pressure
 
@@ -94,19 +95,23 @@ def _cost_jit(log_values, names, make_controller, plant, model, scenario):
     return controller_cost(log_values, names, make_controller, plant, model, scenario, check=False)
 
 
-@eqx.filter_jit
-def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenario):
+def _cost_and_grad(log_values, names, make_controller, plant, model, scenario, check: bool = True):
     """Value and gradient in one forward-mode pass (few parameters: forward mode carries
     all tangents at once and compiles several times faster than reverse mode through
-    the scan), with the frozen-Jacobian tangent (no higher derivatives of H); without
-    the start's check in the program, as `_cost_jit`."""
+    the scan), with the frozen-Jacobian tangent (no higher derivatives of H)."""
 
     def value(lv):
-        v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True, check=False)
+        v = controller_cost(lv, names, make_controller, plant, model, scenario, freeze_jacobian=True, check=check)
         return v, v
 
     g, v = jax.jacfwd(value, has_aux=True)(log_values)
     return v, g
+
+
+@eqx.filter_jit
+def _cost_and_grad_jit(log_values, names, make_controller, plant, model, scenario):
+    """`_cost_and_grad` without the start's check in the program, as `_cost_jit`."""
+    return _cost_and_grad(log_values, names, make_controller, plant, model, scenario, check=False)
 
 
 def cost(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario = Scenario(), *,
@@ -114,7 +119,10 @@ def cost(log_values, plant: Tube, model: Tube | None = None, scenario: Scenario 
     """The tuner's cost (30) at the log values, the very program `tune` runs (compiled
     once per scenario and controller, and shared with it)."""
     model = plant if model is None else model
-    value = _cost_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    args = (jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    if is_traced(args):  # under the caller's jit or vmap the start is checked in the program
+        return controller_cost(*args)
+    value = _cost_jit(*args)
     if not bool(jnp.isfinite(value)):
         check_loop_start(plant, scenario)  # a start without equilibrium is named; an unstable loop stays NaN
     return value
@@ -125,8 +133,10 @@ def cost_and_gradient(log_values, plant: Tube, model: Tube | None = None, scenar
     """The tuner's cost (30) and its fast (frozen-Jacobian) gradient in the log values,
     one forward-mode pass, compiled once per scenario and controller."""
     model = plant if model is None else model
-    value, grad = _cost_and_grad_jit(jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model,
-                                     scenario)
+    args = (jnp.asarray(log_values, jnp.float64), tuple(names), controller, plant, model, scenario)
+    if is_traced(args):
+        return _cost_and_grad(*args)
+    value, grad = _cost_and_grad_jit(*args)
     if not bool(jnp.isfinite(value)):
         check_loop_start(plant, scenario)
     return value, grad
