@@ -58,8 +58,8 @@ def controller_cost(log_values, names: tuple, make_controller: Callable, plant: 
     `make_controller(dict(zip(names, exp(log_values))), model, reference, pressure)`
     (any positive parameters a user marks trainable: IDA-PBC gains, PID gains, ...);
     differentiable in them and in the plant. `freeze_jacobian`: the cheap tangent of
-    `rosenbrock_step` (the same value; its derivative is biased, ~5e-5 relative on a 3 s
-    horizon, 1 % on 0.4 s, away from a stationary point). `check=False` leaves out the
+    `rosenbrock_step` (the same value; its derivative is biased, less so on longer
+    horizons: docs/tuning-robustness.md). `check=False` leaves out the
     check that the plant has an equilibrium at the start (the cost is then NaN), for a
     caller that checks it on the host (`check_loop_start`): a compiled program with a
     check in it calls back to the host, and JAX does not keep such a program in its

@@ -205,8 +205,8 @@ def _quasi_newton(vg, f, x0, ratio, steps, tol, record, progress, memory=10, des
     slope stays steep and the cost falls; backtracked on forward runs if it fails the
     sufficient decrease), driven by the cheap (frozen-Jacobian) gradient `vg`.
 
-    That gradient is off by a small, smooth bias b(x) (5e-5 … 1e-2 relative), so its
-    stationary point is not quite the cost's: when the line search fails or the
+    That gradient is off by a small, smooth bias b(x), so its stationary point is not
+    quite the cost's: when the line search fails or the
     predicted decrease falls below `tol` (relative), the bias is measured by central
     differences at the current point, c = ∇f − g, and the search goes on with g + c
     (the curvature pairs are differences, in which the bias cancels, so they are kept).
